@@ -1,0 +1,3 @@
+from facefactor.cli.main import entry
+
+entry()

@@ -1,0 +1,85 @@
+"""Entry point of the ``facefactor`` command.
+
+Every subcommand lives in a module of this package that defines ``register(subparsers)``;
+each registered parser sets ``func`` to a callable taking the parsed arguments and returning
+an exit code (or None for 0). Errors reach the user as one line on stderr and a non-zero exit,
+never a traceback, unless ``--debug`` is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+import facefactor
+
+__all__ = ["main", "entry", "build_parser"]
+
+# Subcommand modules, in the order they appear in --help. A module that does not exist yet
+# (a later issue adds it) is skipped.
+_COMMAND_MODULES = (
+    "facefactor.cli.data",
+    "facefactor.cli.metrics",
+    "facefactor.cli.train",
+    "facefactor.cli.eval",
+    "facefactor.cli.apps",
+)
+
+# Exceptions that mean bad input or environment, reported as one line.
+_USER_ERRORS = (ValueError, TypeError, KeyError, OSError, ImportError, RuntimeError)
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser whose usage errors are one line and exit code 2."""
+
+    def error(self, message: str) -> None:  # noqa: D401 - argparse API
+        self.exit(2, f"facefactor: error: {self.prog}: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="facefactor", description=facefactor.__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"facefactor {facefactor.__version__}")
+    parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name in _COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name == name:
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def _message(err: BaseException) -> str:
+    if isinstance(err, KeyError) and err.args:
+        return str(err.args[0])
+    text = str(err) or type(err).__name__
+    return " ".join(text.split("\n"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI on ``argv`` and return the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        code = args.func(args)
+    except KeyboardInterrupt:
+        print("facefactor: interrupted", file=sys.stderr)
+        return 130
+    except _USER_ERRORS as err:
+        if args.debug:
+            raise
+        print(f"facefactor: error: {_message(err)}", file=sys.stderr)
+        return 1
+    return int(code or 0)
+
+
+def entry() -> None:
+    """Console-script entry point."""
+    sys.exit(main())
