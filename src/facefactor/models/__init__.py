@@ -1,0 +1,26 @@
+"""Models: the shared interface, the registry, the baselines and the seed methods.
+
+Importing this package registers every built-in model.
+"""
+
+from facefactor.models.base import (
+    MODEL_FORMAT_VERSION,
+    CapabilityError,
+    Codes,
+    FaceModel,
+    available_models,
+    get_model_class,
+    load_model,
+    register_model,
+)
+
+__all__ = [
+    "MODEL_FORMAT_VERSION",
+    "CapabilityError",
+    "Codes",
+    "FaceModel",
+    "available_models",
+    "get_model_class",
+    "load_model",
+    "register_model",
+]
