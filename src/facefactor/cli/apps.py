@@ -1,0 +1,277 @@
+"""The application commands: transfer, neutralize, interpolate, sample, recognize, edit.
+
+Each loads the model of a run directory RUN (``facefactor train ... --out RUN``), reads faces given
+as mesh files in the model's topology or ``STORE#index``, calls the library function of
+:mod:`facefactor.apps` and writes meshes atomically (files by their suffix, .obj or .ply; a
+folder is built beside its destination and renamed into place, with a ``manifest.json`` saying
+what each file is). A model that cannot do what is asked (PCA asked to transfer an expression)
+is a one-line error and exit 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+__all__ = ["register"]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def _mesh_out(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, type=Path, metavar="OUT.obj",
+                        help="the mesh to write (.obj or .ply), atomically")
+
+
+def _dir_out(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="the folder to create")
+    parser.add_argument("--format", choices=("obj", "ply"), default="obj", help="mesh format (default obj)")
+    parser.add_argument("--overwrite", action="store_true", help="replace DIR if it exists")
+
+
+def register(subparsers: Any) -> None:
+    """Add the application commands to the CLI."""
+    face_help = "a mesh file in the model's topology, or STORE#index"
+
+    p = subparsers.add_parser("transfer", help="a face with the identity of A and the expression of B",
+                              description="Decode the identity code of A with the expression code of B.")
+    p.add_argument("run", metavar="RUN", help="the run directory holding the model")
+    p.add_argument("--identity", required=True, metavar="A", help=f"the identity face ({face_help})")
+    p.add_argument("--expression", required=True, metavar="B", help=f"the expression face ({face_help})")
+    p.add_argument("--intensity", type=_finite_float, default=None, metavar="X",
+                   help="scale the transferred expression's intensity (0 neutral, 1 as it is)")
+    _mesh_out(p)
+    p.set_defaults(func=run_transfer)
+
+    p = subparsers.add_parser("neutralize", help="remove a face's expression (its identity mesh)",
+                              description="Write the neutral face of FACE as the model sees it.")
+    p.add_argument("run", metavar="RUN", help="the run directory holding the model")
+    p.add_argument("face", metavar="FACE", help=face_help)
+    _mesh_out(p)
+    p.set_defaults(func=run_neutralize)
+
+    p = subparsers.add_parser(
+        "interpolate", help="faces from A to B along one code (identity, expression, latent, a part)",
+        description="Linear interpolation of one code from A's to B's, the other codes held at A's; "
+                    "writes DIR/step_000.obj ... (step 0 is A's reconstruction).")
+    p.add_argument("run", metavar="RUN", help="the run directory holding the model")
+    p.add_argument("a", metavar="A", help=face_help)
+    p.add_argument("b", metavar="B", help=face_help)
+    p.add_argument("--factor", required=True, metavar="FACTOR",
+                   help="identity, expression, latent, a part name, or all (every code)")
+    p.add_argument("--steps", type=_positive_int, default=5, metavar="N",
+                   help="number of faces, endpoints included (>= 2, default 5)")
+    _dir_out(p)
+    p.set_defaults(func=run_interpolate)
+
+    p = subparsers.add_parser(
+        "sample", help="random faces from the model's prior",
+        description="Draw N faces from the model's prior: whole faces, or with --factor identity "
+                    "only identities (neutral faces) or --factor expression only expressions (on "
+                    "the mean face). Writes DIR/sample_000.obj ...")
+    p.add_argument("run", metavar="RUN", help="the run directory holding the model")
+    p.add_argument("-n", type=_positive_int, required=True, metavar="N", help="number of faces")
+    p.add_argument("--factor", choices=("identity", "expression"), default=None,
+                   help="vary only this factor")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    p.add_argument("--intensity", type=_finite_float, default=None, metavar="X",
+                   help="scale the sampled expressions' intensity (models with an expression code)")
+    p.add_argument("--au", default=None, metavar="AU12=1.0,AU6=0.5",
+                   help="action-unit activations (models conditioned on action units)")
+    _dir_out(p)
+    p.set_defaults(func=run_sample)
+
+    p = subparsers.add_parser(
+        "recognize", help="rank-1 face identification by identity codes",
+        description="Identify each probe as the gallery identity with the most similar identity code "
+                    "(cosine). A store gallery holds each identity's first neutral; store probes are "
+                    "its samples not in the gallery. Folders: identity = the first subfolder's name, "
+                    "or a top-level file's stem before its first underscore, or labels.csv "
+                    "(path,identity).")
+    p.add_argument("run", metavar="RUN", help="the run directory holding the model")
+    p.add_argument("--gallery", required=True, metavar="DIR_OR_STORE", help="the gallery faces")
+    p.add_argument("--probe", required=True, metavar="DIR_OR_STORE", help="the probe faces")
+    p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write per-probe results here")
+    p.set_defaults(func=run_recognize)
+
+    p = subparsers.add_parser(
+        "edit", help="move a face along a principal direction of a code",
+        description="Move FACE's code along its K-th principal direction by AMOUNT standard "
+                    "deviations. The directions are the PCA of the codes of --stats, else of the "
+                    "model's training samples (RUN/config.json).")
+    p.add_argument("run", metavar="RUN", help="the run directory holding the model")
+    p.add_argument("face", metavar="FACE", help=face_help)
+    p.add_argument("--factor", required=True, metavar="FACTOR",
+                   help="identity, expression (latent or a part name where the model has them)")
+    p.add_argument("--direction", required=True, metavar="pcK", help="principal direction, pc1 the largest")
+    p.add_argument("--amount", type=_finite_float, required=True, metavar="A",
+                   help="how far, in standard deviations along the direction")
+    p.add_argument("--stats", default=None, metavar="DIR_OR_STORE",
+                   help="faces whose codes give the directions (default: the training samples)")
+    _mesh_out(p)
+    p.set_defaults(func=run_edit)
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _check_mesh_suffix(path: Path) -> None:
+    from facefactor.io import WRITE_SUFFIXES
+
+    if path.suffix.lower() not in WRITE_SUFFIXES:
+        raise ValueError(f"--out {path}: cannot write suffix {path.suffix!r}; expected one of "
+                         f"{', '.join(WRITE_SUFFIXES)}")
+
+
+def _load(run: str) -> Any:
+    from facefactor.models import load_model
+
+    return load_model(run)
+
+
+def _write_one(path: Path, verts: Any, model: Any) -> None:
+    from facefactor.apps.inputs import decode_numpy, model_faces
+    from facefactor.io import write_mesh
+
+    faces = model_faces(model)
+    if faces is None:
+        raise ValueError(f"model {model.name!r} has no mesh topology to write")
+    write_mesh(path, decode_numpy(verts)[0], faces)
+
+
+def _write_dir(out: Path, verts: Any, model: Any, stem: str, fmt: str, overwrite: bool,
+               manifest: dict[str, Any]) -> list[str]:
+    from facefactor._atomic import atomic_dir
+    from facefactor.apps.inputs import decode_numpy, model_faces
+    from facefactor.io import write_mesh
+
+    faces = model_faces(model)
+    if faces is None:
+        raise ValueError(f"model {model.name!r} has no mesh topology to write")
+    arr = decode_numpy(verts)
+    width = max(3, len(str(len(arr) - 1)))
+    names = [f"{stem}_{k:0{width}d}.{fmt}" for k in range(len(arr))]
+    with atomic_dir(out, overwrite=overwrite) as tmp:
+        for name, v in zip(names, arr):
+            write_mesh(tmp / name, v, faces)
+        doc = {**manifest, "files": names}
+        (tmp / "manifest.json").write_text(json.dumps(doc, indent=2) + "\n")
+    return names
+
+
+def run_transfer(args: argparse.Namespace) -> int:
+    from facefactor.apps.inputs import load_faces
+    from facefactor.apps.transfer import transfer_expression
+
+    _check_mesh_suffix(args.out)
+    model = _load(args.run)
+    model.require("disentangle")
+    faces = load_faces([args.identity, args.expression], model)
+    out = transfer_expression(model, faces[:1], faces[1:], intensity=args.intensity)
+    _write_one(args.out, out, model)
+    extra = "" if args.intensity is None else f", intensity x{args.intensity:g}"
+    print(f"wrote {args.out}: identity of {args.identity}, expression of {args.expression}{extra}")
+    return 0
+
+
+def run_neutralize(args: argparse.Namespace) -> int:
+    from facefactor.apps.inputs import load_faces
+    from facefactor.apps.neutralize import neutralize
+
+    _check_mesh_suffix(args.out)
+    model = _load(args.run)
+    model.require("disentangle")
+    _write_one(args.out, neutralize(model, load_faces([args.face], model)), model)
+    print(f"wrote {args.out}: the neutral of {args.face}")
+    return 0
+
+
+def run_interpolate(args: argparse.Namespace) -> int:
+    from facefactor.apps.inputs import load_faces
+    from facefactor.apps.interpolate import interpolate, interpolation_weights
+
+    t = interpolation_weights(args.steps)
+    model = _load(args.run)
+    faces = load_faces([args.a, args.b], model)
+    out = interpolate(model, faces[:1], faces[1:], args.factor, args.steps)
+    manifest = {"command": "interpolate", "run": str(args.run), "a": args.a, "b": args.b,
+                "factor": args.factor, "t": t}
+    _write_dir(args.out, out, model, "step", args.format, args.overwrite, manifest)
+    print(f"wrote {len(t)} faces to {args.out}: {args.factor} from {args.a} to {args.b}")
+    return 0
+
+
+def run_sample(args: argparse.Namespace) -> int:
+    from facefactor.apps.controls import parse_action_units
+    from facefactor.apps.sample import sample_faces
+
+    aus = parse_action_units(args.au) if args.au is not None else None
+    model = _load(args.run)
+    out = sample_faces(model, args.n, factor=args.factor, seed=args.seed, intensity=args.intensity, aus=aus)
+    manifest = {"command": "sample", "run": str(args.run), "n": args.n, "factor": args.factor,
+                "seed": args.seed, "intensity": args.intensity, "au": aus}
+    _write_dir(args.out, out, model, "sample", args.format, args.overwrite, manifest)
+    what = {None: "faces", "identity": "identities (neutral faces)",
+            "expression": "expressions (on the mean face)"}[args.factor]
+    print(f"wrote {args.n} sampled {what} to {args.out} (seed {args.seed})")
+    return 0
+
+
+def run_recognize(args: argparse.Namespace) -> int:
+    from facefactor._atomic import atomic_path
+    from facefactor.apps.recognize import recognize
+
+    model = _load(args.run)
+    model.require("disentangle")
+    res = recognize(model, args.gallery, args.probe)
+    print(f"rank-1 accuracy {100 * res.accuracy:.1f}% ({res.n_correct}/{len(res.probes)} probes, "
+          f"{len(res.gallery_names)} gallery identities)")
+    if res.skipped:
+        print(f"skipped {len(res.skipped)} probes whose identity is not in the gallery "
+              f"(e.g. {res.skipped[0]})")
+    if args.json is not None:
+        doc = res.to_json(run=str(args.run), model=model.name, gallery=str(args.gallery),
+                          probe=str(args.probe))
+        with atomic_path(args.json) as tmp:
+            tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def run_edit(args: argparse.Namespace) -> int:
+    from facefactor.apps.edit import edit_face, parse_direction, run_code_statistics
+    from facefactor.apps.factors import require_factor
+    from facefactor.apps.inputs import encode_faces, load_faces
+
+    _check_mesh_suffix(args.out)
+    k = parse_direction(args.direction)
+    model = _load(args.run)
+    face = load_faces([args.face], model)
+    require_factor(model, encode_faces(model, face), args.factor)  # a plain error before any statistics
+    stats = run_code_statistics(model, args.factor, run_dir=args.run, source=args.stats)
+    stats.direction(k)  # fail before decoding when K is out of range
+    _write_one(args.out, edit_face(model, face, args.factor, k, args.amount, stats), model)
+    print(f"wrote {args.out}: {args.factor} pc{k} {args.amount:+g} std (std {stats.std[k - 1]:.4g}; "
+          f"directions from {stats.source})")
+    return 0
