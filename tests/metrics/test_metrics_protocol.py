@@ -1,0 +1,82 @@
+"""The shared evaluation protocol on tiny procedural stores, library and CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from facefactor.cli.main import main
+from facefactor.data import Store
+from facefactor.data.synth import SynthConfig, synthesize
+from facefactor.metrics import average_vertex_distance, identity_error
+from facefactor.metrics.protocol import EVAL_SCHEMA, evaluate, format_eval_table
+from facefactor.models import load_model
+from facefactor.train.run import train_run
+
+
+@pytest.fixture(scope="module")
+def store_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("eval") / "fw"
+    return synthesize(SynthConfig(preset="fw", source="procedural", ids=30, resolution=16), path,
+                      progress=lambda _m: None)
+
+
+@pytest.fixture(scope="module")
+def linear_run(store_path, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "linear"
+    return train_run("linear", store_path, out, overrides=["latent_id=8", "latent_exp=10"])
+
+
+def test_linear_protocol_matches_direct_computation(store_path, linear_run):
+    store = Store.open(store_path)
+    model = load_model(linear_run)
+    doc = evaluate(model, store, n_pairs=200, n_specificity=20)
+    assert doc["schema"] == EVAL_SCHEMA and doc["method"] == "linear"
+    test = store.split("default").test
+    assert doc["n_samples"] == len(test) and doc["n_identities"] == 2
+    gt = np.asarray(store.vertices[test], np.float64)
+    with torch.no_grad():
+        codes = model.encode(torch.as_tensor(gt, dtype=torch.float32))
+        pred = model.decode(codes).double().numpy()
+        ids = model.identity_mesh(codes).numpy()
+    assert doc["reconstruction"]["e_avd"]["mean"] == pytest.approx(average_vertex_distance(pred, gt).mean(), rel=1e-6)
+    expressive = ~store.samples.is_neutral[test]
+    e_id = identity_error(ids[expressive], store.samples.identity[test][expressive]).mean
+    assert doc["decomposition"]["e_id"]["mean"] == pytest.approx(e_id, rel=1e-5)
+    assert set(doc["reconstruction"]["regions"]) == {"rest", "nose", "eyes", "mouth"}
+    share = doc["reconstruction"]["cumulative"]["share"]
+    assert share == sorted(share) and 0 <= share[0] <= share[-1] <= 1
+    assert 0.0 <= doc["recognition"]["rank1"] <= 1.0 and doc["recognition"]["n_gallery"] == 2
+    assert doc["decomposition"]["e_exp"]["n"] == len(set(store.samples.expression[test])) - 1
+    assert doc["generation"]["sp"] > 0
+    assert "linear" in format_eval_table([doc])
+
+
+def test_all_part_and_rank1(store_path, linear_run):
+    doc = evaluate(load_model(linear_run), Store.open(store_path), part="all", generation=False)
+    assert doc["n_identities"] == 30 and doc["recognition"]["n_gallery"] == 30
+
+
+def test_pca_reports_what_it_cannot_do(store_path, tmp_path, capsys):
+    run = tmp_path / "pca"
+    assert main(["train", "pca", str(store_path), "--out", str(run), "latent=12"]) == 0
+    out = tmp_path / "eval.json"
+    assert main(["eval", str(run), str(store_path), "--json", str(out), "--n-pairs", "100",
+                 "--n-specificity", "10"]) == 0
+    text = capsys.readouterr().out
+    assert "E_avd" in text and "does not disentangle" in text
+    doc = json.loads(out.read_text())
+    assert "decomposition" not in doc and "e_id" in doc["unsupported"]
+    assert doc["reconstruction"]["e_avd"]["mean"] > 0
+
+
+def test_eval_errors(store_path, linear_run, tmp_path, capsys):
+    assert main(["eval", str(linear_run), str(store_path), "--split", "nope"]) == 1
+    assert "no split 'nope'" in capsys.readouterr().err
+    other = synthesize(SynthConfig(preset="fw", source="procedural", ids=3, resolution=20),
+                       tmp_path / "other", progress=lambda _m: None)
+    assert main(["eval", str(linear_run), str(other)]) == 1
+    assert "vertices" in capsys.readouterr().err
