@@ -82,10 +82,10 @@ def test_jaw_articulation(ict_source):
     assert np.abs(full - 2 * half).max() > 0.5
 
 
-def test_ict_preset_is_bit_reproducible(tmp_path, ict_source):
+def test_ict_preset_is_bit_reproducible_with_any_worker_count(tmp_path, ict_source):
     config = SynthConfig(preset="bu", ids=2, seed=5)
     a = synthesize(config, tmp_path / "a", progress=lambda _m: None)
-    b = synthesize(config, tmp_path / "b", progress=lambda _m: None)
+    b = synthesize(config, tmp_path / "b", progress=lambda _m: None, workers=2)
     da, db = _digest(a), _digest(b)
     da.pop("meta.json"), db.pop("meta.json")
     assert da == db

@@ -35,7 +35,7 @@ def _synth(args: argparse.Namespace) -> int:
                          region=args.region, id_modes=args.id_modes, decimate=args.decimate,
                          noise=args.noise, rigid_deg=args.rigid_deg, frames=args.frames,
                          resolution=args.resolution)
-    path = synthesize(config, args.out, ict_path=args.ict, overwrite=args.overwrite)
+    path = synthesize(config, args.out, ict_path=args.ict, overwrite=args.overwrite, workers=args.workers)
     from facefactor.data import Store
 
     store = Store.open(path)
@@ -125,6 +125,7 @@ def register_data(sub: argparse._SubParsersAction) -> None:
                    help="random rigid motion per mesh: rotation std (deg), translation std (mm)")
     p.add_argument("--frames", type=_positive_int, default=None, help="coma: frames per sequence")
     p.add_argument("--resolution", type=_positive_int, default=48, help="procedural: grid resolution")
+    p.add_argument("--workers", type=_positive_int, default=1, help="processes making identities")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=_synth)
 

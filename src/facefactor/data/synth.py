@@ -352,90 +352,134 @@ def _rigid(rng: np.random.Generator, deg: float) -> tuple[np.ndarray, np.ndarray
     return _rotation(axis, np.array([angle]))[0], rng.normal(0.0, deg, size=3)
 
 
+class _Generator:
+    """Makes one identity's samples; one per process (the source is built once per process)."""
+
+    def __init__(self, config: SynthConfig, ict_path: Any):
+        self.config = config
+        self.preset = get_preset(config.preset)
+        self.source = build_source(config, ict_path)
+        self.n_ids = config.ids or self.preset.default_ids
+        self.frames = config.frames or self.preset.default_frames
+        self.roles = _identity_roles(self.preset, self.n_ids)
+        self.down: sp.csr_matrix | None = None
+
+    def samples(self, i: int) -> list[_Sample]:
+        return _preset_samples(self.preset, self.source.shape_names, self.frames,
+                               np.random.default_rng(np.random.SeedSequence([self.config.seed, 3, i])))
+
+    def identity(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(verts (K, V, 3) float32, effective weights (K, S) float32, coefficients (P,))."""
+        config, source, names = self.config, self.source, self.source.shape_names
+        role = 1 if self.roles[i] else 0
+        rng = np.random.default_rng(np.random.SeedSequence([config.seed, role, i]))
+        coeffs = rng.standard_normal(source.num_identity_params)
+        gains = _style(names, rng)
+        samples = self.samples(i)
+        W = np.array([[s.weights.get(n, 0.0) for n in names] for s in samples]).reshape(len(samples), len(names))
+        W = W * gains
+        W[[s.is_neutral for s in samples]] = 0.0
+        verts = source.pose(source.rig(coeffs), W)
+        if config.noise > 0 or config.rigid_deg > 0:
+            noise_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 5, i]))
+            for k in range(verts.shape[0]):
+                if config.rigid_deg > 0:
+                    R, t = _rigid(noise_rng, config.rigid_deg)
+                    c = verts[k].mean(0)
+                    verts[k] = (verts[k] - c) @ R.T + c + t
+                if config.noise > 0:
+                    verts[k] += noise_rng.normal(0.0, config.noise, size=verts[k].shape)
+        if self.down is not None:
+            verts = np.stack([self.down @ v for v in verts])
+        return verts.astype(np.float32), W.astype(np.float32), coeffs
+
+
+_WORKER: _Generator | None = None
+
+
+def _worker_init(config: SynthConfig, ict_path: Any, down: Any) -> None:
+    global _WORKER
+    _WORKER = _Generator(config, ict_path)
+    _WORKER.down = down
+
+
+def _worker_identity(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    assert _WORKER is not None
+    return _WORKER.identity(i)
+
+
 def synthesize(config: SynthConfig, out: str | Path, *, ict_path: Any = None, overwrite: bool = False,
-               progress: Callable[[str], None] | None = None) -> Path:
-    """Generate the preset's dataset into a store at ``out``; returns its path."""
+               workers: int = 1, progress: Callable[[str], None] | None = None) -> Path:
+    """Generate the preset's dataset into a store at ``out``; returns its path.
+
+    ``workers`` > 1 makes identities in that many processes; the store is the same byte for byte
+    (every identity draws from its own seeded stream and is written in order).
+    """
     from facefactor.data import StoreWriter
 
     config.validate()
-    preset = get_preset(config.preset)
-    source = build_source(config, ict_path)
-    n_ids = config.ids or preset.default_ids
-    frames = config.frames or preset.default_frames
-    names = source.shape_names
-    roles = _identity_roles(preset, n_ids)
-
+    if workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {workers}")
+    gen = _Generator(config, ict_path)
+    source, n_ids, names = gen.source, gen.n_ids, gen.source.shape_names
     faces, template, landmarks, regions = source.faces, source.template, source.landmarks, source.regions
-    down = None
     if config.decimate:
         from facefactor.geometry.decimation import decimate, sampling_matrices
 
         cv, cf = decimate(template, faces, config.decimate)
         down, _up = sampling_matrices(template, faces, cv, cf)
-        down = sp.csr_matrix(down)
+        gen.down = sp.csr_matrix(down)
         # landmark / region of a coarse vertex: the fine vertex with the largest weight
-        owner = np.asarray(down.argmax(axis=1)).ravel()
+        owner = np.asarray(gen.down.argmax(axis=1)).ravel()
         landmarks = np.array([int(np.argmin(np.linalg.norm(cv - template[i], axis=1))) for i in landmarks])
         regions = regions[owner]
         faces, template = cf, cv
 
-    per_id = [_preset_samples(preset, names, frames, np.random.default_rng(
-        np.random.SeedSequence([config.seed, 3, i]))) for i in range(n_ids)]
+    per_id = [gen.samples(i) for i in range(n_ids)]
     total = sum(len(s) for s in per_id)
-
     report = progress or (lambda msg: print(msg, file=sys.stderr, flush=True))
     meta_extra = {"generator": {"module": "facefactor.data.synth", "config": asdict(config),
                                 "shape_names": list(names),
                                 "jaw_max_angle": getattr(source, "jaw_max_angle", None)}}
     t0 = last = time.perf_counter()
-    with StoreWriter(out, name=f"{config.preset}-{config.source}", faces=faces, num_vertices=template.shape[0],
-                     num_samples=total, overwrite=overwrite) as writer:
-        writer.declare_label("au", list(names))
-        writer.declare_label("identity_coeffs", [f"c{k}" for k in range(source.num_identity_params)])
-        writer.set_landmarks(landmarks)
-        writer.set_regions(regions, list(source.region_names))
-        writer.meta["provenance"] = meta_extra
-        test_ids: list[str] = []
-        index = 0
-        for i in range(n_ids):
-            role = 1 if roles[i] else 0
-            rng = np.random.default_rng(np.random.SeedSequence([config.seed, role, i]))
-            coeffs = rng.standard_normal(source.num_identity_params)
-            gains = _style(names, rng)
-            rig = source.rig(coeffs)
-            samples = per_id[i]
-            W = np.array([[s.weights.get(n, 0.0) for n in names] for s in samples]) * gains
-            for s_i, s in enumerate(samples):
-                if s.is_neutral:
-                    W[s_i] = 0.0
-            verts = source.pose(rig, W)
-            if config.noise > 0 or config.rigid_deg > 0:
-                noise_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 5, i]))
-                for k in range(verts.shape[0]):
-                    if config.rigid_deg > 0:
-                        R, t = _rigid(noise_rng, config.rigid_deg)
-                        c = verts[k].mean(0)
-                        verts[k] = (verts[k] - c) @ R.T + c + t
-                    if config.noise > 0:
-                        verts[k] += noise_rng.normal(0.0, config.noise, size=verts[k].shape)
-            if down is not None:
-                verts = np.stack([down @ v for v in verts])
-            identity = f"{'test' if role else 'id'}{i:04d}"
-            if role:
-                test_ids.append(identity)
-            tags = [f"{config.source}:{config.preset}:{identity}:{s.expression}"
-                    + (f":{s.frame:04d}" if s.frame >= 0 else "") for s in samples]
-            writer.add(verts.astype(np.float32), identity=identity, expression=[s.expression for s in samples],
-                       intensity=[s.intensity for s in samples], is_neutral=[s.is_neutral for s in samples],
-                       source=tags, labels={"au": W.astype(np.float32),
-                                            "identity_coeffs": np.repeat(coeffs[None], len(samples), 0).astype(np.float32)})
-            index += len(samples)
-            now = time.perf_counter()
-            if now - last > 5.0 or i == n_ids - 1:
-                last = now
-                report(f"synth {config.preset}: identity {i + 1}/{n_ids}, {index}/{total} meshes, "
-                       f"{now - t0:.0f} s")
-        _add_splits(writer, preset, per_id, n_ids, roles)
+    pool = None
+    if workers > 1 and n_ids > 1:
+        import concurrent.futures as cf_
+        import multiprocessing as mp
+
+        pool = cf_.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                       initializer=_worker_init, initargs=(config, ict_path, gen.down))
+        results = pool.map(_worker_identity, range(n_ids), chunksize=1)
+    else:
+        results = (gen.identity(i) for i in range(n_ids))
+    try:
+        with StoreWriter(out, name=f"{config.preset}-{config.source}", faces=faces,
+                         num_vertices=template.shape[0], num_samples=total, overwrite=overwrite) as writer:
+            writer.declare_label("au", list(names))
+            writer.declare_label("identity_coeffs", [f"c{k}" for k in range(source.num_identity_params)])
+            writer.set_landmarks(landmarks)
+            writer.set_regions(regions, list(source.region_names))
+            writer.meta["provenance"] = meta_extra
+            index = 0
+            for i, (verts, W, coeffs) in enumerate(results):
+                samples = per_id[i]
+                identity = f"{'test' if gen.roles[i] else 'id'}{i:04d}"
+                tags = [f"{config.source}:{config.preset}:{identity}:{s.expression}"
+                        + (f":{s.frame:04d}" if s.frame >= 0 else "") for s in samples]
+                writer.add(verts, identity=identity, expression=[s.expression for s in samples],
+                           intensity=[s.intensity for s in samples], is_neutral=[s.is_neutral for s in samples],
+                           source=tags, labels={"au": W, "identity_coeffs": np.repeat(
+                               coeffs[None], len(samples), 0).astype(np.float32)})
+                index += len(samples)
+                now = time.perf_counter()
+                if now - last > 5.0 or i == n_ids - 1:
+                    last = now
+                    report(f"synth {config.preset}: identity {i + 1}/{n_ids}, {index}/{total} meshes, "
+                           f"{now - t0:.0f} s")
+            _add_splits(writer, gen.preset, per_id, n_ids, gen.roles)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     return Path(out)
 
 
