@@ -143,3 +143,11 @@ def test_decimation_bad_input(sphere_mesh):
         sampling_matrices(v, f, v, f, down="mean")
     with pytest.raises(ValueError, match="faces_coarse"):
         sampling_matrices(v, f, v[:10], f)
+
+
+def test_decimate_accepts_read_only_arrays(sphere_mesh):
+    verts, faces = (np.array(a) for a in sphere_mesh)
+    verts.setflags(write=False)
+    faces.setflags(write=False)
+    cv, cf = decimate(verts, faces, len(verts) // 4)
+    assert 0 < len(cv) < len(verts) and cf.max() < len(cv)

@@ -126,7 +126,9 @@ def decimate(verts: Any, faces: Any, target_vertices: int, *, preserve_border: b
         if target_faces in tried:
             break
         tried.add(target_faces)
-        _, _, collapses = fs.simplify(v, f, target_count=target_faces, agg=float(aggressiveness),
+        # fast-simplification needs writable buffers (a store's faces are a read-only memmap)
+        _, _, collapses = fs.simplify(np.array(v, dtype=np.float64), np.array(f, dtype=np.int64),
+                                      target_count=target_faces, agg=float(aggressiveness),
                                       return_collapses=True, preserve_border=preserve_border)
         kept, fc = _collapse_to_subset(f, nv, np.asarray(collapses))
         err = abs(kept.shape[0] - target_vertices)

@@ -1,0 +1,22 @@
+# CoMA, the convolutional mesh autoencoder (Ranjan et al. 2018), as the MeshAE row of
+# Jiang et al. 2019 (latent 75). Architecture and optimisation as in the CoMA paper:
+# four levels of ChebConv (K = 6) with decimation by 4, SGD with momentum, lr 8e-3 decayed by
+# 0.99 per epoch, weight decay 5e-4, batch 16, 300 epochs, L1 loss on normalised coordinates.
+# facefactor train coma STORE --out RUN --config configs/coma.yaml [key=value ...]
+latent: 75
+channels: [16, 16, 16, 32]
+K: 6
+factors: [4, 4, 4, 4]
+activation: elu
+loss: l1
+val_fraction: 0.0
+epochs: 300
+batch_size: 16
+seed: 0
+optimizer:
+  name: sgd
+  lr: 8.0e-3
+  momentum: 0.9
+  weight_decay: 5.0e-4
+  schedule: exponential
+  gamma: 0.99

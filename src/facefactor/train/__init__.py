@@ -1,0 +1,57 @@
+"""The shared training loop of every neural method: configs, steps, checkpoints, logs, DDP.
+
+See :mod:`facefactor.train.trainer` for how a method plugs in.
+"""
+
+from facefactor.train.checkpoint import (
+    Checkpoint,
+    checkpoint_exists,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from facefactor.train.distributed import DistInfo, ShardedBatchSampler
+from facefactor.train.logging import CsvLog, Progress, TensorBoardLog
+from facefactor.train.trainer import (
+    LossFn,
+    OptimizerConfig,
+    Phase,
+    PhasedStep,
+    StepContext,
+    StepInfo,
+    TrainConfig,
+    Trainer,
+    TrainResult,
+    TrainStep,
+    make_optimizer,
+    make_scheduler,
+    seed_everything,
+)
+
+__all__ = [
+    "Checkpoint",
+    "CsvLog",
+    "DistInfo",
+    "LossFn",
+    "OptimizerConfig",
+    "Phase",
+    "PhasedStep",
+    "Progress",
+    "ShardedBatchSampler",
+    "StepContext",
+    "StepInfo",
+    "TensorBoardLog",
+    "TrainConfig",
+    "TrainResult",
+    "TrainStep",
+    "Trainer",
+    "checkpoint_exists",
+    "load_checkpoint",
+    "make_optimizer",
+    "make_scheduler",
+    "rng_state",
+    "save_checkpoint",
+    "seed_everything",
+    "set_rng_state",
+]

@@ -1,0 +1,226 @@
+"""CoMA: architecture, training through the shared trainer and the CLI, save/load, resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+import multiprocessing
+import os
+import signal
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import facefactor.models.coma  # noqa: F401  (registers "coma" if the package does not yet)
+from facefactor.cli.main import main
+from facefactor.config import resolve_config
+from facefactor.models import CapabilityError, Codes, load_model
+from facefactor.models.coma import Coma, ComaConfig, coma_loss, normalization_stats
+
+REPO = Path(__file__).resolve().parents[2]
+TINY = REPO / "configs" / "coma-tiny.yaml"
+N_ID, N_EXP = 8, 5
+
+
+def _sphere() -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=3)  # 642 vertices
+    return np.asarray(mesh.vertices, dtype=np.float64) * 50.0, np.asarray(mesh.faces, dtype=np.int64)
+
+
+def _write_store(path: Path) -> Path:
+    """Identities: ellipsoids; expressions: smooth bumps along the normal, scaled per identity."""
+    from facefactor.data import StoreWriter
+
+    verts, faces = _sphere()
+    normal = verts / np.linalg.norm(verts, axis=1, keepdims=True)
+    rng = np.random.default_rng(0)
+    centres = normal[rng.choice(len(verts), size=N_EXP, replace=False)]
+    with StoreWriter(path, name="spheres", faces=faces, num_vertices=len(verts)) as w:
+        for i in range(N_ID):
+            shape = verts * rng.uniform(0.8, 1.2, size=3)
+            gain = rng.uniform(0.5, 1.5)
+            for e in range(N_EXP):
+                bump = np.zeros(len(verts)) if e == 0 else 8.0 * gain * np.exp(-np.sum((normal - centres[e]) ** 2, 1) / 0.3)
+                w.add(shape + bump[..., None] * normal, identity=f"id{i}", expression=f"e{e}", is_neutral=e == 0)
+        w.add_split("default", train=np.arange(6 * N_EXP), test=np.arange(6 * N_EXP, N_ID * N_EXP))
+    return path
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: on a loaded 2-core machine two threads make the small sparse products
+    of these tiny meshes many times slower (the killed process below inherits the setting)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    return _write_store(tmp_path_factory.mktemp("coma") / "spheres")
+
+
+def _tiny(**overrides) -> ComaConfig:
+    return resolve_config(ComaConfig, TINY, [f"{k}={v}" for k, v in overrides.items()])
+
+
+def _epoch_losses(run: Path) -> list[float]:
+    with open(run / "log.csv", newline="") as fh:
+        return [float(r["train/loss"]) for r in csv.DictReader(fh)]
+
+
+def test_architecture_matches_the_paper() -> None:
+    verts, faces = _sphere()
+    model = Coma.build(verts, faces, ComaConfig(factors=[4, 4, 2, 2]))
+    sizes = model.config["level_vertices"]
+    assert sizes[0] == 642 and all(abs(sizes[k + 1] - sizes[k] / f) <= 2 for k, f in enumerate([4, 4, 2, 2]))
+    assert [(c.in_channels, c.out_channels, c.K) for c in model.enc_convs] == [(3, 16, 6), (16, 16, 6),
+                                                                                 (16, 16, 6), (16, 32, 6)]
+    assert [(c.in_channels, c.out_channels) for c in model.dec_convs] == [(32, 32), (32, 16), (16, 16), (16, 16)]
+    assert [c.num_vertices for c in model.dec_convs] == sizes[3::-1]
+    assert (model.out_conv.in_channels, model.out_conv.out_channels) == (16, 3)
+    assert model.enc_fc.in_features == sizes[4] * 32 and model.enc_fc.out_features == 75
+    x = torch.from_numpy(verts).float().expand(3, -1, -1) + torch.randn(3, 642, 3)
+    codes = model.encode(x)
+    assert codes.latent.shape == (3, 75) and codes.identity is None
+    assert model.decode(codes).shape == (3, 642, 3)
+    assert torch.equal(model(x), model.decode(codes))
+
+
+def test_normalisation_and_loss() -> None:
+    verts, faces = _sphere()
+    rng = np.random.default_rng(1)
+    data = verts[None] + rng.normal(size=(10, 642, 3))
+    mean, std = normalization_stats(data, np.arange(3, 10), chunk=3)
+    np.testing.assert_allclose(mean, data[3:].mean(0), atol=1e-12)
+    np.testing.assert_allclose(std, data[3:].std(0), atol=1e-12)
+    model = Coma.build(mean, faces, _tiny(), mean=mean, std=std)
+    x = torch.from_numpy(data).float()
+    torch.testing.assert_close(model.denormalize(model.normalize(x)), x)
+    loss, logs = coma_loss(model, x)
+    pred = model(x)
+    expected = ((pred - x) / model.std).abs().mean()
+    torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(logs["v2v_mm"], (pred - x).norm(dim=-1).mean(), rtol=1e-5, atol=1e-5)
+    # a vertex that never moves gets a floor, not a zero, standard deviation
+    floored = Coma.build(mean, faces, _tiny(), mean=mean, std=np.where(np.arange(642)[:, None] == 0, 0.0, std))
+    assert float(floored.std[0].min()) == pytest.approx(0.01 * float(std.mean()) * 641 / 642, rel=1e-2)
+
+
+def test_capabilities_and_bad_input() -> None:
+    verts, faces = _sphere()
+    model = Coma.build(verts, faces, _tiny())
+    assert model.capabilities == frozenset({"reconstruct"})
+    with pytest.raises(CapabilityError, match="does not disentangle"):
+        model.identity_mesh(Codes(latent=torch.zeros(1, 8)))
+    with pytest.raises(ValueError, match=r"expected vertices of shape \(B, 642, 3\)"):
+        model.encode(torch.zeros(2, 641, 3))
+    with pytest.raises(ValueError, match=r"latent codes of shape \(B, 8\)"):
+        model.decode(Codes(latent=torch.zeros(2, 9)))
+    with pytest.raises(ValueError, match="factors"):
+        ComaConfig(factors=[4, 4]).validate()
+    with pytest.raises(ValueError, match="activation"):
+        _tiny(activation="tanh")
+
+
+def test_train_lowers_loss_saves_and_reloads_identically(store: Path, tmp_path: Path, monkeypatch) -> None:
+    from facefactor.data import Store
+
+    st = Store.open(store)
+    run = tmp_path / "run"
+    run.mkdir()
+    model = Coma.train_model(st, st.split("default").train, _tiny(epochs=8, val_fraction=0.2), run)
+    losses = _epoch_losses(run)
+    assert len(losses) == 8 and losses[-1] < 0.65 * losses[0], losses
+    with open(run / "log.csv", newline="") as fh:
+        assert all(r["val/loss"] for r in csv.DictReader(fh))  # validated every epoch
+    model.save(tmp_path / "saved")
+
+    import facefactor.geometry.decimation as decimation
+
+    def no_decimation(*args, **kwargs):
+        raise AssertionError("load_model must not decimate again")
+
+    monkeypatch.setattr(decimation, "mesh_hierarchy", no_decimation)
+    loaded = load_model(tmp_path / "saved")
+    assert isinstance(loaded, Coma)
+    x = torch.from_numpy(np.asarray(st.vertices[st.split("default").test])).float()
+    with torch.no_grad():
+        assert torch.equal(loaded.reconstruct(x), model.reconstruct(x))
+        assert torch.equal(loaded.encode(x).latent, model.encode(x).latent)
+
+
+def _cli_train(store: Path, run: Path, *extra: str) -> int:
+    return main(["train", "coma", str(store), "--out", str(run), "--config", str(TINY), *extra])
+
+
+def test_cli_end_to_end(store: Path, tmp_path: Path, capsys) -> None:
+    run = tmp_path / "cli"
+    assert _cli_train(store, run, "epochs=3", "latent=6") == 0
+    assert "trained coma on 30 samples" in capsys.readouterr().out
+    doc = json.loads((run / "model.json").read_text())
+    assert doc["method"] == "coma" and doc["config"]["latent"] == 6
+    summary = json.loads((run / "train_summary.json").read_text())
+    assert summary["capabilities"] == ["reconstruct"] and summary["config"]["epochs"] == 3
+    assert (run / "checkpoints" / "last.safetensors").is_file() and len(_epoch_losses(run)) == 3
+    model = load_model(run)
+    assert model.reconstruct(torch.zeros(1, 642, 3)).shape == (1, 642, 3)
+
+
+def _cli_child(args: list[str]) -> None:
+    """``facefactor train ...`` in a forked process (it inherits the imports: no start-up)."""
+    code = 1
+    try:
+        code = main(args)
+    except BaseException:  # report, then leave without running pytest's exit handlers
+        traceback.print_exc()
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+
+def test_cli_resumes_after_sigkill(store: Path, tmp_path: Path) -> None:
+    """SIGKILL ``facefactor train coma`` right after its first checkpoint; ``resume=true`` reaches
+    the same weights and logs as an uninterrupted run."""
+    epochs = 6
+    run = tmp_path / "killed"
+    # on the CPU: a forked child cannot use CUDA that its parent initialised
+    args = ["train", "coma", str(store), "--out", str(run), "--config", str(TINY), f"epochs={epochs}", "device=cpu"]
+    last = run / "checkpoints" / "last.json"
+    proc = multiprocessing.get_context("fork").Process(target=_cli_child, args=(args,))
+    proc.start()
+    try:
+        deadline = time.monotonic() + 60
+        while not last.exists():
+            if not proc.is_alive() or time.monotonic() > deadline:
+                raise AssertionError(f"no checkpoint appeared (exit code {proc.exitcode})")
+            time.sleep(0.005)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.join(timeout=30)
+    finally:
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+    assert proc.exitcode == -signal.SIGKILL
+    saved = json.loads(last.read_text())["state"]["epoch"]
+    assert 1 <= saved < epochs and not (run / "model.json").exists()
+
+    with pytest.raises(FileExistsError, match="resume"):
+        main(["--debug", *args])  # an interrupted run is not silently restarted
+    assert main([*args, "resume=true"]) == 0
+    reference = tmp_path / "reference"
+    assert _cli_train(store, reference, f"epochs={epochs}", "device=cpu") == 0
+    resumed, full = load_model(run), load_model(reference)
+    for (name, a), (_, b) in zip(resumed.state_dict().items(), full.state_dict().items()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)
+    assert len(_epoch_losses(run)) == epochs
+    np.testing.assert_allclose(_epoch_losses(run), _epoch_losses(reference), rtol=1e-5)

@@ -1,0 +1,61 @@
+"""CSV logs with growing columns, resume truncation, the progress line."""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+
+from facefactor.train.logging import CsvLog, Progress, TensorBoardLog, format_duration
+
+
+def _read(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_csv_columns_grow_and_reopen(tmp_path: Path) -> None:
+    log = CsvLog(tmp_path / "log.csv", leading=("epoch", "step"))
+    log.append({"epoch": 1, "step": 10, "train/loss": 0.5})
+    log.append({"epoch": 2, "step": 20, "train/loss": 0.25, "val/loss": 0.3})  # a new column
+    log.append({"epoch": 3, "step": 30, "train/loss": 0.125})
+    rows = _read(tmp_path / "log.csv")
+    assert list(rows[0]) == ["epoch", "step", "train/loss", "val/loss"]
+    assert [r["val/loss"] for r in rows] == ["", "0.3", ""]
+    assert float(rows[2]["train/loss"]) == 0.125
+    again = CsvLog(tmp_path / "log.csv", leading=("epoch", "step"))
+    again.truncate(lambda row: int(row["epoch"]) <= 2)
+    again.append({"epoch": 3, "step": 31, "train/loss": 0.1})
+    assert [(r["epoch"], r["step"]) for r in _read(tmp_path / "log.csv")] == [("1", "10"), ("2", "20"), ("3", "31")]
+
+
+def test_progress_plain_lines_at_tenths() -> None:
+    out = io.StringIO()
+    bar = Progress(20, desc="epoch 1/3", stream=out)
+    for _ in range(20):
+        bar.update(1, "loss 0.1")
+    bar.close("loss 0.05")
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 9 + 1  # 2/20, 4/20, ..., 18/20, then the summary
+    assert lines[0].startswith("epoch 1/3 [##") and "2/20 loss 0.1" in lines[0] and "<" in lines[0]
+    assert lines[-1].startswith("epoch 1/3 loss 0.05 (")
+
+
+def test_progress_on_a_terminal_redraws_one_line() -> None:
+    out = io.StringIO()
+    bar = Progress(3, desc="e", stream=out, tty=True, min_interval=0.0)
+    for _ in range(3):
+        bar.update(1, "loss 1")
+    bar.close("done")
+    text = out.getvalue()
+    assert text.count("\r") == 4 and text.count("\n") == 1 and "[" + "#" * 20 + "] 3/3" in text
+
+
+def test_format_duration_and_disabled_tensorboard(tmp_path: Path) -> None:
+    assert format_duration(83.2) == "01:23"
+    assert format_duration(4000) == "1:06:40"
+    assert format_duration(float("inf")) == "?"
+    board = TensorBoardLog(tmp_path / "tb", enabled=False)
+    board.scalars({"a": 1.0}, 0)
+    board.close()
+    assert not board.active and not (tmp_path / "tb").exists()

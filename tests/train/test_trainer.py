@@ -1,0 +1,255 @@
+"""The shared training loop: losses fall, runs repeat, logs and checkpoints, resume, phases."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from facefactor.train import (
+    OptimizerConfig,
+    Phase,
+    PhasedStep,
+    TrainConfig,
+    Trainer,
+    load_checkpoint,
+    make_optimizer,
+    make_scheduler,
+)
+from trainer_toy import DIM, DictDataset, kill_when, make_model, make_trainer, mse_loss
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_loss_decreases_and_run_directory(tmp_path: Path) -> None:
+    trainer = make_trainer(tmp_path / "run", epochs=6)
+    result = trainer.fit()
+    losses = [row["train/loss"] for row in result.history]
+    assert result.epochs == 6 and result.steps == 6 * 5
+    assert losses[-1] < 0.5 * losses[0]
+    epochs = _rows(tmp_path / "run" / "log.csv")
+    assert [int(r["epoch"]) for r in epochs] == list(range(1, 7))
+    assert {"train/loss", "train/mae", "lr/main", "time/samples_per_s"} <= set(epochs[0])
+    assert float(epochs[-1]["train/loss"]) == pytest.approx(losses[-1], rel=1e-12)
+    # lr follows the exponential schedule, logged before each epoch's decay
+    assert float(epochs[2]["lr/main"]) == pytest.approx(3e-2 * 0.9 ** 2)
+    steps = _rows(tmp_path / "run" / "steps.csv")
+    assert len(steps) == 30 and steps[-1]["step"] == "30"
+    ckpt = load_checkpoint(tmp_path / "run" / "checkpoints" / "last")
+    assert ckpt.state["epoch"] == 6 and ckpt.state["step"] == 30
+    for k, v in trainer.model.state_dict().items():
+        assert torch.equal(ckpt.model_state[k], v)
+    # the best checkpoint is the epoch with the lowest train loss (no validation data)
+    best = load_checkpoint(tmp_path / "run" / "checkpoints" / "best")
+    assert best.state["epoch"] == result.best_epoch == 1 + min(range(6), key=lambda i: losses[i])
+
+
+def test_same_seed_same_losses_other_seed_differs(tmp_path: Path) -> None:
+    a = make_trainer(tmp_path / "a", epochs=2, dropout=0.3).fit()
+    b = make_trainer(tmp_path / "b", epochs=2, dropout=0.3).fit()
+    c = make_trainer(tmp_path / "c", epochs=2, dropout=0.3, seed=8).fit()
+    assert [r["train/loss"] for r in a.history] == [r["train/loss"] for r in b.history]
+    assert _rows(tmp_path / "a" / "steps.csv") == _rows(tmp_path / "b" / "steps.csv")
+    assert a.history[0]["train/loss"] != c.history[0]["train/loss"]
+
+
+def test_epoch_order_is_a_function_of_seed_and_epoch(tmp_path: Path) -> None:
+    seen: list[list[int]] = []
+
+    def loss_fn(model, batch, info):
+        seen.append(batch["index"].tolist())
+        return mse_loss(model, batch, info)
+
+    model = make_model()
+    cfg = TrainConfig(epochs=2, batch_size=8, seed=3, progress=False, tensorboard=False)
+    Trainer(model, DictDataset(20), cfg, tmp_path / "r", loss_fn=loss_fn,
+            optimizers=torch.optim.SGD(model.parameters(), lr=0.1)).fit()
+    first, second = sorted(sum(seen[:3], [])), sorted(sum(seen[3:], []))
+    assert first == second == list(range(20))  # every sample once per epoch
+    assert [len(b) for b in seen] == [8, 8, 4] * 2
+    assert seen[:3] != seen[3:]  # reshuffled
+
+
+def test_resume_in_process_equals_uninterrupted(tmp_path: Path) -> None:
+    full = make_trainer(tmp_path / "full", epochs=4, dropout=0.2)
+    full_result = full.fit()
+    part = make_trainer(tmp_path / "part", epochs=2, dropout=0.2)
+    part.fit()
+    with open(tmp_path / "part" / "log.csv", "a") as fh:  # a row of an epoch the checkpoint lacks
+        fh.write("3,15," + ",".join(["0.5"] * 5) + "\n")
+    resumed = make_trainer(tmp_path / "part", epochs=4, dropout=0.2, resume=True)
+    result = resumed.fit()
+    assert result.resumed_from == 2 and result.epochs == 4
+    for k, v in full.model.state_dict().items():
+        assert torch.equal(resumed.model.state_dict()[k], v), k
+    assert [r["train/loss"] for r in result.history] == [r["train/loss"] for r in full_result.history]
+    rows = _rows(tmp_path / "part" / "log.csv")
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
+    assert [float(r["train/loss"]) for r in rows] == [r["train/loss"] for r in full_result.history]
+
+
+def test_existing_checkpoint_needs_resume(tmp_path: Path) -> None:
+    make_trainer(tmp_path / "r", epochs=1).fit()
+    with pytest.raises(FileExistsError, match="resume"):
+        make_trainer(tmp_path / "r", epochs=2).fit()
+    # resuming a finished run does nothing more
+    again = make_trainer(tmp_path / "r", epochs=1, resume=True).fit()
+    assert again.resumed_from == 1 and again.epochs == 1
+    with pytest.warns(UserWarning, match="different config: batch_size 8 -> 4"):
+        make_trainer(tmp_path / "r", epochs=1, batch_size=4, resume=True).fit()
+
+
+def _train_until_hang(run: Path) -> None:
+    torch.set_num_threads(1)
+    make_trainer(run, epochs=4, dropout=0.2, hang_at=(1, 2)).fit()
+
+
+def test_resume_after_sigkill_mid_epoch(tmp_path: Path) -> None:
+    """A process killed in epoch 2 resumes from epoch 1's checkpoint to the same weights."""
+    run = tmp_path / "killed"
+    run.mkdir()
+    code = kill_when(_train_until_hang, (run,), ready=(run / "hang").exists)
+    assert code == -signal.SIGKILL
+    state = json.loads((run / "checkpoints" / "last.json").read_text())["state"]
+    assert state["epoch"] == 1  # killed mid-epoch 2: only epoch 1 saved
+    assert len(_rows(run / "steps.csv")) == 5 + 2  # epoch 2 had logged two steps
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as in the killed process, so the arithmetic is the same
+    try:
+        resumed = make_trainer(run, epochs=4, dropout=0.2, resume=True)
+        result = resumed.fit()
+        reference = make_trainer(tmp_path / "reference", epochs=4, dropout=0.2)
+        reference.fit()
+    finally:
+        torch.set_num_threads(threads)
+    assert result.resumed_from == 1
+    for k, v in reference.model.state_dict().items():
+        torch.testing.assert_close(resumed.model.state_dict()[k], v, rtol=1e-6, atol=1e-7)
+    steps = _rows(run / "steps.csv")
+    assert [int(r["step"]) for r in steps] == list(range(1, 21))  # the partial epoch's rows were replaced
+
+
+def test_validation_best_checkpoint_and_val_every(tmp_path: Path) -> None:
+    model = make_model()
+    opt = torch.optim.Adam(model.parameters(), lr=3e-2)
+    cfg = TrainConfig(epochs=5, batch_size=8, val_every=2, progress=False, tensorboard=False)
+    result = Trainer(model, DictDataset(32), cfg, tmp_path / "r", loss_fn=mse_loss, optimizers=opt,
+                     val_data=DictDataset(12, seed=1)).fit()
+    assert result.best_metric == "val/loss"
+    with_val = [r["epoch"] for r in result.history if "val/loss" in r]
+    assert with_val == [2, 4, 5]  # every 2 epochs and after the last
+    # the validation loss is the sample-weighted mean over batches of 8 and 4
+    data = DictDataset(12, seed=1)
+    with torch.no_grad():
+        expected = float((model(data.x) - data.y).square().mean())
+    assert result.history[-1]["val/loss"] == pytest.approx(expected, rel=1e-5)
+    best_vals = {r["epoch"]: r["val/loss"] for r in result.history if "val/loss" in r}
+    assert result.best_epoch == min(best_vals, key=best_vals.get)
+    assert load_checkpoint(tmp_path / "r" / "checkpoints" / "best").state["epoch"] == result.best_epoch
+
+
+def test_phases_step_their_own_optimizers(tmp_path: Path) -> None:
+    """Two optimizers, the second every other step: each updates only its parameters."""
+    a, b = nn.Linear(DIM, 1), nn.Linear(DIM, 1)
+    model = nn.ModuleDict({"a": a, "b": b})
+    counts = {"a": 0, "b": 0}
+
+    def loss_a(m, batch, info):
+        counts["a"] += 1
+        return (m["a"](batch["x"]) - batch["y"]).square().mean() + 0 * m["b"](batch["x"]).sum(), {}
+
+    def loss_b(m, batch, info):
+        counts["b"] += 1
+        return (m["b"](batch["x"]) + batch["y"]).square().mean(), {"size": float(info.batch_size)}
+
+    b_before = [p.detach().clone() for p in b.parameters()]
+    opt_a = torch.optim.SGD(a.parameters(), lr=0.1)
+    opt_b = torch.optim.SGD(b.parameters(), lr=0.0)  # b never moves, though loss_a reaches it
+    step = PhasedStep([Phase(loss_a, "a"), Phase(loss_b, "b", every=2)])
+    cfg = TrainConfig(epochs=2, batch_size=8, progress=False, tensorboard=False)
+    result = Trainer(model, DictDataset(24), cfg, tmp_path / "r", step=step,
+                     optimizers={"a": opt_a, "b": opt_b}).fit()
+    assert counts == {"a": 6, "b": 3}  # steps 0..5; b on 0, 2, 4
+    assert {"train/a/loss", "train/b/loss", "train/b/size", "lr/a", "lr/b"} <= set(result.history[0])
+    for p, q in zip(b.parameters(), b_before):
+        assert torch.equal(p, q)
+    assert result.history[-1]["train/a/loss"] < result.history[0]["train/a/loss"]
+
+
+def test_optimizer_config_and_schedules() -> None:
+    model = make_model()
+    opt = make_optimizer(model.parameters(), OptimizerConfig(name="sgd", lr=0.1, momentum=0.5))
+    assert isinstance(opt, torch.optim.SGD) and opt.param_groups[0]["momentum"] == 0.5
+    sched = make_scheduler(opt, OptimizerConfig(name="sgd", lr=0.1, schedule="step", step_size=2, gamma=0.5), 10)
+    lrs = []
+    for _ in range(5):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs == pytest.approx([0.1, 0.1, 0.05, 0.05, 0.025])
+    assert make_scheduler(opt, OptimizerConfig(), 10) is None
+    with pytest.raises(ValueError, match="optimizer.name"):
+        make_optimizer(model.parameters(), OptimizerConfig(name="lbfgs"))
+    with pytest.raises(ValueError, match="optimizer.schedule"):
+        OptimizerConfig(schedule="linear").validate()
+
+
+def test_bad_arguments(tmp_path: Path) -> None:
+    model = make_model()
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    cfg = TrainConfig(progress=False, tensorboard=False)
+    with pytest.raises(ValueError, match="exactly one of loss_fn and step"):
+        Trainer(model, DictDataset(4), cfg, tmp_path, optimizers=opt)
+    with pytest.raises(ValueError, match="empty"):
+        Trainer(model, DictDataset(0), cfg, tmp_path, loss_fn=mse_loss, optimizers=opt)
+    with pytest.raises(ValueError, match="config batch_size"):
+        TrainConfig(batch_size=0).validate()
+    with pytest.raises(ValueError, match="config device: unknown"):
+        Trainer(model, DictDataset(4), TrainConfig(device="tpu9"), tmp_path, loss_fn=mse_loss, optimizers=opt)
+
+
+def test_non_finite_loss_stops_the_run(tmp_path: Path) -> None:
+    model = make_model()
+
+    def bad(m, batch, info):
+        loss, logs = mse_loss(m, batch, info)
+        return loss * (float("nan") if info.step == 2 else 1.0), logs
+
+    cfg = TrainConfig(epochs=1, batch_size=4, progress=False, tensorboard=False)
+    trainer = Trainer(model, DictDataset(16), cfg, tmp_path, loss_fn=bad,
+                      optimizers=torch.optim.SGD(model.parameters(), lr=0.1))
+    with pytest.raises(FloatingPointError, match="epoch 1, step 2"):
+        trainer.fit()
+
+
+def test_grad_clip_limits_the_update(tmp_path: Path) -> None:
+    model = nn.Linear(DIM, 1)
+    before = [p.detach().clone() for p in model.parameters()]
+
+    def big(m, batch, info):
+        return 1e4 * (m(batch["x"]) - batch["y"]).square().mean(), {}
+
+    cfg = TrainConfig(epochs=1, batch_size=40, grad_clip=1.0, shuffle=False, progress=False, tensorboard=False)
+    Trainer(model, DictDataset(40), cfg, tmp_path, loss_fn=big, optimizers=torch.optim.SGD(model.parameters(), lr=1.0)).fit()
+    moved = torch.cat([(p.detach() - q).reshape(-1) for p, q in zip(model.parameters(), before)])
+    assert moved.norm() == pytest.approx(1.0, rel=1e-5)  # one SGD step of a clipped unit gradient
+
+
+def test_progress_goes_to_stderr_as_plain_lines(tmp_path: Path, capsys) -> None:
+    model = make_model()
+    cfg = TrainConfig(epochs=2, batch_size=4, progress=True, tensorboard=False)
+    Trainer(model, DictDataset(40), cfg, tmp_path, loss_fn=mse_loss,
+            optimizers=torch.optim.SGD(model.parameters(), lr=0.1)).fit()
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert "\r" not in err  # not a terminal: no redraws
+    assert any(line.startswith("epoch 1/2 [") and "loss" in line for line in lines)
+    assert lines[-1].startswith("epoch 2/2 ") and "samples/s" in lines[-1] and "run ETA 00:00" in lines[-1]
