@@ -24,6 +24,7 @@ _COMMAND_MODULES = (
     "facefactor.cli.train",
     "facefactor.cli.eval",
     "facefactor.cli.apps",
+    "facefactor.cli.demo",
 )
 
 # Exceptions that mean bad input or environment, reported as one line.
