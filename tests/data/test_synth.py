@@ -103,9 +103,9 @@ def test_ict_preset_is_bit_reproducible_with_any_worker_count(tmp_path, ict_sour
 
 
 def test_other_seed_differs_and_train_test_streams_are_disjoint(tmp_path):
-    a = synthesize(SynthConfig(preset="fw", source="procedural", ids=4, resolution=16, seed=0),
+    a = synthesize(SynthConfig(preset="fw", source="procedural", ids=4, resolution=24, seed=0),
                    tmp_path / "a", progress=lambda _m: None)
-    b = synthesize(SynthConfig(preset="fw", source="procedural", ids=4, resolution=16, seed=1),
+    b = synthesize(SynthConfig(preset="fw", source="procedural", ids=4, resolution=24, seed=1),
                    tmp_path / "b", progress=lambda _m: None)
     sa, sb = Store.open(a), Store.open(b)
     assert not np.array_equal(np.asarray(sa.vertices), np.asarray(sb.vertices))
@@ -122,7 +122,7 @@ def test_identity_roles_scale_with_ids():
 
 
 def test_coma_sequences_and_splits(tmp_path):
-    path = synthesize(SynthConfig(preset="coma", source="procedural", ids=2, frames=20, resolution=16),
+    path = synthesize(SynthConfig(preset="coma", source="procedural", ids=2, frames=20, resolution=24),
                       tmp_path / "coma", progress=lambda _m: None)
     store = Store.open(path)
     n_expr = len(store.expressions())
@@ -139,7 +139,7 @@ def test_coma_sequences_and_splits(tmp_path):
 
 
 def test_noise_and_rigid_motion(tmp_path):
-    base = SynthConfig(preset="fw", source="procedural", ids=2, resolution=16)
+    base = SynthConfig(preset="fw", source="procedural", ids=2, resolution=24)
     clean = Store.open(synthesize(base, tmp_path / "c", progress=lambda _m: None))
     noisy = Store.open(synthesize(SynthConfig(**{**base.__dict__, "noise": 0.5}), tmp_path / "n",
                                   progress=lambda _m: None))
@@ -150,7 +150,7 @@ def test_noise_and_rigid_motion(tmp_path):
 def test_cli_synth_and_render(tmp_path, capsys):
     out = tmp_path / "s"
     assert main(["data", "synth", "fw", str(out), "--source", "procedural", "--ids", "3",
-                 "--resolution", "16"]) == 0
+                 "--resolution", "24"]) == 0
     assert "wrote" in capsys.readouterr().out
     assert main(["data", "render", str(out), "--out", str(tmp_path / "g.png"), "--select", "0-2",
                  "--color", "parts", "--size", "64"]) == 0

@@ -20,7 +20,7 @@ from facefactor.train.run import train_run
 @pytest.fixture(scope="module")
 def store_path(tmp_path_factory):
     path = tmp_path_factory.mktemp("eval") / "fw"
-    return synthesize(SynthConfig(preset="fw", source="procedural", ids=30, resolution=16), path,
+    return synthesize(SynthConfig(preset="fw", source="procedural", ids=30, resolution=24), path,
                       progress=lambda _m: None)
 
 
@@ -76,7 +76,7 @@ def test_pca_reports_what_it_cannot_do(store_path, tmp_path, capsys):
 def test_eval_errors(store_path, linear_run, tmp_path, capsys):
     assert main(["eval", str(linear_run), str(store_path), "--split", "nope"]) == 1
     assert "no split 'nope'" in capsys.readouterr().err
-    other = synthesize(SynthConfig(preset="fw", source="procedural", ids=3, resolution=20),
+    other = synthesize(SynthConfig(preset="fw", source="procedural", ids=3, resolution=28),
                        tmp_path / "other", progress=lambda _m: None)
     assert main(["eval", str(linear_run), str(other)]) == 1
     assert "vertices" in capsys.readouterr().err
