@@ -5,7 +5,7 @@ mm) to that part's landmark set is below the part's radius; where parts overlap 
 everything else is "rest". The landmark sets are those of the Multi-PIE 68-point layout:
 nose 27-35, eyes 36-47 (both eyes; brows stay in "rest"), mouth 48-67. The radii are fractions of
 the face's inter-ocular distance d (outer eye corners 36-45, about 89 mm on the ICT face):
-nose 0.12 d, eyes 0.12 d, mouth 0.14 d (about 11, 11 and 12 mm on the ICT face), so parts scale
+nose 0.22 d, eyes 0.20 d, mouth 0.16 d (about 20, 18 and 14 mm on the ICT face), so parts scale
 with the face and the decimated templates keep the same parts.
 """
 
@@ -23,7 +23,7 @@ PART_LANDMARKS = {
     "eyes": tuple(range(36, 48)),
     "mouth": tuple(range(48, 68)),
 }
-_RADIUS = {"nose": 0.12, "eyes": 0.12, "mouth": 0.14}
+_RADIUS = {"nose": 0.22, "eyes": 0.2, "mouth": 0.16}
 
 
 def part_labels(verts: np.ndarray, faces: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
