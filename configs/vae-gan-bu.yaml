@@ -1,0 +1,14 @@
+# vae-gan on BU-3DFE (Gu 2024, §3.2.2): latents 40 + 40, lambda1 250, lambda3 1e-3, no L_lap
+# (Gu uses it on CoMA and FaceScape only); D_ID pretrained 100 epochs at batch 32; joint
+# training 280 epochs at batch 8. Without neutral GT, expressions are grouped by label and
+# intensity level (BU-3DFE's four levels) for the mean-face expression targets.
+epochs: 280
+batch_size: 8
+latent_id: 40
+latent_exp: 40
+lambda1: 250.0
+lambda3: 1.0e-3
+lambda5: 0.0
+dis_pretrain_epochs: 100
+dis_pretrain_batch_size: 32
+exp_target_key: expression_intensity

@@ -1,0 +1,26 @@
+# vae-gan: a tiny config for tests and smoke runs (seconds on a CPU), not for results.
+epochs: 4
+batch_size: 8
+dis_pretrain_epochs: 2
+dis_pretrain_batch_size: 8
+latent_id: 4
+latent_exp: 4
+encoder_point_channels: [16, 32, 64]
+encoder_head_channels: [32]
+decoder_hidden: [32]
+dis_point_channels: [16, 32]
+dis_head_channels: [16]
+lambda1: 5000.0
+lambda3: 5.0e-4
+progress: false
+tensorboard: false
+log_every: 0
+device: cpu
+optimizer:
+  name: adam
+  lr: 1.0e-3
+  schedule: constant
+dis_optimizer:
+  name: adam
+  lr: 1.0e-3
+  schedule: constant

@@ -1,0 +1,837 @@
+"""The PointNet VAE-GAN with an identity discriminator (Gu 2024, thesis chapter 3), ``vae-gan``.
+
+Gu, "Controllable and explainable 3D face models", §3.1-3.2 and Appendix B.1. A face X (V, 3),
+seen as a point cloud, is the sum of an identity shape and an expression deformation (eq. 3.1)::
+
+    X = X_id + dX,   X_hat_id = Dec_id(z_id),   dX_hat = Dec_exp(z_exp),   X_hat = X_hat_id + dX_hat,
+
+where a PointNet encoder (shared per-point MLP, max pooling, fully connected layers;
+:class:`facefactor.nn.pointnet.PointNet`) gives the mean and log-variance of the Gaussian
+posteriors of ``z_id`` and ``z_exp`` (§3.1.2), and the two decoders are MLPs of the same
+architecture (Appendix B.1: 256 hidden units) mapping a code to all V x 3 coordinates.
+
+An identity discriminator D_ID decides whether a pair of faces shares an identity (§3.1.3). It
+is a PointNet on the per-vertex concatenation of the two faces, (V, 6): the faces share one
+topology, so vertex v of both faces side by side lets the very first per-point layer compare
+corresponding points (a difference of positions is one linear map away), which a two-stream
+PointNet could only do after pooling each face to a global vector. Its input order is
+(candidate, input face): real pairs are (another scan of the input's identity, input), fake pairs
+(a scan of another identity, input) when it is pretrained (§3.2.2, 1:1) and (predicted identity
+X_hat_id, input) in the joint training (eq. 3.4); the generator learns to make its identity
+shapes pass as the same person's scans, pulling them towards what all of a person's expressions
+share, the "apathy" face. Without neutral ground truth this is what makes the identity branch
+neutral; ``neutral_gt`` and ``id_dis`` switch the thesis's four variants (Tables 3.5-3.7).
+
+The generator minimises eq. 3.5 (see :mod:`facefactor.models.vae_gan_losses`)::
+
+    lambda1 (alpha1 MSE(X_hat, X) + alpha2 MSE(dX_hat, dX_target)) + lambda2 (KL_id + KL_exp)
+      + lambda3 (-log D_ID(X_hat_id, X)) + lambda4 |mu_id(X) - mu_id(X_hat_id)|_1 + lambda5 |L X_hat_id|^2
+
+with ``dX_target = X - X_neutral`` given neutral ground truth, else the same expression on the
+global mean face. Coordinates are normalised inside the model, ``(x - center) / scale`` with the
+training mean face fitting a sphere of diameter 1 (Gu §3.2.1), so the loss weights do not depend
+on the unit; the model's inputs and outputs are millimetres.
+
+Codes: ``Codes.identity`` = mu_id (B, L_id), ``Codes.expression`` = mu_exp (B, L_exp), the
+posterior means (deterministic). ``identity_mesh`` is X_hat_id; ``expression_mesh`` places dX_hat
+on the training mean face. :meth:`VaeGan.encode_points` encodes raw point clouds of any size
+without correspondence (the encoder is permutation invariant and pools over any number of points).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from facefactor.models.base import Codes, FaceModel, register_model
+from facefactor.models.vae_gan_losses import (
+    LOGVAR_RANGE,
+    LossWeights,
+    discriminator_accuracy,
+    discriminator_loss,
+    generator_adversarial_loss,
+    kl_divergence,
+    laplacian_loss,
+    mean_face_expression_targets,
+    neutral_code_loss,
+    reconstruction_loss,
+    smoothness_laplacian,
+)
+from facefactor.nn.pointnet import ACTIVATIONS, NORMS, PointNet
+from facefactor.train.trainer import OptimizerConfig, StepContext, TrainConfig, Trainer, make_optimizer, make_scheduler
+
+__all__ = [
+    "VaeGanConfig",
+    "VaeGan",
+    "Posterior",
+    "GeneratorOutput",
+    "VaeGanStep",
+    "DiscriminatorPretrainStep",
+    "PairDataset",
+    "MLPDecoder",
+    "point_cloud_errors",
+    "EXP_TARGET_KEYS",
+]
+
+#: How samples are grouped for the mean-face expression targets without neutral ground truth.
+EXP_TARGET_KEYS = ("expression", "expression_intensity")
+
+
+def _gu_optimizer() -> OptimizerConfig:
+    # Gu §3.2.2: Adam, initial learning rate 1e-4, decayed by 0.7 every 50 epochs.
+    return OptimizerConfig(name="adam", lr=1e-4, schedule="step", gamma=0.7, step_size=50)
+
+
+@dataclass
+class VaeGanConfig(TrainConfig):
+    """Training config of the VAE-GAN: the shared loop's settings (:class:`TrainConfig`) plus these.
+
+    Defaults are Gu's FaceScape settings (§3.2.2); ``configs/vae-gan-{coma,bu,scape}.yaml`` hold
+    the three datasets' presets.
+
+    Attributes:
+        latent_id: size of z_id (Gu: 4 CoMA, 40 BU-3DFE, 64 FaceScape).
+        latent_exp: size of z_exp (same as latent_id in Gu).
+        encoder_point_channels: widths of the encoder's per-point MLP.
+        encoder_head_channels: hidden widths of the encoder's fully connected layers.
+        decoder_hidden: hidden widths of each decoder MLP (Appendix B.1: 256).
+        dis_point_channels: widths of D_ID's per-point MLP.
+        dis_head_channels: hidden widths of D_ID's fully connected layers.
+        norm: normalisation in the PointNets ("batch" as in PointNet, "layer" or "none"). Batch
+            norm in the fully connected layers scales the small differences between faces up to
+            unit variance; without it the tiny test runs barely leave the mean face in 300 steps.
+        activation: "relu", "leaky_relu" or "elu".
+        drop_last: drop the smaller last batch each epoch (required by batch norm, true here).
+        neutral_gt: expression targets from each identity's neutral scan ("Ours+ne-gt") instead
+            of the mean-face expressions ("Ours").
+        id_dis: train with the identity discriminator.
+        exp_target_key: without neutral GT, group samples by "expression" label or by
+            "expression_intensity" (label and intensity, for leveled data such as BU-3DFE).
+        lambda1 .. lambda5, alpha1, alpha2: the loss weights of eq. 3.5 and 3.8. Gu gives
+            lambda1 and lambda3 (§3.2.2); lambda2 = 1e-3, lambda4 = 1 and lambda5 = 1000 are
+            ours (L_lap is a mean of squared norms like the MSE, so lambda5 ~ lambda1 weighs a
+            Laplacian residual like a reconstruction error of the same size).
+        lap_only_without_neutral_gt: apply L_lap only when ``neutral_gt`` is false (Gu §3.2.2).
+        dis_pretrain_epochs: epochs of D_ID pretraining before the joint training (Gu: 50 CoMA,
+            100 BU-3DFE and FaceScape); 0 for none.
+        dis_pretrain_batch_size: its batch (Gu: 32).
+        val_fraction: share of the training samples held out for validation (by ``seed``).
+        optimizer: the generator's optimizer and schedule.
+        dis_optimizer: D_ID's optimizer and schedule (pretraining and joint training).
+    """
+
+    epochs: int = 280
+    batch_size: int = 32
+    drop_last: bool = True
+    latent_id: int = 64
+    latent_exp: int = 64
+    encoder_point_channels: list[int] = field(default_factory=lambda: [64, 128, 1024])
+    encoder_head_channels: list[int] = field(default_factory=lambda: [512, 256])
+    decoder_hidden: list[int] = field(default_factory=lambda: [256])
+    dis_point_channels: list[int] = field(default_factory=lambda: [64, 128, 1024])
+    dis_head_channels: list[int] = field(default_factory=lambda: [512, 256])
+    norm: str = "batch"
+    activation: str = "relu"
+    neutral_gt: bool = True
+    id_dis: bool = True
+    exp_target_key: str = "expression"
+    lambda1: float = 5000.0
+    lambda2: float = 1e-3
+    lambda3: float = 5e-4
+    lambda4: float = 1.0
+    lambda5: float = 1000.0
+    alpha1: float = 1.0
+    alpha2: float = 1.0
+    lap_only_without_neutral_gt: bool = True
+    dis_pretrain_epochs: int = 100
+    dis_pretrain_batch_size: int = 32
+    val_fraction: float = 0.0
+    optimizer: OptimizerConfig = field(default_factory=_gu_optimizer)
+    dis_optimizer: OptimizerConfig = field(default_factory=_gu_optimizer)
+
+    def validate(self) -> None:
+        super().validate()
+        for name in ("latent_id", "latent_exp", "dis_pretrain_batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"config {name}: expected >= 1, got {getattr(self, name)}")
+        for name in ("encoder_point_channels", "dis_point_channels"):
+            widths = getattr(self, name)
+            if not widths or any(c < 1 for c in widths):
+                raise ValueError(f"config {name}: expected a non-empty list of positive widths, got {widths}")
+        for name in ("encoder_head_channels", "decoder_hidden", "dis_head_channels"):
+            if any(c < 1 for c in getattr(self, name)):
+                raise ValueError(f"config {name}: expected positive widths, got {getattr(self, name)}")
+        if self.norm not in NORMS:
+            raise ValueError(f"config norm: expected one of {list(NORMS)}, got {self.norm!r}")
+        if self.norm == "batch":
+            for name in ("batch_size", "dis_pretrain_batch_size"):
+                if getattr(self, name) < 2:
+                    raise ValueError(f"config {name}: batch norm (norm=batch) needs batches of at least 2, "
+                                     f"got {getattr(self, name)}")
+            if not self.drop_last:
+                raise ValueError("config drop_last: batch norm (norm=batch) needs drop_last=true (a last batch "
+                                 "of one sample cannot be normalised)")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"config activation: expected one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
+        if self.exp_target_key not in EXP_TARGET_KEYS:
+            raise ValueError(f"config exp_target_key: expected one of {list(EXP_TARGET_KEYS)}, "
+                             f"got {self.exp_target_key!r}")
+        for name in ("lambda1", "lambda2", "lambda3", "lambda4", "lambda5", "alpha1", "alpha2"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
+        if self.dis_pretrain_epochs < 0:
+            raise ValueError(f"config dis_pretrain_epochs: expected >= 0, got {self.dis_pretrain_epochs}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"config val_fraction: expected a value in [0, 1), got {self.val_fraction}")
+        self.optimizer.validate()
+        self.dis_optimizer.validate()
+
+    def loss_weights(self) -> LossWeights:
+        """The weights of eq. 3.5 / 3.8 this config trains with (L_lap switched as configured)."""
+        lap = 0.0 if (self.lap_only_without_neutral_gt and self.neutral_gt) else self.lambda5
+        return LossWeights(lambda1=self.lambda1, lambda2=self.lambda2, lambda3=self.lambda3 if self.id_dis else 0.0,
+                           lambda4=self.lambda4, lambda5=lap, alpha1=self.alpha1, alpha2=self.alpha2)
+
+
+class Posterior(NamedTuple):
+    """The encoder's diagonal Gaussian posteriors; each (B, L) float."""
+
+    mu_id: Tensor
+    logvar_id: Tensor
+    mu_exp: Tensor
+    logvar_exp: Tensor
+
+
+class GeneratorOutput(NamedTuple):
+    """One generator pass on normalised faces (all (B, V, 3) normalised, codes (B, L)).
+
+    Attributes:
+        posterior: the encoder's posteriors.
+        z_id, z_exp: the codes decoded (samples in training, the means otherwise).
+        identity: X_hat_id.
+        deformation: dX_hat.
+        face: X_hat = X_hat_id + dX_hat (eq. 3.1).
+    """
+
+    posterior: Posterior
+    z_id: Tensor
+    z_exp: Tensor
+    identity: Tensor
+    deformation: Tensor
+    face: Tensor
+
+
+class MLPDecoder(nn.Module):
+    """A code to all vertex coordinates: ``Linear -> act -> ... -> Linear(V * 3)`` (Gu, Fig. B.1).
+
+    Shapes:
+        - input: (B, L) float
+        - output: (B, V, 3)
+
+    Args:
+        latent: L.
+        num_vertices: V.
+        hidden: hidden widths (Gu: one layer of 256).
+        activation: a key of :data:`facefactor.nn.pointnet.ACTIVATIONS`.
+    """
+
+    def __init__(self, latent: int, num_vertices: int, hidden: list[int], activation: str = "relu"):
+        super().__init__()
+        widths = [int(latent), *[int(h) for h in hidden]]
+        layers: list[nn.Module] = []
+        for a, b in zip(widths[:-1], widths[1:]):
+            layers += [nn.Linear(a, b), ACTIVATIONS[activation]()]
+        self.hidden = nn.Sequential(*layers)
+        self.out = nn.Linear(widths[-1], int(num_vertices) * 3)
+        self.num_vertices = int(num_vertices)
+
+    def forward(self, z: Tensor) -> Tensor:
+        return self.out(self.hidden(z)).view(z.shape[0], self.num_vertices, 3)
+
+
+@register_model("vae-gan")
+class VaeGan(FaceModel):
+    """The PointNet VAE-GAN of Gu (2024, ch. 3); see the module docstring.
+
+    Buffers: ``faces_buf`` (F, 3) int64; ``center`` (3,) and ``scale`` () float32, the
+    normalisation ``(x - center) / scale`` (mm); ``mean_face`` (V, 3) float32, the training mean
+    face in mm (the face ``expression_mesh`` puts expressions on).
+
+    Config keys (``model.json``): num_vertices, num_faces, latent_id, latent_exp,
+    encoder_point_channels, encoder_head_channels, decoder_hidden, dis_point_channels,
+    dis_head_channels, norm, activation, id_dis (whether the discriminator is part of the model),
+    neutral_gt (how it was trained; informative).
+    """
+
+    capabilities = frozenset({"reconstruct", "disentangle", "sample"})
+    Config = VaeGanConfig
+
+    def __init__(self, config: dict[str, Any]):
+        super().__init__(config)
+        cfg = self.config
+        v, f = int(cfg["num_vertices"]), int(cfg["num_faces"])
+        self.latent_id, self.latent_exp = int(cfg["latent_id"]), int(cfg["latent_exp"])
+        norm, act = cfg.get("norm", "batch"), cfg.get("activation", "relu")
+        self.register_buffer("faces_buf", torch.zeros(f, 3, dtype=torch.int64))
+        self.register_buffer("center", torch.zeros(3))
+        self.register_buffer("scale", torch.ones(()))
+        self.register_buffer("mean_face", torch.zeros(v, 3))
+        self.encoder = PointNet(3, cfg["encoder_point_channels"], cfg["encoder_head_channels"],
+                                out_channels=2 * (self.latent_id + self.latent_exp), norm=norm, activation=act)
+        self.id_decoder = MLPDecoder(self.latent_id, v, cfg["decoder_hidden"], act)
+        self.exp_decoder = MLPDecoder(self.latent_exp, v, cfg["decoder_hidden"], act)
+        self.discriminator = (PointNet(6, cfg["dis_point_channels"], cfg["dis_head_channels"], out_channels=1,
+                                       norm=norm, activation=act) if cfg.get("id_dis", True) else None)
+
+    # -- construction ---------------------------------------------------------------------------
+    @classmethod
+    def build(cls, mean_face: Any, faces: Any, config: VaeGanConfig | None = None) -> "VaeGan":
+        """A fresh model on the topology of ``faces``, normalised by the training ``mean_face``.
+
+        The decoders' output layers start at zero weight, with the identity decoder's bias at the
+        normalised mean face, so an untrained model predicts the mean face as everybody's
+        identity and no expression (with torch's default output initialisation the untrained
+        decoders would start tens of millimetres off); the rest is torch's default
+        initialisation (seed it for reproducibility).
+
+        Args:
+            mean_face: (V, 3) float, mm.
+            faces: (F, 3) int triangles.
+            config: architecture (defaults if None).
+        """
+        config = config or VaeGanConfig()
+        config.validate()
+        mean_face = np.asarray(mean_face, dtype=np.float64)
+        faces = np.asarray(faces, dtype=np.int64)
+        if mean_face.ndim != 2 or mean_face.shape[1] != 3 or mean_face.shape[0] < 1:
+            raise ValueError(f"vae-gan: expected a mean face of shape (V, 3), got {mean_face.shape}")
+        if faces.ndim != 2 or faces.shape[1] != 3:
+            raise ValueError(f"vae-gan: expected faces of shape (F, 3), got {faces.shape}")
+        model_config = {
+            "num_vertices": int(mean_face.shape[0]), "num_faces": int(faces.shape[0]),
+            "latent_id": int(config.latent_id), "latent_exp": int(config.latent_exp),
+            "encoder_point_channels": [int(c) for c in config.encoder_point_channels],
+            "encoder_head_channels": [int(c) for c in config.encoder_head_channels],
+            "decoder_hidden": [int(c) for c in config.decoder_hidden],
+            "dis_point_channels": [int(c) for c in config.dis_point_channels],
+            "dis_head_channels": [int(c) for c in config.dis_head_channels],
+            "norm": config.norm, "activation": config.activation,
+            "id_dis": bool(config.id_dis), "neutral_gt": bool(config.neutral_gt),
+        }
+        model = cls(model_config)
+        center = mean_face.mean(axis=0)
+        radius = float(np.linalg.norm(mean_face - center, axis=1).max())
+        scale = 2.0 * radius if radius > 0 else 1.0  # the mean face inside a sphere of diameter 1
+        model.faces_buf.copy_(torch.from_numpy(np.array(faces)))
+        model.center.copy_(torch.from_numpy(center))
+        model.scale.fill_(scale)
+        model.mean_face.copy_(torch.from_numpy(mean_face))
+        with torch.no_grad():
+            for dec in (model.id_decoder, model.exp_decoder):
+                dec.out.weight.zero_()
+                dec.out.bias.zero_()
+            model.id_decoder.out.bias.copy_(model.normalize(model.mean_face[None])[0].reshape(-1))
+        return model
+
+    # -- normalised maths -------------------------------------------------------------------------
+    def normalize(self, x: Tensor) -> Tensor:
+        """``(x - center) / scale`` for points or vertices (..., 3) in mm."""
+        return (x - self.center.to(x.dtype)) / self.scale.to(x.dtype)
+
+    def denormalize(self, x: Tensor) -> Tensor:
+        """Inverse of :meth:`normalize`."""
+        return x * self.scale.to(x.dtype) + self.center.to(x.dtype)
+
+    def encode_normalized(self, points: Tensor) -> Posterior:
+        """Posteriors of normalised point sets (B, P, 3), P any (V for registered faces)."""
+        out = self.encoder(points)
+        li, le = self.latent_id, self.latent_exp
+        mu_id, logvar_id, mu_exp, logvar_exp = torch.split(out, [li, li, le, le], dim=1)
+        return Posterior(mu_id, logvar_id, mu_exp, logvar_exp)
+
+    def decode_identity_normalized(self, z_id: Tensor) -> Tensor:
+        """X_hat_id (B, V, 3), normalised, of z_id (B, L_id)."""
+        return self.id_decoder(z_id)
+
+    def decode_deformation_normalized(self, z_exp: Tensor) -> Tensor:
+        """dX_hat (B, V, 3), in normalised units, of z_exp (B, L_exp)."""
+        return self.exp_decoder(z_exp)
+
+    def generate(self, x: Tensor, sample: bool | None = None) -> GeneratorOutput:
+        """Encode normalised faces x (B, V, 3) and decode both branches.
+
+        Args:
+            x: (B, V, 3) normalised.
+            sample: draw z by the reparameterisation ``mu + eps exp(logvar / 2)`` (default: in
+                training mode) instead of taking the means.
+        """
+        post = self.encode_normalized(x)
+        sample = self.training if sample is None else sample
+        if sample:
+            z_id = post.mu_id + torch.randn_like(post.mu_id) * (0.5 * post.logvar_id.clamp(*LOGVAR_RANGE)).exp()
+            z_exp = post.mu_exp + torch.randn_like(post.mu_exp) * (0.5 * post.logvar_exp.clamp(*LOGVAR_RANGE)).exp()
+        else:
+            z_id, z_exp = post.mu_id, post.mu_exp
+        identity = self.decode_identity_normalized(z_id)
+        deformation = self.decode_deformation_normalized(z_exp)
+        return GeneratorOutput(post, z_id, z_exp, identity, deformation, identity + deformation)
+
+    def discriminate_normalized(self, candidate: Tensor, face: Tensor) -> Tensor:
+        """D_ID logits (B,) of pairs of normalised faces (B, V, 3): > 0 means "same identity"."""
+        if self.discriminator is None:
+            raise ValueError("vae-gan: this model was built without the identity discriminator (id_dis=false)")
+        return self.discriminator(torch.cat([candidate, face], dim=-1)).squeeze(-1)
+
+    # -- the interface (millimetres) -------------------------------------------------------------
+    def _check_faces(self, verts: Any, who: str) -> Tensor:
+        from facefactor.models.pca import check_vertex_batch
+
+        return check_vertex_batch(verts, self.num_vertices, who)
+
+    def encode(self, verts: Tensor) -> Codes:
+        """Posterior means as Codes.identity (B, L_id) and Codes.expression (B, L_exp).
+
+        Args:
+            verts: (B, V, 3) float registered faces, mm.
+        """
+        post = self.encode_normalized(self.normalize(self._check_faces(verts, "vae-gan.encode")))
+        return Codes(identity=post.mu_id, expression=post.mu_exp)
+
+    def encode_points(self, points: Tensor) -> Codes:
+        """Codes of raw point clouds without correspondence, any number of points in any order.
+
+        Args:
+            points: (B, P, 3) or (P, 3) float, mm, in the frame of the training faces (aligned).
+
+        Returns:
+            Codes as :meth:`encode` (batch 1 for a (P, 3) input).
+        """
+        if not isinstance(points, Tensor):
+            raise TypeError(f"vae-gan.encode_points: expected a torch.Tensor, got {type(points).__name__}")
+        if points.ndim == 2:
+            points = points.unsqueeze(0)
+        if points.ndim != 3 or points.shape[-1] != 3 or points.shape[1] < 1:
+            raise ValueError(f"vae-gan.encode_points: expected points of shape (B, P, 3) with P >= 1, "
+                             f"got {tuple(points.shape)}")
+        if not points.is_floating_point():
+            raise TypeError(f"vae-gan.encode_points: expected floating-point points, got {points.dtype}")
+        post = self.encode_normalized(self.normalize(points))
+        return Codes(identity=post.mu_id, expression=post.mu_exp)
+
+    def _codes(self, codes: Codes, who: str, identity: bool = True, expression: bool = True
+               ) -> tuple[Tensor | None, Tensor | None]:
+        out = []
+        for want, name, size in ((identity, "identity", self.latent_id), (expression, "expression", self.latent_exp)):
+            value = getattr(codes, name)
+            if not want:
+                out.append(None)
+                continue
+            if value is None:
+                raise ValueError(f"{who}: codes have no {name} (expected ({size},) per face)")
+            if value.ndim != 2 or value.shape[1] != size:
+                raise ValueError(f"{who}: expected {name} codes of shape (B, {size}), got {tuple(value.shape)}")
+            out.append(value)
+        if out[0] is not None and out[1] is not None and out[0].shape[0] != out[1].shape[0]:
+            raise ValueError(f"{who}: {out[0].shape[0]} identity codes but {out[1].shape[0]} expression codes")
+        return out[0], out[1]
+
+    def decode(self, codes: Codes) -> Tensor:
+        """Faces ``X_hat_id + dX_hat`` (B, V, 3) in mm (eq. 3.1)."""
+        zi, ze = self._codes(codes, "vae-gan.decode")
+        x = self.decode_identity_normalized(zi) + self.decode_deformation_normalized(ze)
+        return self.denormalize(x)
+
+    def identity_mesh(self, codes: Codes) -> Tensor:
+        """The identity shape X_hat_id (B, V, 3), mm: the face with its expression removed."""
+        zi, _ = self._codes(codes, "vae-gan.identity_mesh", expression=False)
+        return self.denormalize(self.decode_identity_normalized(zi))
+
+    def deformation(self, codes: Codes) -> Tensor:
+        """The expression deformation dX_hat (B, V, 3), mm."""
+        _, ze = self._codes(codes, "vae-gan.deformation", identity=False)
+        return self.decode_deformation_normalized(ze) * self.scale.to(ze.dtype)
+
+    def expression_mesh(self, codes: Codes) -> Tensor:
+        """The expression on the training mean face, ``mean_face + dX_hat`` (B, V, 3), mm."""
+        d = self.deformation(codes)
+        return self.mean_face.to(d.dtype) + d
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> Codes:
+        """``n`` codes from the N(0, I) priors of z_id and z_exp (eq. 3.2-3.3)."""
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ValueError(f"vae-gan.sample: expected a count n >= 0, got {n!r}")
+        like = self.mean_face
+        device = generator.device if generator is not None else like.device
+        zi = torch.randn(n, self.latent_id, generator=generator, device=device, dtype=like.dtype)
+        ze = torch.randn(n, self.latent_exp, generator=generator, device=device, dtype=like.dtype)
+        return Codes(identity=zi.to(like.device), expression=ze.to(like.device))
+
+    def discriminate(self, candidate: Tensor, face: Tensor) -> Tensor:
+        """Probability (B,) that ``candidate`` has the identity of ``face``, both (B, V, 3) mm."""
+        a = self._check_faces(candidate, "vae-gan.discriminate")
+        b = self._check_faces(face, "vae-gan.discriminate")
+        return torch.sigmoid(self.discriminate_normalized(self.normalize(a), self.normalize(b)))
+
+    def forward(self, verts: Tensor) -> Tensor:
+        """Reconstruction (B, V, 3) of ``verts`` (B, V, 3), mm."""
+        return self.reconstruct(verts)
+
+    def generator_parameters(self) -> list[nn.Parameter]:
+        """Parameters of the encoder and the two decoders (what the generator's optimizer steps)."""
+        return [*self.encoder.parameters(), *self.id_decoder.parameters(), *self.exp_decoder.parameters()]
+
+    # -- training -------------------------------------------------------------------------------
+    @classmethod
+    def train_model(cls, store: Any, train_indices: Any, config: VaeGanConfig, run_dir: Path) -> "VaeGan":
+        """Pretrain D_ID (if ``id_dis``), then train the VAE-GAN jointly, with the shared Trainer.
+
+        ``run_dir/pretrain_dis`` receives the pretraining's ``log.csv`` and checkpoints,
+        ``run_dir`` the joint training's; ``train.resume=true`` continues a killed run at either
+        stage. The discriminator accuracy is logged as ``train/dis/acc`` (and ``acc_real``,
+        ``acc_fake``) in both ``log.csv`` files.
+
+        Raises:
+            ValueError: no training samples; ``neutral_gt`` with an identity that has no neutral
+                scan in the store; ``id_dis`` with fewer than two training identities.
+        """
+        from facefactor.models.pca import as_index_array
+        from facefactor.nn.pool import FixedSparseMatrix
+
+        config.validate()
+        run_dir = Path(run_dir)
+        idx = as_index_array(train_indices, len(store), "train_indices")
+        if idx.size < 1:
+            raise ValueError("vae-gan: no training samples")
+        rng = np.random.default_rng(np.random.SeedSequence([config.seed, 0x6A9]))
+        n_val = int(round(config.val_fraction * idx.size))
+        if n_val >= idx.size:
+            raise ValueError(f"vae-gan: val_fraction {config.val_fraction} leaves no training samples of {idx.size}")
+        perm = rng.permutation(idx.size)
+        val_idx, fit_idx = np.sort(idx[perm[:n_val]]), np.sort(idx[perm[n_val:]])
+
+        samples = store.samples
+        identity = np.asarray(samples.identity)
+        if config.id_dis and np.unique(identity[fit_idx]).size < 2:
+            raise ValueError("vae-gan: the identity discriminator (id_dis=true) needs at least two training "
+                             f"identities, got {np.unique(identity[fit_idx]).size}")
+        mean_face = store.mean_face(fit_idx)
+        model = cls.build(mean_face, store.faces, config)
+        targets = _expression_targets(store, fit_idx, config)
+        val_targets = _expression_targets(store, val_idx, config, like=(fit_idx, targets)) if n_val else None
+
+        def dataset(indices: np.ndarray, tg: dict[str, Any], same: bool, other: bool) -> PairDataset:
+            return PairDataset(store.path, indices, identity, tg, same=same, other=other)
+
+        base = {f.name: getattr(config, f.name) for f in dataclasses.fields(TrainConfig)}
+        if config.id_dis and config.dis_pretrain_epochs > 0:
+            pre_cfg = TrainConfig(**{**base, "epochs": config.dis_pretrain_epochs,
+                                     "batch_size": config.dis_pretrain_batch_size, "val_every": 0,
+                                     "keep_best": False})
+            pre_opt = make_optimizer(model.discriminator.parameters(), config.dis_optimizer)
+            pre_sched = make_scheduler(pre_opt, config.dis_optimizer, config.dis_pretrain_epochs)
+            Trainer(model, dataset(fit_idx, targets, True, True), pre_cfg, run_dir / "pretrain_dis",
+                    step=DiscriminatorPretrainStep(), optimizers={"dis": pre_opt},
+                    schedulers={"dis": pre_sched} if pre_sched is not None else None).fit()
+
+        gen_opt = make_optimizer(model.generator_parameters(), config.optimizer)
+        optimizers = {"gen": gen_opt}
+        schedulers = {"gen": make_scheduler(gen_opt, config.optimizer, config.epochs)}
+        if config.id_dis:
+            dis_opt = make_optimizer(model.discriminator.parameters(), config.dis_optimizer)
+            optimizers["dis"] = dis_opt
+            schedulers["dis"] = make_scheduler(dis_opt, config.dis_optimizer, config.epochs)
+        schedulers = {k: v for k, v in schedulers.items() if v is not None}
+        lap = FixedSparseMatrix(smoothness_laplacian(store.faces, store.num_vertices), dtype=torch.float32)
+        step = VaeGanStep(config.loss_weights(), lap, id_dis=config.id_dis)
+        trainer = Trainer(model, dataset(fit_idx, targets, config.id_dis, False), TrainConfig(**base), run_dir,
+                          step=step, optimizers=optimizers, schedulers=schedulers or None,
+                          val_data=dataset(val_idx, val_targets, False, False) if n_val else None,
+                          val_fn=step.validate if n_val else None,
+                          best_metric="val/v2v_mm" if n_val else "train/gen/v2v_mm")
+        result = trainer.fit()
+        if n_val and config.keep_best and result.best_epoch is not None:
+            from facefactor.train.checkpoint import load_checkpoint
+
+            model.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "best").model_state)
+        return model.cpu().eval()
+
+
+# -- expression targets and the pair dataset ------------------------------------------------------
+def _expression_targets(store: Any, indices: np.ndarray, config: VaeGanConfig,
+                        like: tuple[np.ndarray, dict[str, Any]] | None = None) -> dict[str, Any]:
+    """What :class:`PairDataset` needs to build each sample's expression target.
+
+    With ``neutral_gt``: ``{"neutral": (N,) store row of each sample's identity's neutral}``.
+    Without: ``{"table": (G, V, 3) mean-face expressions, "group": (N,) group of each sample
+    (-1 for samples outside ``indices``)}``; ``like`` = (training indices, their targets) makes
+    validation samples reuse the training table (a group unseen in training raises).
+    """
+    samples = store.samples
+    n = len(store)
+    if config.neutral_gt:
+        identity = np.asarray(samples.identity)
+        neutral = np.full(n, -1, dtype=np.int64)
+        for name in np.unique(identity[indices]):
+            row = store.neutral_index(str(name))
+            if row is None:
+                raise ValueError(f"vae-gan: neutral_gt=true but identity {str(name)!r} has no neutral scan in "
+                                 f"store {store.path} (train with neutral_gt=false)")
+            neutral[identity == name] = row
+        return {"neutral": neutral}
+    keys = _target_keys(samples, config.exp_target_key)
+    group = np.full(n, -1, dtype=np.int64)
+    if like is None:
+        table, g = mean_face_expression_targets(store.vertices, indices, keys[indices])
+        group[indices] = g
+        return {"table": table, "group": group, "keys": np.unique(keys[indices])}
+    fit_idx, fit = like
+    known = {k: i for i, k in enumerate(fit["keys"].tolist())}
+    for i in indices:
+        key = keys[i].item() if hasattr(keys[i], "item") else keys[i]
+        if key not in known:
+            raise ValueError(f"vae-gan: validation sample {int(i)} has expression group {key!r} not seen in training")
+        group[i] = known[key]
+    return {"table": fit["table"], "group": group, "keys": fit["keys"]}
+
+
+def _target_keys(samples: Any, key: str) -> np.ndarray:
+    expr = np.asarray(samples.expression).astype(str)
+    if key == "expression":
+        return expr
+    inten = np.asarray(samples.intensity, dtype=np.float64)
+    return np.array([f"{e}@{i:.6g}" for e, i in zip(expr, inten)])
+
+
+class PairDataset(torch.utils.data.Dataset):
+    """Training samples of the VAE-GAN with their expression targets and discriminator partners.
+
+    Item ``k`` (store row ``i = indices[k]``) is a dict of float32 tensors in mm:
+    ``"vertices"`` (V, 3), ``"exp_target"`` (V, 3) (``X - X_neutral`` or the mean-face
+    expression), and, when asked, ``"same"`` (V, 3) a uniformly drawn sample of the same identity
+    among ``indices`` (possibly ``i`` itself: Gu allows j1 = j2) and ``"other"`` (V, 3) one of
+    another identity; plus ``"index"`` and ``"identity"`` (int). Partners are drawn with torch's
+    global generator (seeded and checkpointed by the Trainer; per worker by its init function).
+
+    Args:
+        store_path: the store directory (its ``vertices.npy`` is memory-mapped on first use, in
+            each process).
+        indices: (n,) store rows of the samples.
+        identity: (N,) identity of every store row.
+        targets: from :func:`_expression_targets`.
+        same, other: include the partners.
+    """
+
+    def __init__(self, store_path: Any, indices: np.ndarray, identity: np.ndarray, targets: dict[str, Any],
+                 same: bool = True, other: bool = True):
+        self.path = Path(store_path)
+        self.indices = np.asarray(indices, dtype=np.int64)
+        names, ids = np.unique(np.asarray(identity)[self.indices], return_inverse=True)
+        self.ids = ids.astype(np.int64).ravel()
+        self.order = np.argsort(self.ids, kind="stable")  # positions grouped by identity
+        counts = np.bincount(self.ids, minlength=len(names))
+        self.starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        self.counts = counts.astype(np.int64)
+        self.targets = targets
+        self.same, self.other = bool(same), bool(other)
+        if self.other and len(names) < 2 and len(self.indices):
+            raise ValueError("PairDataset: pairs of different identities need at least two identities")
+        self._vertices: np.ndarray | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_vertices"] = None
+        return state
+
+    def _memmap(self) -> np.ndarray:
+        if self._vertices is None:
+            self._vertices = np.load(self.path / "vertices.npy", mmap_mode="r")
+        return self._vertices
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def _row(self, i: int) -> np.ndarray:
+        return np.array(self._memmap()[i], dtype=np.float32)
+
+    def __getitem__(self, k: int) -> dict[str, Any]:
+        i = int(self.indices[k])
+        x = self._row(i)
+        if "neutral" in self.targets:
+            target = x - self._row(int(self.targets["neutral"][i]))
+        else:
+            target = self.targets["table"][int(self.targets["group"][i])]
+        item: dict[str, Any] = {"vertices": torch.from_numpy(x), "exp_target": torch.from_numpy(np.array(target)),
+                                "index": i, "identity": int(self.ids[k])}
+        g = int(self.ids[k])
+        if self.same:
+            pos = self.order[self.starts[g] + int(torch.randint(int(self.counts[g]), ()))]
+            item["same"] = torch.from_numpy(self._row(int(self.indices[pos])))
+        if self.other:
+            r = int(torch.randint(len(self.indices) - int(self.counts[g]), ()))
+            r = r + int(self.counts[g]) if r >= self.starts[g] else r
+            item["other"] = torch.from_numpy(self._row(int(self.indices[self.order[r]])))
+        return item
+
+
+# -- training steps --------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _eval_mode(module: nn.Module) -> Iterator[None]:
+    """Run ``module`` in eval mode (batch norm on running statistics, none updated), then restore."""
+    was = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was)
+
+
+class DiscriminatorPretrainStep:
+    """D_ID pretraining (§3.2.2): real (same identity, input) vs fake (other identity, input), 1:1."""
+
+    def __call__(self, ctx: StepContext, batch: dict[str, Any]) -> dict[str, Any]:
+        model: VaeGan = ctx.model
+        x = model.normalize(batch["vertices"])
+        b = x.shape[0]
+        pairs = torch.cat([model.normalize(batch["same"]), model.normalize(batch["other"])])
+        logits = model.discriminate_normalized(pairs, torch.cat([x, x]))  # one batch: shared norm statistics
+        real, fake = logits[:b], logits[b:]
+        loss = discriminator_loss(real, fake)
+        ctx.optimize("dis", loss)
+        return {"loss": loss.detach(), **{f"dis/{k}": v for k, v in discriminator_accuracy(real, fake).items()}}
+
+
+class VaeGanStep:
+    """One joint step: update D_ID on (real, fake) pairs, then the generator on eq. 3.5.
+
+    One generator forward per batch serves both updates: D_ID sees the predicted identities
+    detached; the generator's adversarial term is computed with D_ID after its update. With
+    batch norm, D_ID's update sees real and fake pairs in one batch (so one set of statistics
+    serves both), while the generator's adversarial term and the re-encoding of X_hat_id for
+    L_neu run the discriminator and the encoder in eval mode (running statistics, not updated),
+    so neither a batch of only fakes nor of only predicted shapes sets the normalisation.
+
+    Args:
+        weights: the loss weights.
+        laplacian: the (V, V) smoothing operator as a FixedSparseMatrix (moved with the batch).
+        id_dis: train with D_ID (``weights.lambda3`` is then the adversarial weight).
+    """
+
+    def __init__(self, weights: LossWeights, laplacian: Any, id_dis: bool = True):
+        self.weights = weights
+        self.laplacian = laplacian
+        self.id_dis = bool(id_dis)
+
+    def generator_terms(self, model: VaeGan, x: Tensor, target: Tensor, sample: bool = True
+                        ) -> tuple[GeneratorOutput, dict[str, Tensor]]:
+        """The generator's pass on normalised faces and its non-adversarial loss terms."""
+        w = self.weights
+        out = model.generate(x, sample=sample)
+        recon, full, exp = reconstruction_loss(out.face, x, out.deformation, target, w.alpha1, w.alpha2)
+        kl = kl_divergence(out.posterior.mu_id, out.posterior.logvar_id) + \
+            kl_divergence(out.posterior.mu_exp, out.posterior.logvar_exp)
+        terms = {"recon": recon, "full": full, "exp": exp, "kl": kl}
+        if w.lambda4 > 0:
+            with _eval_mode(model.encoder):  # batch norm: running statistics, not the predicted shapes'
+                mu_hat = model.encode_normalized(out.identity).mu_id
+            terms["neu"] = neutral_code_loss(out.posterior.mu_id, mu_hat)
+        if w.lambda5 > 0:
+            self.laplacian.to(x.device)
+            terms["lap"] = laplacian_loss(self.laplacian, out.identity)
+        return out, terms
+
+    def total(self, terms: dict[str, Tensor]) -> Tensor:
+        w = self.weights
+        total = w.lambda1 * terms["recon"] + w.lambda2 * terms["kl"]
+        for name, weight in (("adv", w.lambda3), ("neu", w.lambda4), ("lap", w.lambda5)):
+            if name in terms:
+                total = total + weight * terms[name]
+        return total
+
+    def __call__(self, ctx: StepContext, batch: dict[str, Any]) -> dict[str, Any]:
+        model: VaeGan = ctx.model
+        x = model.normalize(batch["vertices"])
+        target = batch["exp_target"] / model.scale.to(x.dtype)
+        out, terms = self.generator_terms(model, x, target)
+        logs: dict[str, Any] = {}
+        if self.id_dis:
+            b = x.shape[0]
+            pairs = torch.cat([model.normalize(batch["same"]), out.identity.detach()])
+            logits = model.discriminate_normalized(pairs, torch.cat([x, x]))  # real and fake in one batch
+            real, fake = logits[:b], logits[b:]
+            d_loss = discriminator_loss(real, fake)
+            ctx.optimize("dis", d_loss)
+            logs["dis/loss"] = d_loss.detach()
+            logs.update({f"dis/{k}": v for k, v in discriminator_accuracy(real, fake).items()})
+            with _eval_mode(model.discriminator):
+                terms["adv"] = generator_adversarial_loss(model.discriminate_normalized(out.identity, x))
+        loss = self.total(terms)
+        ctx.optimize("gen", loss)
+        with torch.no_grad():
+            v2v = ((out.face - x) * model.scale.to(x.dtype)).norm(dim=-1).mean()
+        logs["loss"] = loss.detach()
+        logs.update({f"gen/{k}": v.detach() for k, v in terms.items()})
+        logs["gen/v2v_mm"] = v2v
+        return logs
+
+    @torch.no_grad()
+    def validate(self, model: VaeGan, batch: dict[str, Any], info: Any) -> dict[str, Any]:
+        """Validation logs (posterior means, no adversarial term): loss, v2v_mm, terms."""
+        x = model.normalize(batch["vertices"])
+        target = batch["exp_target"] / model.scale.to(x.dtype)
+        out, terms = self.generator_terms(model, x, target, sample=False)
+        v2v = ((out.face - x) * model.scale.to(x.dtype)).norm(dim=-1).mean()
+        return {"loss": self.total(terms), "v2v_mm": v2v, **terms}
+
+
+# -- raw point clouds -------------------------------------------------------------------------------
+@torch.no_grad()
+def point_cloud_errors(model: VaeGan, verts: Any, num_points: int, seed: Any = 0, batch_size: int = 32
+                       ) -> dict[str, np.ndarray]:
+    """Encode point clouds sampled from registered faces and compare the decoded meshes to them.
+
+    For each face, ``num_points`` area-uniform points are drawn on its surface
+    (:func:`facefactor.geometry.sampling.sample_points`; no correspondence to the vertices, a
+    different count), encoded with :meth:`VaeGan.encode_points` and decoded; the result is
+    compared with the registered face by the average vertex distance, beside the error of
+    encoding the registered vertices themselves.
+
+    Args:
+        model: a trained model.
+        verts: (N, V, 3) float registered faces, mm.
+        num_points: points per cloud.
+        seed: seeds the surface sampling (int, None or a numpy Generator).
+        batch_size: faces per forward pass.
+
+    Returns:
+        ``{"points": (N,) AVD mm from point clouds, "vertices": (N,) AVD mm from the registered
+        vertices, "identity_gap": (N,) AVD mm between the identity shapes extracted both ways}``.
+    """
+    from facefactor.geometry.sampling import sample_points
+
+    v = np.asarray(verts, dtype=np.float64)
+    if v.ndim != 3 or v.shape[1:] != (model.num_vertices, 3):
+        raise ValueError(f"point_cloud_errors: expected faces of shape (N, {model.num_vertices}, 3), got {v.shape}")
+    if num_points < 1:
+        raise ValueError(f"point_cloud_errors: expected num_points >= 1, got {num_points}")
+    rng = np.random.default_rng(seed) if not isinstance(seed, np.random.Generator) else seed
+    faces = model.faces.cpu().numpy()
+    model.eval()
+    dtype, device = model.mean_face.dtype, model.mean_face.device
+    out = {"points": [], "vertices": [], "identity_gap": []}
+    for start in range(0, len(v), batch_size):
+        block = v[start:start + batch_size]
+        pts = np.stack([sample_points(f, faces, num_points, seed=rng) for f in block])
+        gt = torch.as_tensor(block, dtype=dtype, device=device)
+        c_pts = model.encode_points(torch.as_tensor(pts, dtype=dtype, device=device))
+        c_ver = model.encode(gt)
+        out["points"].append((model.decode(c_pts) - gt).norm(dim=-1).mean(-1))
+        out["vertices"].append((model.decode(c_ver) - gt).norm(dim=-1).mean(-1))
+        out["identity_gap"].append((model.identity_mesh(c_pts) - model.identity_mesh(c_ver)).norm(dim=-1).mean(-1))
+    return {k: torch.cat(val).double().cpu().numpy() for k, val in out.items()}
