@@ -1,0 +1,29 @@
+# DR-VAE, the paper profile (Jiang et al. 2019 §4.1, supplement Fig. 6): for a GPU.
+# Every value here is also the code default; the file documents the paper's settings.
+epochs: 50                 # per phase: "50 epochs per step" (id branch, exp branch, fusion, end to end)
+batch_size: 16
+representation: dr         # euclidean = "w/o DR"
+fusion: network            # additive = "w/o fusion"
+augment: 2000              # DR-augmented neutrals for the identity branch (§3.4); 0 = none
+augment_m: 5
+augment_r: [0.5, 1.2]
+latent_id: 50
+latent_exp: 25
+K: 3                       # Chebyshev polynomials of degree 2 (supplement A)
+channels: [128, 64, 64, 64]
+id_conv_out: 3
+exp_conv_out: 1
+hidden: 300
+fusion_channels: [256, 128]
+fusion_blocks: 3
+fusion_tail: [64]
+normalize: minmax          # [-0.95, 0.95] per feature from the training min/max
+kl_id: 1.0e-5
+kl_exp: 1.0e-5
+optimizer:
+  name: adam
+  lr: 1.0e-4
+  schedule: step           # x0.6 every 10 epochs (§4.1)
+  gamma: 0.6
+  step_size: 10
+device: auto
