@@ -29,9 +29,13 @@ from facefactor.metrics.protocol import evaluate  # noqa: E402
 from facefactor.models import available_models, load_model  # noqa: E402
 from facefactor.train.run import train_run  # noqa: E402
 
+# CoMA on 2 CPU cores: the paper's 300 SGD epochs do not fit; Adam (lr 1e-3, cosine) converges
+# much faster in few epochs. A deviation from CoMA's schedule, stated in docs/benchmarks.md.
+_COMA_FAST = ["optimizer.name=adam", "optimizer.lr=1e-3", "optimizer.weight_decay=0",
+              "optimizer.schedule=cosine", "optimizer.min_lr=1e-5"]
 PROFILES = {
-    "cpu": {"decimate": 2000, "coma": ["epochs=30"]},
-    "paper": {"decimate": None, "coma": ["epochs=100"]},
+    "cpu": {"decimate": 2000, "coma": ["epochs=10"] + _COMA_FAST},
+    "paper": {"decimate": None, "coma": ["epochs=3"] + _COMA_FAST},
 }
 PAPER = {"bilinear": 0.993, "linear": 0.882, "coma": 0.825}
 

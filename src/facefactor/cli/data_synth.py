@@ -5,27 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from facefactor.cli._types import nonneg_float as _nonneg_float
+from facefactor.cli._types import positive_int as _positive_int
+
 __all__ = ["register_data"]
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
-def _nonneg_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text}")
-    return value
 
 
 def _synth(args: argparse.Namespace) -> int:

@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from facefactor.cli._types import positive_int as _positive
+
 __all__ = ["register"]
 
 
@@ -35,11 +37,6 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
-    return value
 
 
 def register(sub: argparse._SubParsersAction) -> None:

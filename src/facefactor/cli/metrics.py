@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,28 +26,13 @@ import numpy as np
 __all__ = ["register", "run", "compute_metrics", "format_table", "SCHEMA"]
 
 SCHEMA = "facefactor.metrics/1"
+from facefactor.cli._types import positive_float as _positive_float
+from facefactor.cli._types import positive_int as _positive_int
+
 _CHUNK = 64  # samples per vectorised block (store mode)
 _SHOW = 5  # names listed in an error message
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
-    return value
 
 
 def register(subparsers: Any) -> None:

@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -51,7 +51,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from facefactor.data.presets import ExpressionDef, Preset, get_preset
+from facefactor.data.presets import Preset, get_preset
 
 __all__ = ["SynthConfig", "ICTSource", "ProceduralSource", "synthesize", "build_source", "jaw_rig", "JawRig"]
 

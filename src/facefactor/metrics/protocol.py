@@ -36,7 +36,7 @@ from facefactor.metrics.decomposition import (
     neutral_distance,
 )
 from facefactor.metrics.recognition import rank1_identification
-from facefactor.metrics.reconstruction import average_vertex_distance, per_vertex_error, spatial_edge_difference
+from facefactor.metrics.reconstruction import per_vertex_error, spatial_edge_difference
 from facefactor.metrics.regional import regional_mean
 from facefactor.metrics.summary import summarize
 
