@@ -35,7 +35,7 @@ _COMA_FAST = ["optimizer.name=adam", "optimizer.lr=1e-3", "optimizer.weight_deca
               "optimizer.schedule=cosine", "optimizer.min_lr=1e-5"]
 PROFILES = {
     "cpu": {"decimate": 2000, "coma": ["epochs=10"] + _COMA_FAST},
-    "paper": {"decimate": None, "coma": ["epochs=3"] + _COMA_FAST},
+    "paper": {"decimate": None, "coma": ["epochs=1"] + _COMA_FAST},
 }
 PAPER = {"bilinear": 0.993, "linear": 0.882, "coma": 0.825}
 
@@ -55,7 +55,9 @@ def main() -> None:
         options["decimate"] = prof["decimate"]
     if args.ids:
         options["ids"] = args.ids
-    tag = f"fw-{args.profile}" + (f"-ids{args.ids}" if args.ids else "")
+    # the paper profile shares the store of bench_synth.py (same options)
+    tag = ("fw-narrow-m40" if args.profile == "paper" else f"fw-{args.profile}") + (
+        f"-ids{args.ids}" if args.ids else "")
     store_path, _ = cached_store("fw", tag=tag, workers=args.workers, **options)
     store = Store.open(store_path)
     runs = args.runs or Path(tempfile.mkdtemp(prefix="ff-bench-fw-"))
