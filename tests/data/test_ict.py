@@ -63,7 +63,9 @@ def test_facekit_clone_matches_npz(ict_npz, tmp_path):
         _write_quad_obj(root / f"identity{i:03d}.obj", (full.neutral + full.identity_modes[i]) / 10.0, quads)
     for name, shape in zip(full.expression_names, full.expression_modes):
         _write_quad_obj(root / f"{name}.obj", (full.neutral + shape) / 10.0, quads)
-    (root / "landmarks68.txt").write_text(" ".join(map(str, full.landmarks)))
+    import json
+
+    (root / "vertex_indices.json").write_text(json.dumps({"idx_to_landmark_verts": full.landmarks.tolist()}))
     clone = load_ict(tmp_path / "ICT-FaceKit", region="narrow")
     ref = load_ict(ict_npz, region="narrow")
     np.testing.assert_array_equal(clone.faces, ref.faces)

@@ -221,17 +221,29 @@ def _expression_names_from_npz_order() -> list[str]:
     return sorted(names)
 
 
-# Multi-PIE 68 landmarks of the ICT topology (vertex indices). ICT-FaceKit ships them in its
-# FaceXModel folder; we read them from there (a text file of indices) when present.
+# Multi-PIE 68 landmarks of the ICT topology (vertex indices). ICT-FaceKit lists them in
+# FaceXModel/vertex_indices.json under "idx_to_landmark_verts"; a plain text file of 68 indices
+# (landmarks68.txt) is accepted too. Not checked here against a real clone (none is available
+# to the tests): the converted npz's landmarks may come from another definition.
 def _facekit_landmarks(root: Path) -> np.ndarray:
-    for name in ("landmarks68.txt", "landmarks.txt", "vertex_indices_68.txt"):
-        p = root / name
-        if p.is_file():
-            values = np.array(p.read_text().split(), dtype=np.int64)
-            if values.shape != (68,):
-                raise ValueError(f"{p}: expected 68 vertex indices, got {values.shape[0]}")
-            return values
-    raise FileNotFoundError(f"{root}: no 68-landmark index file (landmarks68.txt); "
+    import json
+
+    index = root / "vertex_indices.json"
+    if index.is_file():
+        try:
+            values = np.asarray(json.loads(index.read_text())["idx_to_landmark_verts"], dtype=np.int64)
+        except (ValueError, KeyError, TypeError) as err:
+            raise ValueError(f"{index}: no readable 'idx_to_landmark_verts' list ({err})") from None
+        if values.shape != (68,):
+            raise ValueError(f"{index}: expected 68 landmark vertex indices, got {values.shape}")
+        return values
+    p = root / "landmarks68.txt"
+    if p.is_file():
+        values = np.array(p.read_text().split(), dtype=np.int64)
+        if values.shape != (68,):
+            raise ValueError(f"{p}: expected 68 vertex indices, got {values.shape[0]}")
+        return values
+    raise FileNotFoundError(f"{root}: no landmark list (vertex_indices.json or landmarks68.txt); "
                             "pass the converted ict_face.npz instead")
 
 
