@@ -193,6 +193,19 @@ def main(argv=None) -> int:
         speed.append({"name": f"DR inverse [{label}], plain spsolve per batch", "value": 1e3 * t_plain_inv / len(sub),
                       "unit": "ms/mesh", "target": "", "note": "no reused factorisation, batch 4"})
 
+    # dense backends of the default inverse: the explicit inverse, one BLAS product per batch
+    ref_feats = default.features(expr)
+    ref_back = default.vertices(ref_feats)
+    for backend in ("dense64", "dense32"):
+        t = time.perf_counter()
+        dense = DRSolver(neutral, faces, backend=backend)
+        build = time.perf_counter() - t
+        t_inv = best_time(lambda: dense.vertices(ref_feats), args.repeats)
+        diff = float(np.abs(dense.vertices(ref_feats) - ref_back).max())
+        speed.append({"name": f"DR inverse [consistent, backend={backend}], factorised",
+                      "value": 1e3 * t_inv / b, "unit": "ms/mesh", "target": "<= 3",
+                      "note": f"batch {b}; build {1e3 * build:.0f} ms; max |diff| to sparse {diff:.1e} mm"})
+
     # -- deformation transfer ----------------------------------------------------------------
     jaw = expr[names.index("jawOpen")]
     t = time.perf_counter()

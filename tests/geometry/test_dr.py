@@ -230,3 +230,16 @@ def test_poisson_solver_from_gradients(sphere_mesh):
         np.testing.assert_allclose(solver.solve(grads[None])[0].mean(0), ref.mean(0), atol=1e-12)
     with pytest.raises(ValueError, match=r"gradients of shape \(B, 162, 3, 3\)"):
         solver.solve(grads[:5])
+
+
+@pytest.mark.parametrize("backend, tol", [("dense64", 1e-9), ("dense32", 1e-4)])
+def test_dense_backends_match_the_sparse_solve(backend, tol):
+    ref, faces = _small_mesh()
+    rng = np.random.default_rng(7)
+    deformed = ref + 0.05 * rng.normal(size=(3,) + ref.shape)
+    sparse = DRSolver(ref, faces)
+    dense = DRSolver(ref, faces, backend=backend)
+    feats = sparse.features(deformed)
+    np.testing.assert_allclose(dense.vertices(feats), sparse.vertices(feats), atol=tol)
+    with pytest.raises(ValueError, match="expected backend one of"):
+        DRSolver(ref, faces, backend="gpu")

@@ -81,6 +81,9 @@ IDENTITY_FEATURE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0])
 _S_KEYS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 _CHUNK = 8192  # elements per vectorised chunk (keeps the temporaries in cache)
 _RHS_CHUNK = 3  # right-hand sides per SuperLU solve call (larger blocks measured slower)
+#: Solve backends of PoissonSolver: "sparse" (SuperLU, default), "dense64" / "dense32" (explicit
+#: inverse of the factorised system: V^2 memory, one BLAS product per batch; faster for batches).
+_BACKENDS = ("sparse", "dense64", "dense32")
 
 
 class PoissonSolver:
@@ -120,6 +123,8 @@ class PoissonSolver:
         gradients: for ``"consistent"``, the :class:`DeformationGradients` operator of this
             reference (built with ``weights`` and ``normal_weight`` when not given).
         normal_weight: see :class:`DeformationGradients` (``"consistent"`` only).
+        backend: ``"sparse"`` (SuperLU, default) or ``"dense64"`` / ``"dense32"`` (the explicit
+            inverse, built from the sparse factor: V^2 memory, one BLAS product per solve).
 
     Raises:
         ValueError: if the mesh is not connected, the method is unknown or the system is
@@ -128,9 +133,13 @@ class PoissonSolver:
 
     def __init__(self, ref_verts, faces, *, weights: str = "cotangent_clamped",
                  method: str = "consistent", gao_weight: float = 1.0,
-                 gradients: DeformationGradients | None = None, normal_weight: float = 1.0):
+                 gradients: DeformationGradients | None = None, normal_weight: float = 1.0,
+                 backend: str = "sparse"):
         if method not in ("consistent", "gao"):
             raise ValueError(f"expected method 'consistent' or 'gao', got {method!r}")
+        if backend not in _BACKENDS:
+            raise ValueError(f"expected backend one of {', '.join(_BACKENDS)}, got {backend!r}")
+        self.backend = backend
         ref = check_vertices(ref_verts, name="ref_verts")
         f = check_faces(faces, len(ref))
         n = len(ref)
@@ -163,6 +172,20 @@ class PoissonSolver:
         probe = self._lu.solve(np.ones(n - 1))
         if not np.isfinite(probe).all():
             raise ValueError("the reference's gradient system is singular")
+        self._inverse = None
+        if backend != "sparse":
+            # The explicit inverse of the reduced SPD system, column by column from the sparse
+            # factor: a solve is then one dense matrix product (BLAS, all cores). Memory V^2
+            # (180 MB in float32 at V = 6,706); float32 adds ~5e-4 mm to a face's positions.
+            dtype = np.float32 if backend == "dense32" else np.float64
+            inv = np.empty((n - 1, n - 1), dtype=dtype)
+            eye_block = 256
+            for c0 in range(0, n - 1, eye_block):
+                c1 = min(c0 + eye_block, n - 1)
+                e = np.zeros((n - 1, c1 - c0))
+                e[np.arange(c0, c1), np.arange(c1 - c0)] = 1.0
+                inv[:, c0:c1] = self._lu.solve(e)
+            self._inverse = inv
 
     @staticmethod
     def _check_connected(e: np.ndarray, n: int) -> None:
@@ -230,6 +253,9 @@ class PoissonSolver:
         """
         out = np.zeros_like(rhs)
         k = rhs.shape[1]
+        if self._inverse is not None:
+            out[1:] = self._inverse @ rhs[1:].astype(self._inverse.dtype, copy=False)
+            return out
         for c0 in range(0, k, _RHS_CHUNK):  # SuperLU is fastest with a few columns at a time
             c1 = min(c0 + _RHS_CHUNK, k)
             out[1:, c0:c1] = self._lu.solve(np.asfortranarray(rhs[1:, c0:c1]))
@@ -307,6 +333,9 @@ class DRSolver:
             averaging); see :class:`PoissonSolver`.
         gao_weight: regularising weight of the Gao term for ``"consistent"`` (0: exact round
             trip, less robust to feature noise).
+        backend: ``"sparse"`` (SuperLU solves, default), ``"dense64"`` or ``"dense32"`` (the
+            explicit inverse of the factorised system, V^2 memory and a longer build, one BLAS
+            product per batch: the fast choice for training loops on one reference).
 
     Raises:
         ValueError: for isolated vertices, a disconnected mesh or degenerate one-rings.
@@ -320,14 +349,14 @@ class DRSolver:
 
     def __init__(self, ref_verts, faces, *, weights: str = "cotangent_clamped",
                  normal_weight: float = 1.0, inverse: str = "consistent",
-                 gao_weight: float = 1.0):
+                 gao_weight: float = 1.0, backend: str = "sparse"):
         self.gradients = DeformationGradients(ref_verts, faces, weights=weights,
                                               normal_weight=normal_weight)
         self.ref_verts = self.gradients.ref_verts
         self.faces = self.gradients.faces
         self.num_vertices = self.gradients.num_vertices
         self.poisson = PoissonSolver(self.ref_verts, self.faces, weights=weights, method=inverse,
-                                     gao_weight=gao_weight, gradients=self.gradients)
+                                     gao_weight=gao_weight, gradients=self.gradients, backend=backend)
         self._bfs = None
         self._torch_cache: dict = {}
 
