@@ -26,7 +26,7 @@ def run_demo(out: Path, ids: int = 30, resolution: int = 32, seed: int = 0) -> d
     from facefactor.metrics.protocol import evaluate, format_eval_table
     from facefactor.models import load_model
     from facefactor.train.run import train_run
-    from facefactor.viz.render import render_grid, save_png
+    from facefactor.viz.render import add_colorbar, render_grid, save_png
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -38,9 +38,13 @@ def run_demo(out: Path, ids: int = 30, resolution: int = 32, seed: int = 0) -> d
     split = store.split("default")
     print(f"   {len(store)} meshes, {store.num_vertices} vertices, {len(split.train)} train / "
           f"{len(split.test)} test samples")
+    n_train_ids = len(set(store.samples.identity[split.train]))
+    if n_train_ids < 3:
+        raise ValueError(f"the demo needs at least 3 training identities, got {n_train_ids}: raise --ids")
+    latent_id = min(20, n_train_ids - 1)
     docs, names = [], []
-    for method, overrides in (("linear", ["latent_id=20", "latent_exp=20"]),
-                              ("bilinear", ["latent_id=20", "latent_exp=20"])):
+    for method, overrides in (("linear", [f"latent_id={latent_id}", "latent_exp=20"]),
+                              ("bilinear", [f"latent_id={latent_id}", "latent_exp=20"])):
         run = out / f"run-{method}"
         print(f"2. train {method} -> {run}")
         train_run(method, store_path, run, overrides=overrides, overwrite=True, seed=seed)
@@ -58,15 +62,19 @@ def run_demo(out: Path, ids: int = 30, resolution: int = 32, seed: int = 0) -> d
         codes = model.encode(torch.as_tensor(gt, dtype=torch.float32))
         rec = model.decode(codes).double().numpy()
         neutral = model.identity_mesh(codes).double().numpy()
+    from facefactor.data.procedural import ProceduralFace
+
+    skin = ProceduralFace(resolution=resolution, seed=seed).vertex_colors()  # eyeballs, irises
     meshes, colors, titles = [], [], []
     for k, i in enumerate(test):
         err = np.linalg.norm(rec[k] - gt[k], axis=1)
         meshes += [gt[k], rec[k], neutral[k]]
-        colors += [None, err, None]
+        colors += [skin, err, skin]
         titles += [f"{store.samples.expression[i]}", "reconstruction (error)", "identity mesh"]
     figure = out / "demo.png"
-    save_png(figure, render_grid(meshes, store.faces, views=("front",), colors=colors, titles=titles,
-                                 cell=(192, 192), ncols=6, vmin=0.0, vmax=2.0, cmap="jet"))
+    grid = render_grid(meshes, store.faces, views=("front",), colors=colors, titles=titles,
+                       cell=(192, 192), ncols=6, vmin=0.0, vmax=2.0, cmap="jet")
+    save_png(figure, add_colorbar(grid, 0.0, 2.0, cmap="jet", label="error (mm)"))
     print(f"4. renders -> {figure}")
     return {"store": str(store_path), "evals": docs, "figure": str(figure)}
 
