@@ -25,6 +25,7 @@ _COMMAND_MODULES = (
     "facefactor.cli.eval",
     "facefactor.cli.apps",
     "facefactor.cli.demo",
+    "facefactor.cli.report",
 )
 
 # Exceptions that mean bad input or environment, reported as one line.

@@ -1,0 +1,431 @@
+"""A self-contained HTML report of one or more trained runs on a dataset store.
+
+``write_report(runs, store, out)`` writes one HTML page (no external files: every image is a PNG
+embedded as a base64 ``data:`` URI, the error curves an inline SVG) with
+
+1. the runs and the store;
+2. the metric table of the shared protocol (facefactor.metrics.protocol), runs side by side, the
+   numbers formatted as ``facefactor eval`` prints them. Each run is evaluated on the test part of
+   the split, unless ``RUN/eval.json`` exists and was computed on this store, split and test set;
+3. CoMA-style cumulative error curves (share of vertices under x mm), one line per run;
+4. the best, median and worst test reconstruction of each run (by E_avd), with per-vertex error
+   heatmaps on one colour scale across runs and a colour bar (Gu, Figs. 3.6-3.11);
+5. for models with the "disentangle" capability: the decomposition of test faces into identity
+   and expression meshes (Jiang et al. 2019, Fig. 3), interpolation strips between two test faces
+   along identity and along expression in steps of 0.25 (Fig. 4), and an expression-transfer grid,
+   rows identities and columns expressions (Fig. 5). Models without it get a one-line note.
+
+Under each figure stands the command that reproduces it. Rendering is the numpy software
+rasteriser of facefactor.viz.render: headless, CPU only.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import os
+import shlex
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from facefactor._atomic import atomic_path
+from facefactor.viz.render import add_colorbar, encode_png, render_grid
+
+__all__ = [
+    "RunReport",
+    "cumulative_curves_svg",
+    "png_data_uri",
+    "metric_rows",
+    "load_or_evaluate",
+    "build_report",
+    "write_report",
+]
+
+#: colours of the runs' curves (cycled)
+_CURVE_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2")
+#: t of the interpolation strips (Jiang Fig. 4: steps of 0.25)
+_STEPS = 5
+
+
+@dataclass
+class RunReport:
+    """One run of the report: where it is, its model and its evaluation document."""
+
+    path: Path
+    label: str
+    model: Any
+    doc: dict[str, Any]
+    evaluated: bool = True  # False when the document was read from RUN/eval.json
+    figures: list[str] = field(default_factory=list)
+
+
+def png_data_uri(image: np.ndarray) -> str:
+    """A ``data:image/png;base64,...`` URI of an (H, W, 3) uint8 image."""
+    return "data:image/png;base64," + base64.b64encode(encode_png(image)).decode("ascii")
+
+
+def _q(path: Any) -> str:
+    return shlex.quote(os.fspath(path))
+
+
+def _face(store: Any, index: int) -> str:
+    """``STORE#index`` as a shell word (``#`` inside a word starts no comment)."""
+    return f"{_q(store)}#{int(index)}"
+
+
+# ---------------------------------------------------------------------------------------------
+# Metrics
+
+
+def metric_rows(docs: Sequence[dict[str, Any]], names: Sequence[str]) -> tuple[list[str], list[list[str]]]:
+    """The rows of :func:`format_eval_table` transposed: one row per metric, one column per run.
+
+    Returns:
+        (header, rows): header ``["metric", *names]`` and rows ``[metric, value per run]``, the
+        values formatted exactly as ``facefactor eval`` prints them.
+    """
+    from facefactor.metrics.protocol import format_eval_table
+
+    lines = format_eval_table(list(docs), list(names)).splitlines()
+    cells = [[c.strip() for c in line.strip().strip("|").split("|")] for line in lines]
+    cols, body = cells[0], cells[2:]
+    rows = [[cols[k]] + [r[k] for r in body] for k in range(1, len(cols))]
+    return ["metric", *[r[0] for r in body]], rows
+
+
+def _doc_matches(doc: dict[str, Any], store: Any, split: str, test: np.ndarray) -> bool:
+    from facefactor.metrics.protocol import EVAL_SCHEMA
+
+    try:
+        same_store = Path(doc["store"]).resolve() == Path(store.path).resolve()
+        return (doc.get("schema") == EVAL_SCHEMA and same_store and doc.get("split") == split
+                and doc.get("part") == "test" and doc.get("num_vertices") == store.num_vertices
+                and np.array_equal(np.asarray(doc["reconstruction"]["per_sample"]["index"]), test))
+    except (KeyError, TypeError, ValueError):
+        return False
+
+
+def load_or_evaluate(run: str | os.PathLike, model: Any, store: Any, split: str = "default",
+                     seed: int = 0) -> tuple[dict[str, Any], bool]:
+    """The evaluation document of ``run`` on the test part of ``store``'s split ``split``.
+
+    Reads ``RUN/eval.json`` when it holds the ``facefactor.eval/1`` document of this store, split
+    and test samples (and is newer than the model file); else evaluates the model (without the
+    generation metrics, which the report does not show).
+
+    Returns:
+        (doc, evaluated): evaluated is False when the document was read from the file.
+    """
+    from facefactor.metrics.protocol import evaluate
+
+    path = Path(run) / "eval.json"
+    test = np.asarray(store.split(split).test) if split in store.splits else None
+    if path.is_file() and test is not None:
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            doc = None
+        model_file = Path(run) / "model.safetensors"
+        fresh = not model_file.exists() or path.stat().st_mtime >= model_file.stat().st_mtime
+        if isinstance(doc, dict) and fresh and _doc_matches(doc, store, split, test):
+            return doc, False
+    return evaluate(model, store, split=split, part="test", generation=False, seed=seed), True
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures
+
+
+def cumulative_curves_svg(curves: Sequence[tuple[str, Sequence[float], Sequence[float]]],
+                          width: int = 480, height: int = 300) -> str:
+    """An inline SVG of cumulative error curves: share of vertices (%) under x mm, one line each.
+
+    Args:
+        curves: (label, thresholds_mm, share in [0, 1]) per line.
+        width, height: size of the SVG in pixels.
+
+    Returns:
+        The ``<svg>`` element as text.
+
+    Raises:
+        ValueError: no curve, or thresholds and shares of different lengths.
+    """
+    if not curves:
+        raise ValueError("cumulative_curves_svg: no curve to draw")
+    left, right, top, bottom = 48, 12, 12, 40
+    pw, ph = width - left - right, height - top - bottom
+    xmax = max(float(max(t)) for _, t, _ in curves) or 1.0
+
+    def px(x: float) -> float:
+        return left + pw * x / xmax
+
+    def py(y: float) -> float:
+        return top + ph * (1.0 - y)
+
+    out = [f'<svg class="curve" xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+           f'viewBox="0 0 {width} {height}" font-family="sans-serif" font-size="11">',
+           f'<rect x="{left}" y="{top}" width="{pw}" height="{ph}" fill="none" stroke="#888"/>']
+    for k in range(6):  # y grid: 0..100 %
+        y = k / 5
+        out.append(f'<line x1="{left}" y1="{py(y):.1f}" x2="{left + pw}" y2="{py(y):.1f}" stroke="#ddd"/>'
+                   f'<text x="{left - 4}" y="{py(y) + 4:.1f}" text-anchor="end">{100 * y:.0f}%</text>')
+    nx = int(round(xmax)) if xmax >= 2 else 4
+    for k in range(nx + 1):
+        x = xmax * k / nx
+        out.append(f'<line x1="{px(x):.1f}" y1="{top}" x2="{px(x):.1f}" y2="{top + ph}" stroke="#eee"/>'
+                   f'<text x="{px(x):.1f}" y="{top + ph + 14}" text-anchor="middle">{x:g}</text>')
+    out.append(f'<text x="{left + pw / 2}" y="{height - 6}" text-anchor="middle">error (mm)</text>')
+    for i, (label, thr, share) in enumerate(curves):
+        thr, share = np.asarray(thr, dtype=float), np.asarray(share, dtype=float)
+        if thr.shape != share.shape:
+            raise ValueError(f"cumulative_curves_svg: {label}: {thr.size} thresholds but {share.size} shares")
+        color = _CURVE_COLORS[i % len(_CURVE_COLORS)]
+        pts = " ".join(f"{px(x):.1f},{py(y):.1f}" for x, y in zip(thr, share))
+        out.append(f'<polyline fill="none" stroke="{color}" stroke-width="2" points="{pts}"/>')
+        ly = top + ph - 12 - 16 * (len(curves) - 1 - i)
+        out.append(f'<line x1="{left + pw - 150}" y1="{ly}" x2="{left + pw - 130}" y2="{ly}" stroke="{color}" '
+                   f'stroke-width="2"/><text x="{left + pw - 125}" y="{ly + 4}">{html.escape(label)}</text>')
+    out.append("</svg>")
+    return "".join(out)
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().to(torch.float64).numpy()
+
+
+def _nice_max(value: float) -> float:
+    """``value`` rounded up to two significant digits (the top of a colour bar)."""
+    if not np.isfinite(value) or value <= 0:
+        return 1.0
+    e = 10 ** np.floor(np.log10(value) - 1)
+    return float(np.ceil(value / e) * e)
+
+
+def _figure(title: str, images: Sequence[np.ndarray], caption: str, commands: Sequence[str]) -> str:
+    imgs = "".join(f'<img alt="{html.escape(title)}" src="{png_data_uri(im)}">' for im in images)
+    cmds = "".join(f"<pre class=\"cmd\">{html.escape(c)}</pre>" for c in commands)
+    return (f'<figure><h3>{html.escape(title)}</h3>{imgs}<figcaption>{html.escape(caption)}</figcaption>'
+            f"{cmds}</figure>")
+
+
+def _pick_pair(store: Any, test: np.ndarray) -> tuple[int, int]:
+    """Two expressive test samples of different identities and expressions (fallbacks if none)."""
+    s = store.samples
+    expressive = [int(i) for i in test if not s.is_neutral[i]] or [int(i) for i in test]
+    a = expressive[0]
+    for b in expressive[1:]:
+        if s.identity[b] != s.identity[a] and s.expression[b] != s.expression[a]:
+            return a, b
+    for b in [int(i) for i in test[1:]]:
+        if s.identity[b] != s.identity[a]:
+            return a, b
+    return a, int(test[-1])
+
+
+def _first_per(values: np.ndarray, indices: Sequence[int], n: int) -> list[int]:
+    seen, out = set(), []
+    for i in indices:
+        if values[i] not in seen:
+            seen.add(values[i])
+            out.append(int(i))
+        if len(out) == n:
+            break
+    return out
+
+
+@torch.no_grad()
+def _disentangle_figures(r: RunReport, store: Any, store_arg: str, test: np.ndarray, cell: tuple[int, int],
+                         n_faces: int) -> list[str]:
+    from facefactor.apps.inputs import to_model
+    from facefactor.apps.interpolate import interpolate
+    from facefactor.apps.transfer import transfer_expression
+
+    model, s, faces = r.model, store.samples, store.faces
+    run = _q(r.path)
+    figs = []
+    # Decomposition (Jiang Fig. 3): expressive test faces of distinct identities.
+    expressive = [int(i) for i in test if not s.is_neutral[i]] or [int(i) for i in test]
+    sel = _first_per(s.identity, expressive, n_faces)
+    x = to_model(model, np.array(store.vertices[sel], dtype=np.float64))
+    codes = model.encode(x)
+    ident, expr = _np(model.identity_mesh(codes)), _np(model.expression_mesh(codes))
+    meshes, titles = [], []
+    for k, i in enumerate(sel):
+        meshes += [np.array(store.vertices[i], dtype=np.float64), ident[k], expr[k]]
+        titles += [f"#{i} {s.expression[i]}", "identity", "expression"]
+    img = render_grid(meshes, faces, views=("front",), titles=titles, cell=cell, ncols=3)
+    figs.append(_figure(
+        f"{r.label}: decomposition", [img],
+        "Rows: test faces. Columns: input, identity mesh (expression removed), expression mesh (the "
+        "expression on the mean face), as Jiang et al. 2019 Fig. 3.",
+        [f"facefactor neutralize {run} {_face(store_arg, i)} --out neutral_{i}.obj" for i in sel]))
+    # Interpolation strips (Jiang Fig. 4).
+    a, b = _pick_pair(store, test)
+    va, vb = np.array(store.vertices[a], dtype=np.float64), np.array(store.vertices[b], dtype=np.float64)
+    strips, titles = [], []
+    t = [k / (_STEPS - 1) for k in range(_STEPS)]
+    for factor in ("identity", "expression"):
+        strips.extend(_np(interpolate(model, va, vb, factor, _STEPS)))
+        titles += [f"{factor} t={w:.2f}" for w in t]
+    img = render_grid(strips, faces, views=("front",), titles=titles, cell=cell, ncols=_STEPS)
+    figs.append(_figure(
+        f"{r.label}: interpolation", [img],
+        f"From test face #{a} ({s.identity[a]}, {s.expression[a]}) towards #{b} ({s.identity[b]}, "
+        f"{s.expression[b]}); top row along the identity code, bottom row along the expression code, "
+        "the other code kept (Jiang et al. 2019 Fig. 4).",
+        [f"facefactor interpolate {run} {_face(store_arg, a)} {_face(store_arg, b)} --factor {f} "
+         f"--steps {_STEPS} --out interp_{f}" for f in ("identity", "expression")]))
+    # Transfer grid (Jiang Fig. 5): rows identities (their neutral or first test face), columns expressions.
+    ids = _first_per(s.identity, [int(i) for i in test if s.is_neutral[i]] + [int(i) for i in test], n_faces)
+    exps = _first_per(s.expression, expressive, n_faces)
+    vi, ve = np.array(store.vertices[ids], dtype=np.float64), np.array(store.vertices[exps], dtype=np.float64)
+    grid, titles = [], []
+    for k, i in enumerate(ids):
+        out = _np(transfer_expression(model, np.repeat(vi[k:k + 1], len(exps), axis=0), ve))
+        grid += [vi[k].astype(np.float64), *out]
+        titles += [f"#{i} {s.identity[i]}", *[f"+ {s.expression[j]}" for j in exps]]
+    head = render_grid([v.astype(np.float64) for v in ve], faces, views=("front",),
+                       titles=[f"#{j} {s.expression[j]}" for j in exps], cell=cell, ncols=len(exps))
+    img = render_grid(grid, faces, views=("front",), titles=titles, cell=cell, ncols=len(exps) + 1)
+    figs.append(_figure(
+        f"{r.label}: expression transfer", [head, img],
+        "Top: the faces giving the expressions. Grid: each row keeps the identity of its first face and "
+        "takes the expression of each column (Jiang et al. 2019 Fig. 5). Each cell is one transfer "
+        "command like the one below.",
+        [f"facefactor transfer {run} --identity {_face(store_arg, ids[0])} --expression "
+         f"{_face(store_arg, exps[0])} --out transfer_{ids[0]}_{exps[0]}.obj"]))
+    return figs
+
+
+# ---------------------------------------------------------------------------------------------
+# The page
+
+_CSS = """body{font-family:sans-serif;margin:2em;max-width:1400px;color:#222}
+table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}
+th:first-child,td:first-child{text-align:left}figure{margin:1.5em 0;border-top:1px solid #ddd}
+figure img{display:block;max-width:100%;margin:4px 0}figcaption{color:#444;margin:4px 0}
+pre.cmd{background:#f4f4f4;padding:4px 8px;margin:2px 0;white-space:pre-wrap}p.note{color:#a33}
+code{background:#f4f4f4}"""
+
+
+@torch.no_grad()
+def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLike, *, split: str = "default",
+                 cell: Sequence[int] = (160, 160), n_faces: int = 3, seed: int = 0) -> str:
+    """The HTML text of the report of ``runs`` on the store at ``store_path`` (see module doc).
+
+    Args:
+        runs: run directories (``facefactor train --out RUN``), at least one.
+        store_path: the dataset store; its test part of ``split`` is used.
+        split: split name.
+        cell: (H, W) pixels of one rendered face.
+        n_faces: faces per row/column of the decomposition and transfer figures.
+        seed: seed of the evaluation protocol.
+
+    Raises:
+        FileNotFoundError: a run or the store does not exist.
+        ValueError: no run, a model not in the store's topology, a split without test samples.
+    """
+    from facefactor.apps.inputs import check_topology, to_model
+    from facefactor.data import Store
+    from facefactor.models import load_model
+
+    if not runs:
+        raise ValueError("report: give at least one run")
+    store = Store.open(store_path)
+    if split not in store.splits:
+        raise ValueError(f"{store.path}: no split {split!r} (have: {', '.join(store.splits) or 'none'})")
+    test = np.asarray(store.split(split).test, dtype=np.int64)
+    if len(test) == 0:
+        raise ValueError(f"{store.path}: split {split!r} has no test samples")
+    store_arg = os.fspath(store_path)
+    cell = tuple(int(c) for c in cell)
+    reports: list[RunReport] = []
+    labels = [Path(r).name or os.fspath(r) for r in runs]
+    if len(set(labels)) < len(labels):
+        labels = [os.fspath(r) for r in runs]
+    for run, label in zip(runs, labels):
+        model = load_model(run)
+        check_topology(model, store.num_vertices, store.faces, f"store {store.path}")
+        doc, evaluated = load_or_evaluate(run, model, store, split, seed=seed)
+        reports.append(RunReport(Path(run), f"{doc['method']} ({label})", model, doc, evaluated))
+
+    # Best / median / worst reconstructions, one error scale across every run.
+    picks, errs, recs = [], [], []
+    for r in reports:
+        ps = r.doc["reconstruction"]["per_sample"]
+        order = np.argsort(np.asarray(ps["e_avd"]), kind="stable")
+        idx = np.asarray(ps["index"])[order[[0, len(order) // 2, -1]]]
+        gt = np.array(store.vertices[idx], dtype=np.float64)
+        rec = _np(r.model.decode(r.model.encode(to_model(r.model, gt))))
+        picks.append(idx)
+        recs.append(rec)
+        errs.append(np.linalg.norm(rec - gt, axis=-1))  # (3, V)
+    vmax = _nice_max(max(float(e.max()) for e in errs))
+    for r, idx, rec, err in zip(reports, picks, recs, errs):
+        meshes, colors, titles = [], [], []
+        for k, (what, i) in enumerate(zip(("best", "median", "worst"), idx)):
+            meshes += [np.array(store.vertices[i], dtype=np.float64), rec[k]]
+            colors += [None, err[k]]
+            titles += [f"{what} #{i}", f"E_avd {err[k].mean():.3f} mm"]
+        img = render_grid(meshes, store.faces, views=("front",), colors=colors, titles=titles, cell=cell,
+                          ncols=6, cmap="jet", vmin=0.0, vmax=vmax)
+        img = add_colorbar(img, 0.0, vmax, cmap="jet", label="error (mm)")
+        r.figures.append(_figure(
+            f"{r.label}: best / median / worst test reconstructions", [img],
+            "Pairs of input and reconstruction, coloured by per-vertex error (mm), the test faces of "
+            "lowest, median and highest E_avd (as Gu, Figs. 3.6-3.11); one colour scale for all runs.",
+            [f"facefactor eval {_q(r.path)} {_q(store_arg)} --split {_q(split)} --json eval.json",
+             f"facefactor report {_q(r.path)} --store {_q(store_arg)} --out report.html"]))
+        if r.model.supports("disentangle"):
+            r.figures.extend(_disentangle_figures(r, store, store_arg, test, cell, n_faces))
+        else:
+            r.figures.append(f'<p class="note">{html.escape(r.doc["method"])} does not disentangle identity '
+                             "from expression: no decomposition, interpolation or transfer figure.</p>")
+
+    header, rows = metric_rows([r.doc for r in reports], [r.label for r in reports])
+    table = ("<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in header) + "</tr>"
+             + "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in rows)
+             + "</table>")
+    curves = cumulative_curves_svg([(r.label, r.doc["reconstruction"]["cumulative"]["thresholds_mm"],
+                                     r.doc["reconstruction"]["cumulative"]["share"]) for r in reports])
+    run_items = "".join(
+        f"<li><code>{html.escape(os.fspath(r.path))}</code>: {html.escape(r.doc['method'])}, capabilities "
+        f"{html.escape(', '.join(sorted(r.model.capabilities)))}; metrics "
+        f"{'evaluated now' if r.evaluated else 'read from eval.json'}</li>" for r in reports)
+    runs_q = " ".join(_q(r.path) for r in reports)
+    parts = [
+        "<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>facefactor report</title>",
+        f"<style>{_CSS}</style></head><body>",
+        "<h1>facefactor report</h1>",
+        f"<p>Store <code>{html.escape(os.fspath(store.path))}</code>: {len(store)} meshes, "
+        f"{store.num_vertices} vertices; split <code>{html.escape(split)}</code>, {len(test)} test samples "
+        f"of {len(np.unique(store.samples.identity[test]))} identities.</p>",
+        f"<h2>Runs</h2><ul>{run_items}</ul>",
+        "<h2>Metrics (test samples, mm)</h2>", table,
+        *[f"<p>{html.escape(r.label)}: {html.escape(k)} not measured ({html.escape(str(v))})</p>"
+          for r in reports for k, v in r.doc.get("unsupported", {}).items() if k != "generation"],
+        "<pre class=\"cmd\">" + html.escape(f"facefactor eval RUN {_q(store_arg)} --split {_q(split)}") + "</pre>",
+        "<h2>Cumulative error</h2><p>Share of test vertices with error under x mm (CoMA style).</p>", curves,
+        "<pre class=\"cmd\">" + html.escape(f"facefactor report {runs_q} --store {_q(store_arg)} --out report.html")
+        + "</pre>",
+    ]
+    for r in reports:
+        parts.append(f"<h2>{html.escape(r.label)}</h2>")
+        parts.extend(r.figures)
+    parts.append("</body></html>\n")
+    return "\n".join(parts)
+
+
+def write_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLike, out: str | os.PathLike,
+                 **kwargs: Any) -> Path:
+    """Write :func:`build_report`'s page to ``out`` atomically and return its path."""
+    text = build_report(runs, store_path, **kwargs)
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return out
