@@ -1,0 +1,29 @@
+# sae-cgan: a tiny config for tests and smoke runs (seconds on a CPU), not for results.
+epochs: 30
+batch_size: 16
+latent_id: 8
+latent_exp: 4
+encoder_hidden: [64]
+decoder_hidden: [64]
+gen_hidden: [32]
+dis_hidden: [32]
+noise_dim: 8
+id_code_dim: 8
+gan_epochs: 100
+gan_batch_size: 32
+progress: false
+tensorboard: false
+log_every: 0
+device: cpu
+optimizer:
+  name: adam
+  lr: 1.0e-3
+  schedule: constant
+gen_optimizer:
+  name: adam
+  lr: 1.0e-3
+  betas: [0.5, 0.999]
+dis_optimizer:
+  name: adam
+  lr: 1.0e-3
+  betas: [0.5, 0.999]

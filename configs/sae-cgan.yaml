@@ -1,0 +1,31 @@
+# sae-cgan at the paper's code sizes (Taherkhani et al. 2023: 100 identity / 30 expression).
+# The paper's supplement tables (layer widths, epochs, learning rates) are not in our copy of the
+# text; the widths and schedules here are ours.
+epochs: 200
+batch_size: 32
+latent_id: 100
+latent_exp: 30
+encoder_hidden: [512, 256]
+decoder_hidden: [256, 512]
+activation: leaky_relu
+z_id: onehot
+condition: class
+id_code_dim: 64
+noise_dim: 64
+gen_hidden: [256, 256]
+dis_hidden: [256, 256]
+gan_epochs: 300
+gan_batch_size: 64
+optimizer:
+  name: adam
+  lr: 1.0e-3
+  schedule: exponential
+  gamma: 0.99
+gen_optimizer:
+  name: adam
+  lr: 2.0e-4
+  betas: [0.5, 0.999]
+dis_optimizer:
+  name: adam
+  lr: 2.0e-4
+  betas: [0.5, 0.999]

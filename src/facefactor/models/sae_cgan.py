@@ -1,0 +1,744 @@
+"""The supervised autoencoder and conditional GAN of Taherkhani et al. (3DFaceCAM), shape part, ``sae-cgan``.
+
+Taherkhani et al., "Controllable 3D Generative Adversarial Face Model via Disentangling Shape and
+Appearance" (WACV 2023), §3.1 and §4.2-4.4. Two stages:
+
+1. A supervised autoencoder (SAE, eq. 1). An identity encoder E_i and an expression encoder E_e,
+   fully connected nets that share no parameters, map the flattened vertex offsets from the
+   training mean face to mu_id (L_id) and mu_exp (L_exp); one shared decoder D maps the
+   concatenation (mu_id, mu_exp) back to the offsets. Loss::
+
+       |x - D(mu)|_1 + CE(w_i mu_id, y_id) + CE(w_e mu_exp, y_exp)
+
+   with linear classification heads w_i, w_e on the codes. Offsets are divided by one scalar
+   (``offset_scale``, the RMS offset of the training data) so the L1 and the cross-entropies are
+   of comparable size whatever the unit; the model's inputs and outputs are millimetres. With
+   ``condition=au`` the expression head regresses the store's "au" weight vector (mean squared
+   error) instead of classifying the expression label (our choice; the paper does not say how the
+   SAE of its BP4D experiment was supervised).
+
+2. A conditional GAN in the SAE's code space (eq. 2-4), AC-GAN style. With one noise vector
+   z_noise shared by both generators::
+
+       mu'_id = G_id(z_noise, c_id),   mu'_exp = G_exp(z_noise, c_id, c_exp)
+
+   c_id is the identity class's row of ``id_table``: one-hot (``z_id=onehot``) or a fixed
+   Gaussian draw per class (``z_id=gaussian``, drawn once at build and stored); c_exp is the
+   expression class one-hot (``condition=class``) or the action-unit weight vector
+   (``condition=au``). One discriminator on (mu_id, mu_exp) with a shared trunk and three heads:
+   real/fake, identity class, expression class (or, with ``condition=au``, the AU vector by
+   regression). D minimises BCE(real, fake) + CE(id | real, fake) + CE(exp | real, fake); the
+   generators minimise the non-saturating BCE(fake -> real) + CE(id | fake) + CE(exp | fake).
+   The GAN works on codes standardised per dimension by the training codes' mean and std.
+
+Interface: ``encode`` gives Codes(identity=mu_id, expression=mu_exp); ``decode`` runs the shared
+decoder. The neutral expression code ``neutral_code`` is the mean SAE expression code of the
+training samples marked neutral (of all training samples if there are none); ``identity_mesh``
+decodes a face's identity code with it. ``expression_mesh`` decodes the mean training identity
+code with the face's expression code. ``scale_expression`` sets an expression's intensity as
+``neutral + x (exp - neutral)``. ``sample`` draws a uniformly random training identity class and
+expression class (with ``condition=au``: the class's mean training AU vector) and runs the
+generators; ``generate`` does the same for chosen classes, AU vectors and intensity;
+``condition_au`` gives an encoded face a generated expression for given action units;
+``mix_expressions`` superimposes two expressions; ``generate(..., style_identity=j)`` swaps the
+identity condition inside G_exp (style transfer). With ``id_weight=0 exp_weight=0`` the first
+stage is the plain autoencoder of the paper's Fig. 3 comparison.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from facefactor.models.base import Codes, FaceModel, register_model
+from facefactor.train.trainer import OptimizerConfig, StepContext, TrainConfig, Trainer, make_optimizer, make_scheduler
+
+__all__ = [
+    "SaeCganConfig",
+    "SaeCgan",
+    "MLP",
+    "sae_loss",
+    "discriminator_loss",
+    "generator_loss",
+    "Z_ID_MODES",
+    "CONDITIONS",
+]
+
+Z_ID_MODES = ("onehot", "gaussian")
+CONDITIONS = ("class", "au")
+_ACTIVATIONS = {"relu": nn.ReLU, "leaky_relu": lambda: nn.LeakyReLU(0.2), "elu": nn.ELU}
+
+
+def _gan_optimizer() -> OptimizerConfig:
+    # the usual GAN settings (Radford et al.); the paper gives none for the shape cGAN
+    return OptimizerConfig(name="adam", lr=2e-4, betas=[0.5, 0.999])
+
+
+@dataclass
+class SaeCganConfig(TrainConfig):
+    """Training config of ``sae-cgan``: the shared loop's settings (for the SAE stage) plus these.
+
+    Attributes:
+        latent_id: size of mu_id (paper: 100).
+        latent_exp: size of mu_exp (paper: 30).
+        encoder_hidden: hidden widths of each encoder.
+        decoder_hidden: hidden widths of the shared decoder.
+        activation: "relu", "leaky_relu" or "elu".
+        recon_weight, id_weight, exp_weight: weights of the three terms of eq. 1 (paper: 1 each).
+        z_id: "onehot" or "gaussian" identity condition (Table 1's two variants).
+        id_code_dim: size of the Gaussian identity condition (``z_id=gaussian``).
+        condition: "class" (expression class one-hot) or "au" (the store's "au" label vector).
+        noise_dim: size of z_noise.
+        gen_hidden: hidden widths of G_id and of G_exp.
+        dis_hidden: hidden widths of the discriminator's shared trunk.
+        gan_epochs: epochs of the GAN stage.
+        gan_batch_size: its batch.
+        gan_class_weight: weight of the auxiliary class terms in both GAN losses.
+        optimizer: the SAE's optimizer and schedule.
+        gen_optimizer, dis_optimizer: the generators' and the discriminator's.
+    """
+
+    epochs: int = 200
+    batch_size: int = 32
+    latent_id: int = 100
+    latent_exp: int = 30
+    encoder_hidden: list[int] = field(default_factory=lambda: [512, 256])
+    decoder_hidden: list[int] = field(default_factory=lambda: [256, 512])
+    activation: str = "leaky_relu"
+    recon_weight: float = 1.0
+    id_weight: float = 1.0
+    exp_weight: float = 1.0
+    z_id: str = "onehot"
+    id_code_dim: int = 64
+    condition: str = "class"
+    noise_dim: int = 64
+    gen_hidden: list[int] = field(default_factory=lambda: [256, 256])
+    dis_hidden: list[int] = field(default_factory=lambda: [256, 256])
+    gan_epochs: int = 300
+    gan_batch_size: int = 64
+    gan_class_weight: float = 1.0
+    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    gen_optimizer: OptimizerConfig = field(default_factory=_gan_optimizer)
+    dis_optimizer: OptimizerConfig = field(default_factory=_gan_optimizer)
+
+    def validate(self) -> None:
+        super().validate()
+        for name in ("latent_id", "latent_exp", "id_code_dim", "noise_dim", "gan_epochs", "gan_batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"config {name}: expected >= 1, got {getattr(self, name)}")
+        for name in ("encoder_hidden", "decoder_hidden", "gen_hidden", "dis_hidden"):
+            if any(int(c) < 1 for c in getattr(self, name)):
+                raise ValueError(f"config {name}: expected positive widths, got {getattr(self, name)}")
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(f"config activation: expected one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
+        if self.z_id not in Z_ID_MODES:
+            raise ValueError(f"config z_id: expected one of {list(Z_ID_MODES)}, got {self.z_id!r}")
+        if self.condition not in CONDITIONS:
+            raise ValueError(f"config condition: expected one of {list(CONDITIONS)}, got {self.condition!r}")
+        for name in ("recon_weight", "id_weight", "exp_weight", "gan_class_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
+        for opt in (self.optimizer, self.gen_optimizer, self.dis_optimizer):
+            opt.validate()
+
+
+class MLP(nn.Module):
+    """``Linear -> act -> ... -> Linear``: a fully connected net, no activation at the end.
+
+    Shapes:
+        - input: (B, in_features)
+        - output: (B, out_features)
+    """
+
+    def __init__(self, in_features: int, hidden: Sequence[int], out_features: int, activation: str = "leaky_relu"):
+        super().__init__()
+        widths = [int(in_features), *[int(h) for h in hidden]]
+        layers: list[nn.Module] = []
+        for a, b in zip(widths[:-1], widths[1:]):
+            layers += [nn.Linear(a, b), _ACTIVATIONS[activation]()]
+        self.hidden = nn.Sequential(*layers)
+        self.out = nn.Linear(widths[-1], int(out_features))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.out(self.hidden(x))
+
+
+# -- losses --------------------------------------------------------------------------------------
+def sae_loss(recon: Tensor, target: Tensor, id_logits: Tensor, id_class: Tensor, exp_out: Tensor,
+             exp_target: Tensor, weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
+             ) -> tuple[Tensor, dict[str, Tensor]]:
+    """Eq. 1: L1 reconstruction + identity CE + expression CE (or MSE for AU vectors).
+
+    Args:
+        recon, target: (B, D) normalised offsets; the L1 is the mean over samples and coordinates.
+        id_logits: (B, C_id); id_class: (B,) int64.
+        exp_out: (B, C_exp) logits with ``exp_target`` (B,) int64 classes, or (B, K) AU
+            predictions with ``exp_target`` (B, K) float (then mean squared error).
+        weights: (recon, id, exp).
+
+    Returns:
+        (total, {"l1", "id_ce", "exp"}).
+    """
+    l1 = (recon - target).abs().mean()
+    id_ce = F.cross_entropy(id_logits, id_class)
+    exp = _exp_loss(exp_out, exp_target)
+    total = weights[0] * l1 + weights[1] * id_ce + weights[2] * exp
+    return total, {"l1": l1, "id_ce": id_ce, "exp": exp}
+
+
+def _exp_loss(out: Tensor, target: Tensor) -> Tensor:
+    if target.dtype == torch.int64:
+        return F.cross_entropy(out, target)
+    return F.mse_loss(out, target.to(out.dtype))
+
+
+def discriminator_loss(real: tuple[Tensor, Tensor, Tensor], fake: tuple[Tensor, Tensor, Tensor],
+                       id_class: Tensor, exp_target: Tensor, class_weight: float = 1.0) -> Tensor:
+    """AC-GAN discriminator loss (eq. 2-4 maximised): BCE of the source + class terms on both.
+
+    Args:
+        real, fake: discriminator outputs (source logit (B,), identity logits (B, C_id),
+            expression logits (B, C_exp) or AU predictions (B, K)) of real and fake codes.
+        id_class: (B,) identity classes of both (the fakes were generated for the reals' classes).
+        exp_target: (B,) expression classes or (B, K) AU vectors, likewise.
+    """
+    src = F.binary_cross_entropy_with_logits(real[0], torch.ones_like(real[0])) + \
+        F.binary_cross_entropy_with_logits(fake[0], torch.zeros_like(fake[0]))
+    cls = F.cross_entropy(real[1], id_class) + F.cross_entropy(fake[1], id_class) + \
+        _exp_loss(real[2], exp_target) + _exp_loss(fake[2], exp_target)
+    return src + class_weight * cls
+
+
+def generator_loss(fake: tuple[Tensor, Tensor, Tensor], id_class: Tensor, exp_target: Tensor,
+                   class_weight: float = 1.0) -> Tensor:
+    """The generators' loss: non-saturating BCE (fake judged real) + class terms of the fakes."""
+    src = F.binary_cross_entropy_with_logits(fake[0], torch.ones_like(fake[0]))
+    return src + class_weight * (F.cross_entropy(fake[1], id_class) + _exp_loss(fake[2], exp_target))
+
+
+# -- the model -----------------------------------------------------------------------------------
+@register_model("sae-cgan")
+class SaeCgan(FaceModel):
+    """The SAE + conditional GAN of Taherkhani et al. (2023), shape part; see the module docstring.
+
+    Buffers: ``faces_buf`` (F, 3) int64; ``mean_face`` (V, 3) mm; ``offset_scale`` () mm;
+    ``id_table`` (C_id, D_id) identity conditions; ``code_mean``/``code_std`` (L_id + L_exp,)
+    the GAN's standardisation; ``neutral_code`` (L_exp,); ``mean_identity_code`` (L_id,);
+    ``au_class_mean`` (C_exp, K) the mean training AU vector of each expression class (K = 0
+    without AU labels).
+
+    Config keys (``model.json``): num_vertices, num_faces, latent_id, latent_exp,
+    encoder_hidden, decoder_hidden, gen_hidden, dis_hidden, activation, noise_dim, z_id,
+    id_code_dim, condition, identity_names (the identity classes, in order), expression_names,
+    au_columns (the store's "au" columns, [] without), neutral_from ("neutral" or "all").
+    """
+
+    capabilities = frozenset({"reconstruct", "disentangle", "sample"})
+    Config = SaeCganConfig
+
+    def __init__(self, config: dict[str, Any]):
+        super().__init__(config)
+        cfg = self.config
+        v, f = int(cfg["num_vertices"]), int(cfg["num_faces"])
+        self.latent_id, self.latent_exp = int(cfg["latent_id"]), int(cfg["latent_exp"])
+        self.identity_names = [str(s) for s in cfg["identity_names"]]
+        self.expression_names = [str(s) for s in cfg["expression_names"]]
+        self.au_columns = [str(s) for s in cfg.get("au_columns", [])]
+        self.condition = str(cfg.get("condition", "class"))
+        self.z_id = str(cfg.get("z_id", "onehot"))
+        self.noise_dim = int(cfg["noise_dim"])
+        n_id, n_exp, k = len(self.identity_names), len(self.expression_names), len(self.au_columns)
+        if self.condition == "au" and k < 1:
+            raise ValueError("sae-cgan: condition=au needs au_columns")
+        id_dim = n_id if self.z_id == "onehot" else int(cfg["id_code_dim"])
+        exp_dim = k if self.condition == "au" else n_exp
+        act = cfg.get("activation", "leaky_relu")
+        lat = self.latent_id + self.latent_exp
+        self.register_buffer("faces_buf", torch.zeros(f, 3, dtype=torch.int64))
+        self.register_buffer("mean_face", torch.zeros(v, 3))
+        self.register_buffer("offset_scale", torch.ones(()))
+        self.register_buffer("id_table", torch.eye(n_id, id_dim))
+        self.register_buffer("code_mean", torch.zeros(lat))
+        self.register_buffer("code_std", torch.ones(lat))
+        self.register_buffer("neutral_code", torch.zeros(self.latent_exp))
+        self.register_buffer("mean_identity_code", torch.zeros(self.latent_id))
+        self.register_buffer("au_class_mean", torch.zeros(n_exp, k))
+        self.id_encoder = MLP(3 * v, cfg["encoder_hidden"], self.latent_id, act)
+        self.exp_encoder = MLP(3 * v, cfg["encoder_hidden"], self.latent_exp, act)
+        self.decoder = MLP(lat, cfg["decoder_hidden"], 3 * v, act)
+        self.id_head = nn.Linear(self.latent_id, n_id)
+        self.exp_head = nn.Linear(self.latent_exp, exp_dim)
+        self.gen_id = MLP(self.noise_dim + id_dim, cfg["gen_hidden"], self.latent_id, act)
+        self.gen_exp = MLP(self.noise_dim + id_dim + exp_dim, cfg["gen_hidden"], self.latent_exp, act)
+        self.dis_trunk = MLP(lat, list(cfg["dis_hidden"])[:-1], list(cfg["dis_hidden"])[-1], act) \
+            if cfg["dis_hidden"] else nn.Identity()
+        trunk_out = int(cfg["dis_hidden"][-1]) if cfg["dis_hidden"] else lat
+        self.dis_act = _ACTIVATIONS[act]() if cfg["dis_hidden"] else nn.Identity()
+        self.dis_src = nn.Linear(trunk_out, 1)
+        self.dis_id = nn.Linear(trunk_out, n_id)
+        self.dis_exp = nn.Linear(trunk_out, exp_dim)
+
+    # -- construction ---------------------------------------------------------------------------
+    @classmethod
+    def build(cls, mean_face: Any, faces: Any, offset_scale: float, identity_names: Sequence[str],
+              expression_names: Sequence[str], config: SaeCganConfig | None = None,
+              au_columns: Sequence[str] = ()) -> "SaeCgan":
+        """A fresh model; the decoder's output layer starts at zero (an untrained model gives the
+        mean face). With ``z_id=gaussian`` the identity conditions are drawn from N(0, I) with a
+        generator seeded by ``config.seed``.
+
+        Args:
+            mean_face: (V, 3) float mm, the training mean face.
+            faces: (F, 3) int triangles.
+            offset_scale: mm, the divisor of the offsets (> 0).
+            identity_names, expression_names: the class vocabularies (>= 1 each).
+            config: architecture (defaults if None).
+            au_columns: the store's "au" columns (needed for ``condition=au``).
+        """
+        config = config or SaeCganConfig()
+        config.validate()
+        mean_face = np.asarray(mean_face, dtype=np.float64)
+        faces = np.asarray(faces, dtype=np.int64)
+        if mean_face.ndim != 2 or mean_face.shape[1] != 3 or mean_face.shape[0] < 1:
+            raise ValueError(f"sae-cgan: expected a mean face of shape (V, 3), got {mean_face.shape}")
+        if faces.ndim != 2 or faces.shape[1] != 3:
+            raise ValueError(f"sae-cgan: expected faces of shape (F, 3), got {faces.shape}")
+        if not offset_scale > 0:
+            raise ValueError(f"sae-cgan: expected offset_scale > 0, got {offset_scale}")
+        if len(identity_names) < 1 or len(expression_names) < 1:
+            raise ValueError("sae-cgan: needs at least one identity class and one expression class")
+        if config.condition == "au" and len(au_columns) < 1:
+            raise ValueError("sae-cgan: condition=au needs a store with an 'au' label array")
+        model = cls({
+            "num_vertices": int(mean_face.shape[0]), "num_faces": int(faces.shape[0]),
+            "latent_id": int(config.latent_id), "latent_exp": int(config.latent_exp),
+            "encoder_hidden": [int(c) for c in config.encoder_hidden],
+            "decoder_hidden": [int(c) for c in config.decoder_hidden],
+            "gen_hidden": [int(c) for c in config.gen_hidden], "dis_hidden": [int(c) for c in config.dis_hidden],
+            "activation": config.activation, "noise_dim": int(config.noise_dim), "z_id": config.z_id,
+            "id_code_dim": int(config.id_code_dim), "condition": config.condition,
+            "identity_names": [str(s) for s in identity_names],
+            "expression_names": [str(s) for s in expression_names],
+            "au_columns": [str(s) for s in au_columns], "neutral_from": "neutral",
+        })
+        model.faces_buf.copy_(torch.from_numpy(np.array(faces)))
+        model.mean_face.copy_(torch.from_numpy(mean_face))
+        model.offset_scale.fill_(float(offset_scale))
+        if config.z_id == "gaussian":
+            gen = torch.Generator().manual_seed(int(config.seed) + 0x51D)
+            model.id_table.copy_(torch.randn(model.id_table.shape, generator=gen))
+        with torch.no_grad():
+            model.decoder.out.weight.zero_()
+            model.decoder.out.bias.zero_()
+        return model
+
+    # -- checks ---------------------------------------------------------------------------------
+    def _check_faces(self, verts: Any, who: str) -> Tensor:
+        from facefactor.models.pca import check_vertex_batch
+
+        return check_vertex_batch(verts, self.num_vertices, who)
+
+    def _code(self, codes: Codes, name: str, who: str) -> Tensor:
+        from facefactor.models.pca import _check_code
+
+        return _check_code(getattr(codes, name), name, self.latent_id if name == "identity" else self.latent_exp, who)
+
+    # -- SAE --------------------------------------------------------------------------------------
+    def offsets(self, verts: Tensor) -> Tensor:
+        """Normalised flattened offsets (B, 3V) of faces (B, V, 3) mm."""
+        return ((verts - self.mean_face.to(verts.dtype)) / self.offset_scale.to(verts.dtype)).flatten(1)
+
+    def encode(self, verts: Tensor) -> Codes:
+        """Codes.identity = mu_id (B, L_id), Codes.expression = mu_exp (B, L_exp) of faces (B, V, 3) mm."""
+        x = self.offsets(self._check_faces(verts, "sae-cgan.encode"))
+        return Codes(identity=self.id_encoder(x), expression=self.exp_encoder(x))
+
+    def decode_offsets(self, z_id: Tensor, z_exp: Tensor) -> Tensor:
+        """The decoder's normalised offsets (B, 3V) of codes (B, L_id), (B, L_exp)."""
+        return self.decoder(torch.cat([z_id, z_exp], dim=1))
+
+    def _to_mesh(self, offsets: Tensor) -> Tensor:
+        return self.mean_face.to(offsets.dtype) + offsets.view(offsets.shape[0], -1, 3) * self.offset_scale
+
+    def decode(self, codes: Codes) -> Tensor:
+        """Faces (B, V, 3) mm from the concatenated identity and expression codes."""
+        zi, ze = self._code(codes, "identity", "sae-cgan.decode"), self._code(codes, "expression", "sae-cgan.decode")
+        if zi.shape[0] != ze.shape[0]:
+            raise ValueError(f"sae-cgan.decode: {zi.shape[0]} identity codes but {ze.shape[0]} expression codes")
+        return self._to_mesh(self.decode_offsets(zi, ze))
+
+    def identity_mesh(self, codes: Codes) -> Tensor:
+        """The identity code decoded with the neutral expression code (B, V, 3) mm."""
+        zi = self._code(codes, "identity", "sae-cgan.identity_mesh")
+        return self._to_mesh(self.decode_offsets(zi, self.neutral_code.to(zi.dtype).expand(zi.shape[0], -1)))
+
+    def expression_mesh(self, codes: Codes) -> Tensor:
+        """The mean training identity code decoded with the expression code (B, V, 3) mm."""
+        ze = self._code(codes, "expression", "sae-cgan.expression_mesh")
+        return self._to_mesh(self.decode_offsets(self.mean_identity_code.to(ze.dtype).expand(ze.shape[0], -1), ze))
+
+    def classify(self, codes: Codes) -> tuple[Tensor, Tensor]:
+        """The SAE heads: identity logits (B, C_id) and expression logits (B, C_exp) (or AU
+        predictions (B, K) with ``condition=au``)."""
+        return (self.id_head(self._code(codes, "identity", "sae-cgan.classify")),
+                self.exp_head(self._code(codes, "expression", "sae-cgan.classify")))
+
+    def scale_expression(self, codes: Codes, x: float | Tensor) -> Codes:
+        """Codes with the expression's intensity scaled: ``neutral + x (expression - neutral)``.
+
+        Args:
+            codes: with an expression code (B, L_exp).
+            x: a number or (B,) per face (0: neutral, 1: unchanged, > 1 extrapolates).
+        """
+        ze = self._code(codes, "expression", "sae-cgan.scale_expression")
+        x = torch.as_tensor(x, dtype=ze.dtype, device=ze.device)
+        if x.ndim > 1 or (x.ndim == 1 and x.shape[0] != ze.shape[0]):
+            raise ValueError(f"sae-cgan.scale_expression: expected a number or ({ze.shape[0]},) intensities, "
+                             f"got shape {tuple(x.shape)}")
+        x = x.reshape(-1, 1) if x.ndim == 1 else x
+        n = self.neutral_code.to(ze.dtype)
+        return codes.with_(expression=n + x * (ze - n))
+
+    # -- GAN --------------------------------------------------------------------------------------
+    def discriminate(self, codes_std: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Discriminator heads of standardised codes (B, L_id + L_exp): source logit (B,),
+        identity logits (B, C_id), expression logits (B, C_exp) or AU predictions (B, K)."""
+        h = self.dis_act(self.dis_trunk(codes_std))
+        return self.dis_src(h).squeeze(-1), self.dis_id(h), self.dis_exp(h)
+
+    def generate_std(self, noise: Tensor, c_id: Tensor, c_exp: Tensor, c_id_exp: Tensor | None = None) -> Tensor:
+        """Standardised fake codes (B, L_id + L_exp) = (G_id(z, c_id), G_exp(z, c_id', c_exp)).
+
+        ``c_id_exp`` (default ``c_id``) is the identity condition given to G_exp: another
+        identity's transfers its identity-specific expression details (style transfer).
+        """
+        gi = self.gen_id(torch.cat([noise, c_id], dim=1))
+        ge = self.gen_exp(torch.cat([noise, c_id if c_id_exp is None else c_id_exp, c_exp], dim=1))
+        return torch.cat([gi, ge], dim=1)
+
+    def standardize(self, z_id: Tensor, z_exp: Tensor) -> Tensor:
+        return (torch.cat([z_id, z_exp], dim=1) - self.code_mean) / self.code_std
+
+    def destandardize(self, codes_std: Tensor) -> Codes:
+        z = codes_std * self.code_std + self.code_mean
+        return Codes(identity=z[:, :self.latent_id], expression=z[:, self.latent_id:])
+
+    def exp_condition(self, expression_class: Tensor) -> Tensor:
+        """c_exp (B, D_exp) of expression classes (B,): one-hot, or the class's mean AU vector."""
+        if self.condition == "au":
+            return self.au_class_mean[expression_class]
+        return F.one_hot(expression_class, len(self.expression_names)).to(self.mean_face.dtype)
+
+    def _class_index(self, value: Any, names: list[str], what: str, n: int, who: str) -> Tensor:
+        if isinstance(value, Tensor):
+            idx = value.to(torch.int64).reshape(-1)
+        elif isinstance(value, str):
+            if value not in names:
+                raise ValueError(f"{who}: unknown {what} {value!r} (classes: {names[:10]})")
+            idx = torch.tensor([names.index(value)])
+        elif isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+            idx = torch.tensor([int(value)])
+        else:
+            raise TypeError(f"{who}: expected a {what} class as int, name or tensor, got {type(value).__name__}")
+        if idx.numel() and (idx.min() < 0 or idx.max() >= len(names)):
+            raise ValueError(f"{who}: {what} class out of range [0, {len(names)}): {idx.tolist()[:5]}")
+        if idx.numel() == 1:
+            idx = idx.expand(n)
+        if idx.numel() != n:
+            raise ValueError(f"{who}: expected 1 or {n} {what} classes, got {idx.numel()}")
+        return idx.to(self.mean_face.device)
+
+    def au_vector(self, aus: Mapping[str, float]) -> Tensor:
+        """The "au" label vector (K,) of action-unit intensities, e.g. ``{"AU6": 1, "AU12": 1}``.
+
+        Keys are FACS names (mapped by :data:`facefactor.data.ict.FACS_TO_ICT` to every ICT
+        shape they name) or the store's column names; unnamed columns are 0.
+        """
+        from facefactor.data.ict import FACS_TO_ICT
+
+        if not self.au_columns:
+            raise ValueError("sae-cgan.au_vector: this model has no AU columns (trained on a store without 'au')")
+        out = torch.zeros(len(self.au_columns), dtype=self.mean_face.dtype)
+        for name, value in aus.items():
+            cols = FACS_TO_ICT.get(str(name).upper(), (name,)) if str(name) not in self.au_columns else (name,)
+            missing = [c for c in cols if c not in self.au_columns]
+            if missing:
+                raise ValueError(f"sae-cgan.au_vector: action unit {name!r} maps to {missing} not in the "
+                                 f"model's AU columns")
+            for c in cols:
+                out[self.au_columns.index(c)] = float(value)
+        return out.to(self.mean_face.device)
+
+    def generate_codes(self, identity_class: Any, expression: Any = None, intensity: float | Tensor = 1.0,
+                       n: int = 1, generator: torch.Generator | None = None, style_identity: Any = None) -> Codes:
+        """Codes from the generators for chosen conditions.
+
+        Args:
+            identity_class: int, name or (n,) tensor of identity classes.
+            expression: an expression class (int, name or (n,) tensor; with ``condition=au`` its
+                mean AU vector), or with ``condition=au`` an AU vector (K,) / (n, K) float tensor
+                or a dict of action units (see :meth:`au_vector`). None: the neutral class if
+                the vocabulary has "NE"/"neutral", else class 0.
+            intensity: expression intensity (see :meth:`scale_expression`).
+            n: number of codes (noise draws).
+            generator: for the noise.
+            style_identity: identity class whose condition G_exp gets instead of
+                ``identity_class``'s (style transfer by swapping z_id inside G_exp); None: the same.
+        """
+        who = "sae-cgan.generate"
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"{who}: expected a count n >= 1, got {n!r}")
+        dtype, device = self.mean_face.dtype, self.mean_face.device
+        c_id = self.id_table[self._class_index(identity_class, self.identity_names, "identity", n, who)]
+        if isinstance(expression, Mapping):
+            expression = self.au_vector(expression)
+        if isinstance(expression, Tensor) and expression.is_floating_point():
+            if self.condition != "au":
+                raise ValueError(f"{who}: AU vectors need a model trained with condition=au")
+            c_exp = expression.to(device, dtype).reshape(-1, len(self.au_columns)).expand(n, -1) \
+                if expression.numel() == len(self.au_columns) else expression.to(device, dtype)
+            if c_exp.shape != (n, len(self.au_columns)):
+                raise ValueError(f"{who}: expected an AU vector of shape ({len(self.au_columns)},) or "
+                                 f"({n}, {len(self.au_columns)}), got {tuple(expression.shape)}")
+        else:
+            if expression is None:
+                expression = next((i for i, s in enumerate(self.expression_names)
+                                   if s.lower() in ("ne", "neutral")), 0)
+            c_exp = self.exp_condition(self._class_index(expression, self.expression_names, "expression", n, who))
+        noise = torch.randn(n, self.noise_dim, generator=generator,
+                            device=generator.device if generator is not None else device, dtype=dtype).to(device)
+        c_style = None if style_identity is None else \
+            self.id_table[self._class_index(style_identity, self.identity_names, "identity", n, who)].to(dtype)
+        codes = self.destandardize(self.generate_std(noise, c_id.to(dtype), c_exp, c_style))
+        return self.scale_expression(codes, intensity)
+
+    def generate(self, identity_class: Any, expression: Any = None, intensity: float | Tensor = 1.0, n: int = 1,
+                 generator: torch.Generator | None = None, style_identity: Any = None) -> Tensor:
+        """Faces (n, V, 3) mm of :meth:`generate_codes` decoded."""
+        return self.decode(self.generate_codes(identity_class, expression, intensity, n, generator, style_identity))
+
+    def mix_expressions(self, codes: Codes, other: Codes, weights: tuple[float, float] = (1.0, 1.0)) -> Codes:
+        """Superimpose two expressions (Fig. 7): ``neutral + w0 (e0 - neutral) + w1 (e1 - neutral)``
+        with ``codes``' identity; both (B, L_exp) (or ``other`` (1, L_exp))."""
+        e0 = self._code(codes, "expression", "sae-cgan.mix_expressions")
+        e1 = self._code(other, "expression", "sae-cgan.mix_expressions")
+        if e1.shape[0] not in (1, e0.shape[0]):
+            raise ValueError(f"sae-cgan.mix_expressions: {e0.shape[0]} and {e1.shape[0]} expression codes")
+        n = self.neutral_code.to(e0.dtype)
+        return codes.with_(expression=n + weights[0] * (e0 - n) + weights[1] * (e1 - n))
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> Codes:
+        """``n`` codes from the generators for uniformly random identity and expression classes."""
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ValueError(f"sae-cgan.sample: expected a count n >= 0, got {n!r}")
+        if n == 0:
+            return Codes(identity=self.mean_face.new_zeros(0, self.latent_id),
+                         expression=self.mean_face.new_zeros(0, self.latent_exp))
+        dev = generator.device if generator is not None else self.mean_face.device
+        ids = torch.randint(len(self.identity_names), (n,), generator=generator, device=dev)
+        exps = torch.randint(len(self.expression_names), (n,), generator=generator, device=dev)
+        return self.generate_codes(ids, exps, 1.0, n, generator)
+
+    def condition_au(self, codes: Codes, aus: Mapping[str, float] | Tensor, intensity: float = 1.0) -> Codes:
+        """Codes with the identity kept and the expression generated for action units.
+
+        The identity condition of G_exp is the identity head's class posterior of each face
+        times ``id_table`` (a soft class, so unseen identities work); the noise is zero (the
+        prior's mean). Needs ``condition=au``.
+
+        Args:
+            codes: with identity codes (B, L_id).
+            aus: dict of action units (see :meth:`au_vector`) or an AU vector (K,) / (B, K).
+            intensity: then applied by :meth:`scale_expression`.
+        """
+        if self.condition != "au":
+            raise ValueError("sae-cgan.condition_au: needs a model trained with condition=au")
+        zi = self._code(codes, "identity", "sae-cgan.condition_au")
+        b = zi.shape[0]
+        c = self.au_vector(aus) if isinstance(aus, Mapping) else aus.to(zi.device, zi.dtype)
+        c = c.reshape(1, -1).expand(b, -1) if c.ndim == 1 else c
+        if c.shape != (b, len(self.au_columns)):
+            raise ValueError(f"sae-cgan.condition_au: expected AU vectors of shape ({len(self.au_columns)},) or "
+                             f"({b}, {len(self.au_columns)}), got {tuple(c.shape)}")
+        c_id = torch.softmax(self.id_head(zi), dim=1) @ self.id_table.to(zi.dtype)
+        noise = zi.new_zeros(b, self.noise_dim)
+        ge = self.gen_exp(torch.cat([noise, c_id, c.to(zi.dtype)], dim=1))
+        mean, std = self.code_mean[self.latent_id:], self.code_std[self.latent_id:]
+        return self.scale_expression(codes.with_(expression=ge * std + mean), intensity)
+
+    def forward(self, verts: Tensor) -> Tensor:
+        """Reconstruction (B, V, 3) of ``verts`` (B, V, 3), mm."""
+        return self.reconstruct(verts)
+
+    def sae_parameters(self) -> list[nn.Parameter]:
+        return [p for m in (self.id_encoder, self.exp_encoder, self.decoder, self.id_head, self.exp_head)
+                for p in m.parameters()]
+
+    def generator_parameters(self) -> list[nn.Parameter]:
+        return [*self.gen_id.parameters(), *self.gen_exp.parameters()]
+
+    def discriminator_parameters(self) -> list[nn.Parameter]:
+        return [p for m in (self.dis_trunk, self.dis_src, self.dis_id, self.dis_exp) for p in m.parameters()]
+
+    # -- training -------------------------------------------------------------------------------
+    @classmethod
+    def train_model(cls, store: Any, train_indices: Any, config: SaeCganConfig, run_dir: Path) -> "SaeCgan":
+        """Train the SAE (``run_dir/sae``), then the cGAN on its codes of the training samples
+        (``run_dir/gan``), each with the shared Trainer; ``resume=true`` continues either stage.
+
+        Raises:
+            ValueError: no training samples; ``condition=au`` on a store without an "au" label.
+        """
+        from facefactor.models.pca import as_index_array
+
+        config.validate()
+        run_dir = Path(run_dir)
+        idx = np.sort(as_index_array(train_indices, len(store), "train_indices"))
+        if idx.size < 1:
+            raise ValueError("sae-cgan: no training samples")
+        samples = store.samples
+        identity = np.asarray(samples.identity).astype(str)[idx]
+        expression = np.asarray(samples.expression).astype(str)[idx]
+        id_names, id_class = np.unique(identity, return_inverse=True)
+        exp_names, exp_class = np.unique(expression, return_inverse=True)
+        au_columns: list[str] = []
+        au = np.zeros((idx.size, 0), dtype=np.float32)
+        if "au" in store.label_names:
+            au_columns = store.label_columns("au")
+            au = np.asarray(store.labels("au")[idx], dtype=np.float32)
+        if config.condition == "au" and not au_columns:
+            raise ValueError(f"sae-cgan: condition=au but store {store.path} has no 'au' label "
+                             f"(it has: {store.label_names})")
+        mean_face = store.mean_face(idx)
+        sq = sum(float(((np.asarray(store.vertices[idx[s:s + 256]], dtype=np.float64) - mean_face) ** 2).sum())
+                 for s in range(0, idx.size, 256))
+        rms = float(np.sqrt(sq / (idx.size * mean_face.size)))
+        model = cls.build(mean_face, store.faces, rms if rms > 0 else 1.0, id_names.tolist(), exp_names.tolist(),
+                          config, au_columns)
+        if au_columns:
+            table = np.zeros((len(exp_names), len(au_columns)), dtype=np.float64)
+            np.add.at(table, exp_class, au)
+            table /= np.bincount(exp_class, minlength=len(exp_names))[:, None]
+            model.au_class_mean.copy_(torch.from_numpy(table))
+
+        use_au = config.condition == "au"
+        data = _SaeDataset(store.torch_dataset(idx), id_class, exp_class, au if use_au else None)
+        base = {f.name: getattr(config, f.name) for f in dataclasses.fields(TrainConfig)}
+        weights = (config.recon_weight, config.id_weight, config.exp_weight)
+
+        def sae_step(m: SaeCgan, batch: dict[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
+            x = m.offsets(batch["vertices"])
+            zi, ze = m.id_encoder(x), m.exp_encoder(x)
+            target = batch["au"] if use_au else batch["exp_class"]
+            loss, logs = sae_loss(m.decode_offsets(zi, ze), x, m.id_head(zi), batch["id_class"], m.exp_head(ze),
+                                  target, weights)
+            with torch.no_grad():
+                logs["id_acc"] = (m.id_head(zi).argmax(1) == batch["id_class"]).float().mean()
+            return loss, logs
+
+        opt = make_optimizer(model.sae_parameters(), config.optimizer)
+        sched = make_scheduler(opt, config.optimizer, config.epochs)
+        Trainer(model, data, TrainConfig(**base), run_dir / "sae", loss_fn=sae_step, optimizers=opt,
+                schedulers=sched).fit()
+
+        # the codes of the training set, the neutral code and the GAN's standardisation
+        model.eval()
+        device = next(model.parameters()).device
+        with torch.no_grad():
+            zi, ze = [], []
+            for s in range(0, idx.size, 256):
+                v = torch.as_tensor(np.asarray(store.vertices[idx[s:s + 256]]), dtype=torch.float32, device=device)
+                c = model.encode(v)
+                zi.append(c.identity)
+                ze.append(c.expression)
+            zi, ze = torch.cat(zi), torch.cat(ze)
+            neutral = torch.as_tensor(np.asarray(samples.is_neutral)[idx], dtype=torch.bool, device=device)
+            if bool(neutral.any()):
+                model.neutral_code.copy_(ze[neutral].mean(0))
+            else:
+                model.neutral_code.copy_(ze.mean(0))
+                model.config["neutral_from"] = "all"
+            model.mean_identity_code.copy_(zi.mean(0))
+            z = torch.cat([zi, ze], dim=1)
+            model.code_mean.copy_(z.mean(0))
+            model.code_std.copy_(z.std(0, unbiased=False).clamp_min(1e-6))
+            z_std = model.standardize(zi, ze).cpu()
+        exp_target = torch.from_numpy(au) if use_au else torch.from_numpy(exp_class.astype(np.int64))
+        codes = _CodeDataset(z_std, torch.from_numpy(id_class.astype(np.int64)), exp_target,
+                             torch.from_numpy(exp_class.astype(np.int64)))
+        gan_cfg = TrainConfig(**{**base, "epochs": config.gan_epochs, "batch_size": config.gan_batch_size,
+                                 "val_every": 0, "keep_best": False})
+        g_opt = make_optimizer(model.generator_parameters(), config.gen_optimizer)
+        d_opt = make_optimizer(model.discriminator_parameters(), config.dis_optimizer)
+        scheds = {k: s for k, s in (("gen", make_scheduler(g_opt, config.gen_optimizer, config.gan_epochs)),
+                                    ("dis", make_scheduler(d_opt, config.dis_optimizer, config.gan_epochs)))
+                  if s is not None}
+        Trainer(model, codes, gan_cfg, run_dir / "gan", step=_GanStep(config.gan_class_weight),
+                optimizers={"dis": d_opt, "gen": g_opt}, schedulers=scheds or None).fit()
+        return model.cpu().eval()
+
+
+class _SaeDataset(torch.utils.data.Dataset):
+    """Store items plus the training class of each sample ("id_class", "exp_class") and, for
+    ``condition=au``, its AU vector ("au")."""
+
+    def __init__(self, base: Any, id_class: np.ndarray, exp_class: np.ndarray, au: np.ndarray | None):
+        self.base, self.id_class, self.exp_class, self.au = base, id_class, exp_class, au
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, k: int) -> dict[str, Any]:
+        item = dict(self.base[k])
+        item["id_class"] = int(self.id_class[k])
+        item["exp_class"] = int(self.exp_class[k])
+        if self.au is not None:
+            item["au"] = torch.from_numpy(np.array(self.au[k], dtype=np.float32))
+        return item
+
+
+class _CodeDataset(torch.utils.data.Dataset):
+    """Standardised SAE codes with their identity class, expression target and expression class."""
+
+    def __init__(self, codes: Tensor, id_class: Tensor, exp_target: Tensor, exp_class: Tensor):
+        self.codes, self.id_class, self.exp_target, self.exp_class = codes, id_class, exp_target, exp_class
+
+    def __len__(self) -> int:
+        return int(self.codes.shape[0])
+
+    def __getitem__(self, k: int) -> dict[str, Tensor]:
+        return {"codes": self.codes[k], "id_class": self.id_class[k], "exp_target": self.exp_target[k],
+                "exp_class": self.exp_class[k]}
+
+
+class _GanStep:
+    """One cGAN step: the discriminator on the batch's real codes and fakes generated for the
+    same conditions, then the generators."""
+
+    def __init__(self, class_weight: float = 1.0):
+        self.class_weight = float(class_weight)
+
+    def __call__(self, ctx: StepContext, batch: dict[str, Tensor]) -> dict[str, Any]:
+        model: SaeCgan = ctx.model
+        real = batch["codes"]
+        idc, target = batch["id_class"], batch["exp_target"]
+        c_id = model.id_table[idc]
+        c_exp = target.to(real.dtype) if model.condition == "au" else model.exp_condition(batch["exp_class"])
+        noise = torch.randn(real.shape[0], model.noise_dim, device=real.device, dtype=real.dtype)
+        fake = model.generate_std(noise, c_id, c_exp)
+        d_real, d_fake = model.discriminate(real), model.discriminate(fake.detach())
+        d_loss = discriminator_loss(d_real, d_fake, idc, target, self.class_weight)
+        ctx.optimize("dis", d_loss)
+        g_loss = generator_loss(model.discriminate(fake), idc, target, self.class_weight)
+        ctx.optimize("gen", g_loss)
+        with torch.no_grad():
+            acc = 0.5 * ((d_real[0] > 0).float().mean() + (d_fake[0] < 0).float().mean())
+            fake_id_acc = (d_fake[1].argmax(1) == idc).float().mean()
+        return {"loss": g_loss.detach(), "dis/loss": d_loss.detach(), "dis/acc": acc, "gen/fake_id_acc": fake_id_acc}

@@ -1,0 +1,294 @@
+"""The SAE + conditional GAN of Taherkhani et al. (3DFaceCAM), shape part: losses against naive
+references, training via train_run on a tiny procedural store (SAE loss falls, identity
+classification above chance, the GAN's fakes carry their conditions), save/reload, sampling,
+intensity, action-unit conditioning, Gaussian identity conditions, errors."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import facefactor.models.sae_cgan  # noqa: F401  (registers "sae-cgan")
+from facefactor.data import Store
+from facefactor.models import load_model
+from facefactor.models.base import Codes
+from facefactor.models.sae_cgan import SaeCgan, SaeCganConfig, discriminator_loss, generator_loss, sae_loss
+
+TINY = Path(__file__).resolve().parents[2] / "configs" / "sae-cgan-tiny.yaml"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # The shared 2-core test machine: intra-op threads contend and slow tiny ops down many times.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def store_path(tmp_path_factory, _one_thread) -> Path:
+    from facefactor.data.synth import SynthConfig, synthesize
+
+    path = tmp_path_factory.mktemp("sae_cgan") / "store"
+    synthesize(SynthConfig(preset="bu", source="procedural", ids=6, resolution=24), path, progress=lambda m: None)
+    return path
+
+
+@pytest.fixture(scope="module")
+def run_class(store_path, tmp_path_factory) -> Path:
+    from facefactor.train.run import train_run
+
+    return train_run("sae-cgan", store_path, tmp_path_factory.mktemp("sae_cgan") / "run", config_yaml=TINY)
+
+
+@pytest.fixture(scope="module")
+def run_au(store_path, tmp_path_factory) -> Path:
+    from facefactor.train.run import train_run
+
+    return train_run("sae-cgan", store_path, tmp_path_factory.mktemp("sae_cgan") / "run_au", config_yaml=TINY,
+                     overrides=["condition=au", "z_id=gaussian", "epochs=10", "gan_epochs=20"])
+
+
+def _log(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _train_rows(store: Store, model: SaeCgan) -> np.ndarray:
+    names = np.asarray(store.samples.identity).astype(str)
+    return np.flatnonzero(np.isin(names, model.identity_names))
+
+
+# -- losses against naive references ------------------------------------------------------------------
+def test_sae_loss_matches_a_naive_sum():
+    g = torch.Generator().manual_seed(1)
+    recon, target = torch.randn(4, 6, generator=g), torch.randn(4, 6, generator=g)
+    id_logits, exp_logits = torch.randn(4, 3, generator=g), torch.randn(4, 5, generator=g)
+    id_class, exp_class = torch.tensor([0, 2, 1, 2]), torch.tensor([4, 0, 1, 3])
+    total, logs = sae_loss(recon, target, id_logits, id_class, exp_logits, exp_class, (2.0, 0.5, 3.0))
+
+    def ce(logits, y):
+        return float(np.mean([-math.log(math.exp(logits[i][y[i]]) / sum(math.exp(v) for v in logits[i]))
+                              for i in range(len(y))]))
+
+    l1 = float(np.mean([abs(a - b) for a, b in zip(recon.ravel().tolist(), target.ravel().tolist())]))
+    ref = 2.0 * l1 + 0.5 * ce(id_logits.tolist(), id_class.tolist()) + 3.0 * ce(exp_logits.tolist(), exp_class.tolist())
+    assert float(total) == pytest.approx(ref, rel=1e-5)
+    assert float(logs["l1"]) == pytest.approx(l1, rel=1e-5)
+    # AU vectors: mean squared error
+    au_pred, au = torch.randn(4, 2, generator=g), torch.rand(4, 2, generator=g)
+    _, logs = sae_loss(recon, target, id_logits, id_class, au_pred, au)
+    assert float(logs["exp"]) == pytest.approx(float(((au_pred - au) ** 2).mean()), rel=1e-6)
+
+
+def test_gan_losses_match_naive_log_likelihoods():
+    g = torch.Generator().manual_seed(2)
+
+    def heads():
+        return torch.randn(3, generator=g), torch.randn(3, 4, generator=g), torch.randn(3, 2, generator=g)
+
+    real, fake = heads(), heads()
+    idc, exc = torch.tensor([0, 3, 1]), torch.tensor([1, 0, 1])
+
+    def nll_sig(x, label):
+        return -math.log(1 / (1 + math.exp(-x))) if label else -math.log(1 - 1 / (1 + math.exp(-x)))
+
+    def ce(logits, y):
+        return -math.log(math.exp(logits[y]) / sum(math.exp(v) for v in logits))
+
+    d_ref = 0.0
+    g_ref = 0.0
+    for i in range(3):
+        d_ref += nll_sig(float(real[0][i]), 1) + nll_sig(float(fake[0][i]), 0)
+        d_ref += 0.7 * (ce(real[1][i].tolist(), int(idc[i])) + ce(fake[1][i].tolist(), int(idc[i]))
+                        + ce(real[2][i].tolist(), int(exc[i])) + ce(fake[2][i].tolist(), int(exc[i])))
+        g_ref += nll_sig(float(fake[0][i]), 1) + 0.7 * (ce(fake[1][i].tolist(), int(idc[i]))
+                                                         + ce(fake[2][i].tolist(), int(exc[i])))
+    assert float(discriminator_loss(real, fake, idc, exc, 0.7)) == pytest.approx(d_ref / 3, rel=1e-5)
+    assert float(generator_loss(fake, idc, exc, 0.7)) == pytest.approx(g_ref / 3, rel=1e-5)
+
+
+def test_config_rejects_bad_switches():
+    with pytest.raises(ValueError, match="z_id"):
+        SaeCganConfig(z_id="uniform").validate()
+    with pytest.raises(ValueError, match="condition"):
+        SaeCganConfig(condition="text").validate()
+    with pytest.raises(ValueError, match="latent_exp"):
+        SaeCganConfig(latent_exp=0).validate()
+
+
+# -- training ------------------------------------------------------------------------------------------
+def test_sae_loss_falls_and_identity_is_classified(run_class, store_path):
+    rows = _log(run_class / "sae" / "log.csv")
+    first, last = float(rows[0]["train/loss"]), float(rows[-1]["train/loss"])
+    assert last < 0.5 * first
+    assert float(rows[-1]["train/l1"]) < float(rows[0]["train/l1"])
+    assert (run_class / "gan" / "log.csv").is_file()
+    model = load_model(run_class)
+    store = Store.open(store_path)
+    idx = _train_rows(store, model)
+    with torch.no_grad():
+        codes = model.encode(torch.as_tensor(np.asarray(store.vertices[idx])))
+        id_logits, _ = model.classify(codes)
+    truth = torch.tensor([model.identity_names.index(s) for s in np.asarray(store.samples.identity).astype(str)[idx]])
+    acc = float((id_logits.argmax(1) == truth).float().mean())
+    assert acc > 2.0 / len(model.identity_names)  # chance is 1 / classes
+    # the mean reconstruction error is well below the spread of the faces around their mean
+    verts = torch.as_tensor(np.asarray(store.vertices[idx]))
+    with torch.no_grad():
+        err = (model.reconstruct(verts) - verts).norm(dim=-1).mean()
+    spread = (verts - model.mean_face).norm(dim=-1).mean()
+    assert float(err) < 0.5 * float(spread)
+
+
+def test_generated_codes_carry_their_conditions(run_class):
+    # the SAE's own heads recognise the classes the generators were asked for
+    model = load_model(run_class)
+    g = torch.Generator().manual_seed(0)
+    ids = torch.arange(len(model.identity_names)).repeat(20)
+    exps = torch.randint(len(model.expression_names), ids.shape, generator=g)
+    with torch.no_grad():
+        id_logits, exp_logits = model.classify(model.generate_codes(ids, exps, n=len(ids), generator=g))
+    # measured 1.0 and 0.73-0.77 for seeds 0-2; chance is 1/5 and 1/7
+    assert float((id_logits.argmax(1) == ids).float().mean()) > 0.8
+    assert float((exp_logits.argmax(1) == exps).float().mean()) > 0.45
+
+
+def test_save_reload_identical(run_class, tmp_path):
+    model = load_model(run_class)
+    model.save(tmp_path / "again")
+    other = load_model(tmp_path / "again")
+    x = model.mean_face[None] + torch.randn(3, model.num_vertices, 3, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        a, b = model.encode(x), other.encode(x)
+        assert torch.equal(a.identity, b.identity) and torch.equal(a.expression, b.expression)
+        assert torch.equal(model.decode(a), other.decode(b))
+        assert torch.equal(model.identity_mesh(a), other.identity_mesh(b))
+        sa = model.sample(4, torch.Generator().manual_seed(5))
+        sb = other.sample(4, torch.Generator().manual_seed(5))
+        assert torch.equal(sa.identity, sb.identity) and torch.equal(sa.expression, sb.expression)
+    assert other.identity_names == model.identity_names and other.expression_names == model.expression_names
+
+
+def test_sample_shapes_and_meshes(run_class):
+    model = load_model(run_class)
+    with torch.no_grad():
+        codes = model.sample(5, torch.Generator().manual_seed(0))
+        assert codes.identity.shape == (5, 8) and codes.expression.shape == (5, 4)
+        assert model.decode(codes).shape == (5, model.num_vertices, 3)
+        assert model.sample(0).identity.shape == (0, 8)
+        faces = model.generate(0, "HA", intensity=2.0, n=3, generator=torch.Generator().manual_seed(1))
+    assert faces.shape == (3, model.num_vertices, 3) and torch.isfinite(faces).all()
+    with pytest.raises(ValueError, match="count"):
+        model.sample(-1)
+    with pytest.raises(ValueError, match="unknown expression"):
+        model.generate(0, "LAUGH")
+    with pytest.raises(ValueError, match="condition=au"):
+        model.condition_au(codes, {"AU12": 1.0})
+
+
+def test_intensity_and_disentangled_meshes_against_references(run_class):
+    model = load_model(run_class)
+    codes = model.sample(3, torch.Generator().manual_seed(2))
+    n = model.neutral_code
+    with torch.no_grad():
+        for x in (0.0, 0.5, 2.0):
+            scaled = model.scale_expression(codes, x)
+            for i in range(3):
+                torch.testing.assert_close(scaled.expression[i], n + x * (codes.expression[i] - n))
+        per_face = model.scale_expression(codes, torch.tensor([0.0, 1.0, 3.0]))
+        torch.testing.assert_close(per_face.expression[0], n)
+        torch.testing.assert_close(per_face.expression[1], codes.expression[1])
+        zero = model.generate_codes(1, 2, intensity=0.0, n=2)
+        torch.testing.assert_close(zero.expression, n.expand(2, -1))
+        ident = model.identity_mesh(codes)
+        ref = model.decode(Codes(identity=codes.identity, expression=n.expand(3, -1)))
+        torch.testing.assert_close(ident, ref)
+        expr = model.expression_mesh(codes)
+        ref = model.decode(Codes(identity=model.mean_identity_code.expand(3, -1), expression=codes.expression))
+        torch.testing.assert_close(expr, ref)
+        other = model.sample(1, torch.Generator().manual_seed(9))
+        mixed = model.mix_expressions(codes, other, (0.5, 2.0))
+        assert torch.equal(mixed.identity, codes.identity)
+        for i in range(3):
+            torch.testing.assert_close(mixed.expression[i], n + 0.5 * (codes.expression[i] - n)
+                                       + 2.0 * (other.expression[0] - n))
+        # style transfer: G_exp sees another identity's condition, G_id keeps its own
+        g = torch.Generator().manual_seed(6)
+        plain = model.generate_codes(0, "HA", n=2, generator=torch.Generator().manual_seed(6))
+        styled = model.generate_codes(0, "HA", n=2, generator=g, style_identity=1)
+        same = model.generate_codes(0, "HA", n=2, generator=torch.Generator().manual_seed(6), style_identity=0)
+        assert torch.equal(styled.identity, plain.identity) and not torch.equal(styled.expression, plain.expression)
+        assert torch.equal(same.expression, plain.expression)
+    assert model.config["neutral_from"] == "neutral"  # the bu preset has neutral scans
+
+
+def test_neutral_code_is_the_mean_code_of_training_neutrals(run_class, store_path):
+    model = load_model(run_class)
+    store = Store.open(store_path)
+    idx = _train_rows(store, model)
+    idx = idx[np.asarray(store.samples.is_neutral)[idx]]
+    with torch.no_grad():
+        codes = model.encode(torch.as_tensor(np.asarray(store.vertices[idx])))
+    torch.testing.assert_close(model.neutral_code, codes.expression.mean(0), rtol=1e-5, atol=1e-5)
+
+
+def test_action_unit_condition_and_gaussian_identities(run_au, store_path):
+    model = load_model(run_au)
+    assert model.condition == "au" and model.z_id == "gaussian"
+    store = Store.open(store_path)
+    cols = store.label_columns("au")
+    assert model.au_columns == cols
+    # Gaussian identity conditions: a fixed draw per class, not one-hot
+    assert model.id_table.shape == (len(model.identity_names), 8)
+    assert not torch.equal(model.id_table, torch.eye(*model.id_table.shape))
+    v = model.au_vector({"AU12": 1.0, "AU6": 0.5})
+    ref = torch.zeros(len(cols))
+    for name, w in (("mouthSmile_L", 1.0), ("mouthSmile_R", 1.0), ("cheekSquint_L", 0.5), ("cheekSquint_R", 0.5)):
+        ref[cols.index(name)] = w
+    assert torch.equal(v, ref)
+    with pytest.raises(ValueError, match="AU99"):
+        model.au_vector({"AU99": 1.0})
+    rows = _train_rows(store, model)[:4]
+    with torch.no_grad():
+        codes = model.encode(torch.as_tensor(np.asarray(store.vertices[rows])))
+        smile = model.condition_au(codes, {"AU12": 1.0})
+        assert torch.equal(smile.identity, codes.identity) and smile.expression.shape == codes.expression.shape
+        assert model.decode(smile).shape == (4, model.num_vertices, 3)
+        faces = model.generate(0, {"AU27": 1.0}, n=2, generator=torch.Generator().manual_seed(0))
+        assert faces.shape == (2, model.num_vertices, 3) and torch.isfinite(faces).all()
+        # AU vector by tensor, and by class (its mean training AU vector)
+        same = model.generate_codes(0, v, n=2, generator=torch.Generator().manual_seed(4))
+        again = model.generate_codes(0, {"AU12": 1.0, "AU6": 0.5}, n=2, generator=torch.Generator().manual_seed(4))
+        assert torch.equal(same.expression, again.expression)
+        assert model.sample(3, torch.Generator().manual_seed(0)).expression.shape == (3, 4)
+    labels = np.asarray(store.labels("au"))
+    exp_names = np.asarray(store.samples.expression).astype(str)
+    all_rows = _train_rows(store, model)
+    k = model.expression_names.index("HA")
+    np.testing.assert_allclose(model.au_class_mean[k].numpy(),
+                               labels[all_rows[exp_names[all_rows] == "HA"]].mean(0), rtol=1e-5, atol=1e-6)
+
+
+def test_build_errors():
+    mean, faces = np.zeros((3, 3)), np.array([[0, 1, 2]])
+    with pytest.raises(ValueError, match="'au' label"):
+        SaeCgan.build(mean, faces, 1.0, ["a", "b"], ["NE"], SaeCganConfig(condition="au"))
+    with pytest.raises(ValueError, match="mean face"):
+        SaeCgan.build(np.zeros(3), faces, 1.0, ["a"], ["NE"])
+    with pytest.raises(ValueError, match="offset_scale"):
+        SaeCgan.build(mean, faces, 0.0, ["a"], ["NE"])
+    model = SaeCgan.build(mean + np.arange(3)[:, None], faces, 1.0, ["a", "b"], ["NE", "HA"],
+                          SaeCganConfig(latent_id=2, latent_exp=2, encoder_hidden=[4], decoder_hidden=[4]))
+    with torch.no_grad():  # the zero output layer: an untrained model gives the mean face
+        torch.testing.assert_close(model.reconstruct(torch.randn(2, 3, 3)), model.mean_face.expand(2, -1, -1))
+    with pytest.raises(ValueError, match=r"\(B, 3, 3\)"):
+        model.encode(torch.zeros(2, 4, 3))
+    with pytest.raises(ValueError, match="expression codes of shape"):
+        model.decode(Codes(identity=torch.zeros(1, 2), expression=torch.zeros(1, 3)))
