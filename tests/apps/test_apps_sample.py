@@ -75,3 +75,11 @@ def test_sample_capability_and_argument_errors(toy, toy_pca) -> None:
     toy.capabilities = frozenset({"reconstruct", "disentangle"})
     with pytest.raises(CapabilityError, match="cannot sample"):
         sample_faces(toy, 2)
+
+
+def test_generate_needs_a_conditional_generator(toy):
+    from facefactor.apps.sample import generate_faces
+    from facefactor.models import CapabilityError
+
+    with pytest.raises(CapabilityError, match="has no conditional generator"):
+        generate_faces(toy, 2, identity="s0")

@@ -292,3 +292,23 @@ def test_build_errors():
         model.encode(torch.zeros(2, 4, 3))
     with pytest.raises(ValueError, match="expression codes of shape"):
         model.decode(Codes(identity=torch.zeros(1, 2), expression=torch.zeros(1, 3)))
+
+
+def test_cli_sample_with_identity_and_expression(run_class, tmp_path, capsys):
+    from facefactor.cli.main import main
+    from facefactor.io import read_mesh
+    from facefactor.models import load_model
+
+    model = load_model(run_class)
+    ident, expr = model.identity_names[1], model.expression_names[2]
+    out = tmp_path / "gen"
+    assert main(["sample", str(run_class), "-n", "2", "--identity", ident, "--expression", expr,
+                 "--intensity", "0.5", "--out", str(out)]) == 0
+    meshes = sorted(out.glob("sample_*.obj"))
+    assert len(meshes) == 2
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        want = model.generate(ident, expr, 0.5, 2, g).double().numpy()
+    np.testing.assert_allclose(read_mesh(meshes[0]).vertices, want[0], atol=1e-4)
+    assert main(["sample", str(run_class), "-n", "1", "--expression", expr, "--out", str(tmp_path / "x")]) == 1
+    assert "--expression needs --identity" in capsys.readouterr().err

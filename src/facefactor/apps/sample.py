@@ -19,9 +19,9 @@ from torch import Tensor
 
 from facefactor.apps.controls import condition_action_units, scale_expression
 from facefactor.apps.inputs import model_device
-from facefactor.models.base import Codes, FaceModel
+from facefactor.models.base import CapabilityError, Codes, FaceModel
 
-__all__ = ["SAMPLE_FACTORS", "sample_codes", "sample_faces"]
+__all__ = ["SAMPLE_FACTORS", "generate_faces", "sample_codes", "sample_faces"]
 
 #: The factors ``sample_faces`` can vary alone.
 SAMPLE_FACTORS = ("identity", "expression")
@@ -71,3 +71,31 @@ def sample_faces(model: FaceModel, n: int, factor: str | None = None, seed: int 
     if factor == "expression":
         return model.expression_mesh(codes)
     return model.decode(codes)
+
+
+def generate_faces(model: FaceModel, n: int, identity: str | int, expression: str | int | None = None,
+                   intensity: float | None = None, aus: dict[str, float] | None = None,
+                   seed: int = 0) -> Tensor:
+    """``n`` faces (n, V, 3) of one identity class and one expression condition, from a model with
+    a conditional generator (``model.generate``, e.g. sae-cgan).
+
+    Args:
+        identity: an identity class of the model's training data (name or index).
+        expression: an expression class (name or index); or give ``aus`` (action-unit
+            activations, for models conditioned on action units); or neither (the model's default).
+        intensity: expression intensity (1 = as trained).
+        seed: seeds the generator's noise.
+
+    Raises:
+        CapabilityError: the model has no conditional generator.
+        ValueError: both ``expression`` and ``aus`` given.
+    """
+    generate = getattr(model, "generate", None)
+    if not callable(generate):
+        raise CapabilityError(f"model {model.name!r} has no conditional generator: --identity / "
+                              "--expression need one (e.g. sae-cgan)")
+    if expression is not None and aus:
+        raise ValueError("sample: give --expression or --au, not both")
+    g = torch.Generator(device=model_device(model)).manual_seed(int(seed))
+    with torch.no_grad():
+        return generate(identity, aus if aus else expression, 1.0 if intensity is None else intensity, n, g)

@@ -83,6 +83,10 @@ def register(subparsers: Any) -> None:
                    help="scale the sampled expressions' intensity (models with an expression code)")
     p.add_argument("--au", default=None, metavar="AU12=1.0,AU6=0.5",
                    help="action-unit activations (models conditioned on action units)")
+    p.add_argument("--identity", default=None, metavar="NAME",
+                   help="generate this training identity class (models with a conditional generator)")
+    p.add_argument("--expression", default=None, metavar="NAME",
+                   help="with --identity: generate this expression class")
     _dir_out(p)
     p.set_defaults(func=run_sample)
 
@@ -210,11 +214,22 @@ def run_sample(args: argparse.Namespace) -> int:
     from facefactor.apps.controls import parse_action_units
     from facefactor.apps.sample import sample_faces
 
+    from facefactor.apps.sample import generate_faces
+
     aus = parse_action_units(args.au) if args.au is not None else None
     model = _load(args.run)
-    out = sample_faces(model, args.n, factor=args.factor, seed=args.seed, intensity=args.intensity, aus=aus)
+    if args.expression is not None and args.identity is None:
+        raise ValueError("sample: --expression needs --identity (the conditional generator takes both)")
+    if args.identity is not None:
+        if args.factor is not None:
+            raise ValueError("sample: --factor does not combine with --identity")
+        out = generate_faces(model, args.n, args.identity, args.expression, intensity=args.intensity,
+                             aus=aus, seed=args.seed)
+    else:
+        out = sample_faces(model, args.n, factor=args.factor, seed=args.seed, intensity=args.intensity, aus=aus)
     manifest = {"command": "sample", "run": str(args.run), "n": args.n, "factor": args.factor,
-                "seed": args.seed, "intensity": args.intensity, "au": aus}
+                "seed": args.seed, "intensity": args.intensity, "au": aus,
+                "identity": args.identity, "expression": args.expression}
     _write_dir(args.out, out, model, "sample", args.format, args.overwrite, manifest)
     what = {None: "faces", "identity": "identities (neutral faces)",
             "expression": "expressions (on the mean face)"}[args.factor]
