@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from scipy.sparse.linalg import spsolve
 
-from facefactor.geometry import DeformationTransfer, DRSolver
+from facefactor.geometry import DeformationTransfer, DRSolver, _kernels
 from facefactor.geometry.deformation import edge_weights
 
 
@@ -130,6 +130,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-save", action="store_true")
+    ap.add_argument("--dense", action="store_true",
+                    help="also time the dense-inverse backends (builds take 10-100 s)")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     neutral, faces, expr, names, ident = load_ict()
@@ -170,11 +172,28 @@ def main(argv=None) -> int:
                                  ours - plain, 0)).max())
     t_ours = best_time(lambda: default.features(expr), args.repeats)
     t_plain = best_time(lambda: plain_dr_features(neutral, faces, expr), max(1, args.repeats - 1))
+    kern = "C kernels" if _kernels.AVAILABLE else "NumPy path (C kernels not built)"
     speed = [
-        {"name": "DR forward, facefactor", "value": b / t_ours, "unit": "meshes/s", "target": ">= 300"},
+        {"name": f"DR forward, facefactor ({kern})", "value": b / t_ours, "unit": "meshes/s",
+         "target": ">= 300"},
         {"name": "DR forward, plain numpy (svd polar)", "value": b / t_plain, "unit": "meshes/s",
          "target": "", "note": f"max |difference| {same:.1e}"},
     ]
+
+    if _kernels.AVAILABLE:  # the package's own NumPy path, measured in the same run
+        _kernels.AVAILABLE = False
+        try:
+            numpy_solver = DRSolver(neutral, faces)
+            t_np = best_time(lambda: numpy_solver.features(expr), args.repeats)
+            f_np = numpy_solver.features(expr)
+            t_np_inv = best_time(lambda: numpy_solver.vertices(f_np), args.repeats)
+        finally:
+            _kernels.AVAILABLE = True
+        speed.append({"name": "DR forward, facefactor NumPy path", "value": b / t_np,
+                      "unit": "meshes/s", "target": "", "note": "FACEFACTOR_NO_CKERNELS=1"})
+        speed.append({"name": "DR inverse [consistent], facefactor NumPy path + SuperLU solve",
+                      "value": 1e3 * t_np_inv / b, "unit": "ms/mesh", "target": "",
+                      "note": "FACEFACTOR_NO_CKERNELS=1"})
 
     # -- inverse speed -------------------------------------------------------------------------
     for label, solver, build in (("consistent (default)", default, build_default), ("gao", gao, build_gao)):
@@ -196,7 +215,7 @@ def main(argv=None) -> int:
     # dense backends of the default inverse: the explicit inverse, one BLAS product per batch
     ref_feats = default.features(expr)
     ref_back = default.vertices(ref_feats)
-    for backend in ("dense64", "dense32"):
+    for backend in ("dense64", "dense32") if args.dense else ():
         t = time.perf_counter()
         dense = DRSolver(neutral, faces, backend=backend)
         build = time.perf_counter() - t
@@ -238,10 +257,11 @@ def main(argv=None) -> int:
             return 0
         path = write_result(
             "dr", rows + speed, command="python bench/bench_dr.py",
-            params={"repeats": args.repeats, "vertices": len(neutral), "faces": len(faces), "expressions": b},
+            params={"repeats": args.repeats, "vertices": len(neutral), "faces": len(faces), "expressions": b,
+                    "c_kernels": _kernels.AVAILABLE, "threads": os.environ.get("OMP_NUM_THREADS", "default")},
             wall_time_s=wall, columns=sorted({k for r in rows + speed for k in r}),
-            notes="Round-trip errors in mm after matching each expression's centroid. Timings on a "
-                  "shared 2-core machine (other jobs running), best of the repeats.")
+            notes="Round-trip errors in mm after matching each expression's centroid. Timings on the "
+                  "2-core CPU machine, best of the repeats; see docs/benchmarks.md for what ran beside it.")
         print(f"wrote {path}")
     return 0
 

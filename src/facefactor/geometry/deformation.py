@@ -32,6 +32,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from . import _kernels
 from .laplacian import check_vertices, cotangent_weights
 from .topology import check_faces, edges, isolated_vertices
 
@@ -134,6 +135,7 @@ class DeformationGradients:
             raise ValueError(f"expected normal_weight >= 0, got {normal_weight}")
         self.ref_verts = ref
         self.faces = f
+        self._faces64 = np.ascontiguousarray(f, dtype=np.int64)
         self.num_vertices = n
         self.weight_kind = weights
         self.normal_weight = float(normal_weight)
@@ -182,6 +184,8 @@ class DeformationGradients:
 
     def _nu_stacked(self, x: np.ndarray, b: int) -> np.ndarray:
         """``nu`` from stacked positions ``x`` (V, 3B) [vertex, a * B + batch] -> (V, 3, B)."""
+        if _kernels.AVAILABLE:
+            return _kernels.nu(np.ascontiguousarray(x, dtype=np.float64), self._faces64, b)
         f = self.faces
         p0 = x[f[:, 0]]
         e1 = (x[f[:, 1]] - p0).reshape(-1, 3, b)
@@ -212,15 +216,23 @@ class DeformationGradients:
     def components(self, verts: np.ndarray) -> list[list[np.ndarray]]:
         """``T`` as a 3x3 nested list of (V, B) float64 arrays (``T[a][b][i, k]`` = entry (a, b)
         of mesh k's vertex i); ``verts`` must be a validated (B, V, 3) float64 array."""
+        y, nu = self.parts(verts)
+        if nu is not None:
+            h = self._h
+            return [[y[c, :, a] + nu[:, a] * h[:, c, None] for c in range(3)] for a in range(3)]
+        return [[np.ascontiguousarray(y[c, :, a]) for c in range(3)] for a in range(3)]
+
+    def parts(self, verts: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The two terms of ``T`` for validated (B, V, 3) float64 ``verts``: the one-ring
+        product ``y`` (3, V, 3, B) ``[column c, i, row a, batch]`` and the normal vectors ``nu``
+        (V, 3, B) (None without the normal term), so that
+        ``T_i[a, c] = y[c, i, a, k] + nu[i, a, k] * h[i, c]`` (``h = self._h``)."""
         b = verts.shape[0]
         n = self.num_vertices
         x = np.ascontiguousarray(verts.transpose(1, 2, 0)).reshape(n, 3 * b)  # [i, a * B + batch]
         y = (self._op_bmajor @ x).reshape(3, n, 3, b)  # [column c, i, row a, batch]
-        if self.normal_weight > 0:
-            nu = self._nu_stacked(x, b)  # (V, 3, B)
-            h = self._h
-            return [[y[c, :, a] + nu[:, a] * h[:, c, None] for c in range(3)] for a in range(3)]
-        return [[np.ascontiguousarray(y[c, :, a]) for c in range(3)] for a in range(3)]
+        nu = self._nu_stacked(x, b) if self.normal_weight > 0 else None  # (V, 3, B)
+        return y, nu
 
     def __call__(self, verts) -> np.ndarray:
         """Deformation gradients.

@@ -49,12 +49,14 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
+from . import _kernels
 from .deformation import (
     DeformationGradients,
     _exp_components,
     _log_components,
     _polar_components,
     _polar_fix,
+    _polar_svd,
     edge_weights,
     polar_decomposition_torch,
     rotation_exp_torch,
@@ -79,6 +81,7 @@ FEATURE_NAMES = ("rx", "ry", "rz", "sxx", "sxy", "sxz", "syy", "syz", "szz")
 #: The DR feature of an undeformed vertex.
 IDENTITY_FEATURE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0])
 _S_KEYS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+_POLAR_TOL = 1e-4  # closed-form polar where sigma_min^2 > tol sigma_max^2 (else SVD)
 _CHUNK = 8192  # elements per vectorised chunk (keeps the temporaries in cache)
 _RHS_CHUNK = 3  # right-hand sides per SuperLU solve call (larger blocks measured slower)
 #: Solve backends of PoissonSolver: "sparse" (SuperLU, default), "dense64" / "dense32" (explicit
@@ -169,6 +172,9 @@ class PoissonSolver:
         reduced = self.system_matrix[1:, 1:].tocsc()
         self._lu = splu(reduced, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                         options={"SymmetricMode": True})
+        # the compiled multi-right-hand-side triangular solves with the same factor (3-5x faster
+        # than SuperLU's own solve for a batch's 3B columns; identical to rounding)
+        self._csolve = _kernels.lu_solve(self._lu) if _kernels.AVAILABLE else None
         probe = self._lu.solve(np.ones(n - 1))
         if not np.isfinite(probe).all():
             raise ValueError("the reference's gradient system is singular")
@@ -256,6 +262,9 @@ class PoissonSolver:
         if self._inverse is not None:
             out[1:] = self._inverse @ rhs[1:].astype(self._inverse.dtype, copy=False)
             return out
+        if self._csolve is not None:
+            out[1:] = self._csolve(np.ascontiguousarray(rhs[1:], dtype=np.float64))
+            return out
         for c0 in range(0, k, _RHS_CHUNK):  # SuperLU is fastest with a few columns at a time
             c1 = min(c0 + _RHS_CHUNK, k)
             out[1:, c0:c1] = self._lu.solve(np.asfortranarray(rhs[1:, c0:c1]))
@@ -291,10 +300,13 @@ class PoissonSolver:
                 raise ValueError(f"expected centroid of shape (3,) or ({b}, 3), got {c.shape}")
         return p + c
 
+    def solve_stacked(self, stacked: np.ndarray, b: int, centroid=None) -> np.ndarray:
+        """Positions (B, V, 3) from gradients stacked (3V, 3B) as :meth:`rhs_matrix` expects."""
+        return self._finish(self.solve_rhs(self._rhs @ stacked), b, centroid)
+
     def solve_components(self, t_comp, b: int, centroid=None) -> np.ndarray:
         """Positions (B, V, 3) from gradients given as nested (V, B) components."""
-        rhs = self._rhs @ self._stack(t_comp, b)  # (V, 3B)
-        return self._finish(self.solve_rhs(rhs), b, centroid)
+        return self.solve_stacked(self._stack(t_comp, b), b, centroid)
 
     def solve(self, grads, centroid=None) -> np.ndarray:
         """Positions from per-vertex gradients.
@@ -358,6 +370,7 @@ class DRSolver:
         self.poisson = PoissonSolver(self.ref_verts, self.faces, weights=weights, method=inverse,
                                      gao_weight=gao_weight, gradients=self.gradients, backend=backend)
         self._bfs = None
+        self._bfs_flat = None
         self._torch_cache: dict = {}
 
     # -- forward -------------------------------------------------------------------------------
@@ -376,6 +389,41 @@ class DRSolver:
         """
         v, single = self.gradients._check(verts)
         b, n = v.shape[0], self.num_vertices
+        if _kernels.AVAILABLE:
+            feats = self._features_compiled(v)
+        else:
+            feats = self._features_numpy(v)
+        if align_to is not None:
+            ref = np.asarray(align_to, dtype=np.float64)
+            if ref.shape[-2:] != (n, 9) or ref.ndim not in (2, 3):
+                raise ValueError(f"expected align_to of shape ({n}, 9) or (B, {n}, 9), got {ref.shape}")
+            target = np.broadcast_to(ref[..., :3], feats[..., :3].shape)
+            feats[..., :3] = _closest_branch(feats[..., :3], target)
+        elif consistent:
+            feats = self._make_consistent(feats, copy=False)
+        feats = np.ascontiguousarray(feats)
+        return feats[0] if single else feats
+
+    def _features_compiled(self, v: np.ndarray) -> np.ndarray:
+        """(B, V, 9) features by the C kernel; SVD fallback for the flagged entries."""
+        g = self.gradients
+        y, nu = g.parts(v)
+        feats, bad = _kernels.features(y, nu, g._h, _POLAR_TOL)
+        if bad.any():
+            i, k = np.nonzero(bad)
+            t = y[:, i, :, k].transpose(0, 2, 1)  # (K, 3 [a], 3 [c])
+            if nu is not None:
+                t = t + nu[i, :, k][:, :, None] * g._h[i][:, None, :]
+            rot, s = _polar_svd(t)
+            w = _log_components([[rot[:, a, c] for c in range(3)] for a in range(3)])
+            feats[k, i, 0], feats[k, i, 1], feats[k, i, 2] = w
+            for j, (a, c) in enumerate(_S_KEYS):
+                feats[k, i, 3 + j] = s[:, a, c]
+        return feats
+
+    def _features_numpy(self, v: np.ndarray) -> np.ndarray:
+        """(B, V, 9) features by vectorised NumPy (the reference path)."""
+        b, n = v.shape[0], self.num_vertices
         t = self.gradients.components(v)  # nested (V, B)
         flat = [[np.ascontiguousarray(x).reshape(-1) for x in row] for row in t]
         out = np.empty((n * b, 9))
@@ -390,18 +438,7 @@ class DRSolver:
             blk[:, 0], blk[:, 1], blk[:, 2] = w
             for k, key in enumerate(_S_KEYS):
                 blk[:, 3 + k] = s[key]
-        feats = out.reshape(n, b, 9).transpose(1, 0, 2)
-        if align_to is not None:
-            ref = np.asarray(align_to, dtype=np.float64)
-            if ref.shape[-2:] != (n, 9) or ref.ndim not in (2, 3):
-                raise ValueError(f"expected align_to of shape ({n}, 9) or (B, {n}, 9), got {ref.shape}")
-            feats = feats.copy()
-            target = np.broadcast_to(ref[..., :3], feats[..., :3].shape)
-            feats[..., :3] = _closest_branch(feats[..., :3], target)
-        elif consistent:
-            feats = self._make_consistent(feats)
-        feats = np.ascontiguousarray(feats)
-        return feats[0] if single else feats
+        return np.ascontiguousarray(out.reshape(n, b, 9).transpose(1, 0, 2))
 
     def _bfs_levels(self):
         if self._bfs is None:
@@ -421,13 +458,24 @@ class DRSolver:
             self._bfs = (root, levels)
         return self._bfs
 
-    def _make_consistent(self, feats: np.ndarray) -> np.ndarray:
-        theta = np.linalg.norm(feats[..., :3], axis=-1)
-        need = np.flatnonzero(theta.max(axis=1) > 0.5 * np.pi)
+    def _make_consistent(self, feats: np.ndarray, *, copy: bool = True) -> np.ndarray:
+        """Rotation branches consistent over the one-rings (module docstring); ``copy=False``
+        updates a C-contiguous ``feats`` in place."""
+        theta2 = np.einsum("bvk,bvk->bv", feats[..., :3], feats[..., :3])
+        need = np.flatnonzero(theta2.max(axis=1) > (0.5 * np.pi) ** 2)
         if need.size == 0:
             return feats
-        feats = feats.copy()
+        if copy or not feats.flags.c_contiguous:
+            feats = np.array(feats, dtype=np.float64, order="C")
         _, levels = self._bfs_levels()
+        if _kernels.AVAILABLE:
+            if self._bfs_flat is None:
+                self._bfs_flat = (
+                    np.ascontiguousarray(np.concatenate([k for k, _ in levels]), dtype=np.int64),
+                    np.ascontiguousarray(np.concatenate([p for _, p in levels]), dtype=np.int64))
+            for m in need:  # contiguous (1, V, 9) views: walked in place
+                _kernels.branch_walk(feats[m:m + 1], *self._bfs_flat)
+            return feats
         w = feats[need, :, :3]  # (K, V, 3)
         for kids, parents in levels:
             w[:, kids] = _closest_branch(w[:, kids], w[:, parents])
@@ -478,7 +526,11 @@ class DRSolver:
             (B, V, 3) or (V, 3) float64.
         """
         f, single = self._check_feats(feats)
-        out = self.poisson.solve_components(self.gradient_components(f), f.shape[0], centroid)
+        if _kernels.AVAILABLE:
+            stacked = _kernels.stack_t(np.ascontiguousarray(f))
+            out = self.poisson.solve_stacked(stacked, f.shape[0], centroid)
+        else:
+            out = self.poisson.solve_components(self.gradient_components(f), f.shape[0], centroid)
         return out[0] if single else out
 
     # -- torch ---------------------------------------------------------------------------------
