@@ -26,6 +26,7 @@ _COMMAND_MODULES = (
     "facefactor.cli.apps",
     "facefactor.cli.demo",
     "facefactor.cli.report",
+    "facefactor.cli.serve",
 )
 
 # Exceptions that mean bad input or environment, reported as one line.

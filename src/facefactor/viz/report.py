@@ -13,7 +13,12 @@ embedded as a base64 ``data:`` URI, the error curves an inline SVG) with
 5. for models with the "disentangle" capability: the decomposition of test faces into identity
    and expression meshes (Jiang et al. 2019, Fig. 3), interpolation strips between two test faces
    along identity and along expression in steps of 0.25 (Fig. 4), and an expression-transfer grid,
-   rows identities and columns expressions (Fig. 5). Models without it get a one-line note.
+   rows identities and columns expressions (Fig. 5), and a t-SNE figure of the test samples'
+   identity and expression codes (:func:`facefactor.viz.tsne.tsne`), each coloured by identity
+   label and by expression label, with the silhouette score of each colouring on the codes
+   themselves (:func:`facefactor.metrics.clusters.silhouette_score`): a disentangled model's
+   identity codes cluster by identity and not by expression, and its expression codes the other
+   way round (Taherkhani et al. 2023, Fig. 3). Models without it get a one-line note.
 
 Under each figure stands the command that reproduces it. Rendering is the numpy software
 rasteriser of facefactor.viz.render: headless, CPU only.
@@ -39,6 +44,8 @@ from facefactor.viz.render import add_colorbar, encode_png, render_grid
 __all__ = [
     "RunReport",
     "cumulative_curves_svg",
+    "tsne_scatter_svg",
+    "svg_data_uri",
     "png_data_uri",
     "metric_rows",
     "load_or_evaluate",
@@ -50,6 +57,11 @@ __all__ = [
 _CURVE_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2")
 #: t of the interpolation strips (Jiang Fig. 4: steps of 0.25)
 _STEPS = 5
+#: at most this many test samples (evenly drawn, seeded) in the t-SNE figure: exact t-SNE is O(N^2)
+TSNE_MAX_POINTS = 600
+#: colours of labels in scatter plots: Tableau 10, then golden-ratio hues
+_LABEL_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
+                 "#bcbd22", "#17becf")
 
 
 @dataclass
@@ -194,6 +206,67 @@ def cumulative_curves_svg(curves: Sequence[tuple[str, Sequence[float], Sequence[
     return "".join(out)
 
 
+def svg_data_uri(svg: str) -> str:
+    """A ``data:image/svg+xml;base64,...`` URI of an SVG document."""
+    return "data:image/svg+xml;base64," + base64.b64encode(svg.encode("utf-8")).decode("ascii")
+
+
+def _label_color(k: int) -> str:
+    if k < len(_LABEL_COLORS):
+        return _LABEL_COLORS[k]
+    import colorsys
+
+    r, g, b = colorsys.hsv_to_rgb((0.13 + 0.618034 * k) % 1.0, 0.75, 0.85)
+    return f"#{int(255 * r):02x}{int(255 * g):02x}{int(255 * b):02x}"
+
+
+def tsne_scatter_svg(points: Any, labels: Sequence[Any], title: str, size: int = 280,
+                     radius: float = 3.0) -> str:
+    """An SVG scatter plot of 2-D points, one colour per distinct label (in sorted label order).
+
+    The points' bounding box is fitted into the square plot area ``[12, size - 12]`` x
+    ``[28, size - 12]`` with its aspect ratio kept and centred; +y is up.
+
+    Args:
+        points: (N, 2) float, e.g. a t-SNE embedding.
+        labels: (N,) labels (any sortable values).
+        title: text above the plot.
+        size: width and height in pixels.
+        radius: of each point, in pixels.
+
+    Returns:
+        The ``<svg>`` document as text.
+
+    Raises:
+        ValueError: points not (N, 2) with N >= 1, non-finite points, or labels of another length.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    lab = np.asarray(labels)
+    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 1:
+        raise ValueError(f"tsne_scatter_svg: expected points of shape (N, 2) with N >= 1, got {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ValueError("tsne_scatter_svg: points contain NaN or inf")
+    if lab.shape != (pts.shape[0],):
+        raise ValueError(f"tsne_scatter_svg: {pts.shape[0]} points but labels of shape {lab.shape}")
+    left, top, right, bottom = 12.0, 28.0, size - 12.0, size - 12.0
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    span = float(max(hi[0] - lo[0], hi[1] - lo[1])) or 1.0
+    scale = min(right - left, bottom - top) / span
+    cx, cy = (left + right) / 2, (top + bottom) / 2
+    mid = (lo + hi) / 2
+    _, code = np.unique(lab, return_inverse=True)
+    out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{size}" height="{size}" viewBox="0 0 {size} {size}" '
+           'font-family="sans-serif" font-size="12">',
+           f'<rect x="0.5" y="0.5" width="{size - 1}" height="{size - 1}" fill="#fff" stroke="#bbb"/>',
+           f'<text x="{size / 2}" y="17" text-anchor="middle">{html.escape(title)}</text>']
+    for (x, y), k in zip(pts, code):
+        px, py = cx + scale * (x - mid[0]), cy - scale * (y - mid[1])
+        out.append(f'<circle cx="{px:.2f}" cy="{py:.2f}" r="{radius:g}" fill="{_label_color(int(k))}" '
+                   'fill-opacity="0.8"/>')
+    out.append("</svg>")
+    return "".join(out)
+
+
 def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().cpu().to(torch.float64).numpy()
 
@@ -302,6 +375,48 @@ def _disentangle_figures(r: RunReport, store: Any, store_arg: str, test: np.ndar
     return figs
 
 
+@torch.no_grad()
+def _tsne_figure(r: RunReport, store: Any, store_arg: str, split: str, test: np.ndarray, seed: int) -> str:
+    """The t-SNE figure of the identity and expression codes of the test samples (module docstring)."""
+    from facefactor.apps.inputs import encode_faces
+    from facefactor.metrics.clusters import silhouette_score
+    from facefactor.viz.tsne import tsne
+
+    idx = np.asarray(test, dtype=np.int64)
+    if len(idx) > TSNE_MAX_POINTS:
+        idx = np.sort(np.random.default_rng(seed).choice(idx, TSNE_MAX_POINTS, replace=False))
+    if len(idx) < 4:
+        return f'<p class="note">{html.escape(r.label)}: too few test samples ({len(idx)}) for a t-SNE figure.</p>'
+    codes = encode_faces(r.model, store.vertices[idx])
+    if codes.identity is None or codes.expression is None:
+        return ""
+    n = len(idx)
+    perplexity = min(30.0, max(1.0, (n - 1) / 3.0))
+    s = store.samples
+    labels = {"identity": np.asarray(s.identity)[idx].astype(str), "expression": np.asarray(s.expression)[idx].astype(str)}
+    svgs, scores = [], {}
+    for factor in ("identity", "expression"):
+        x = _np(getattr(codes, factor))
+        emb = tsne(x, perplexity=perplexity, seed=seed)
+        for by in ("identity", "expression"):
+            k = len(np.unique(labels[by]))
+            score = silhouette_score(x, labels[by]) if 2 <= k <= n - 1 else None
+            scores[(factor, by)] = score
+            shown = "n/a" if score is None else f"{score:.2f}"
+            svgs.append(tsne_scatter_svg(emb, labels[by], f"{factor} codes by {by} (silhouette {shown})"))
+    imgs = "".join(f'<img class="tsne" alt="t-SNE" src="{svg_data_uri(svg)}">' for svg in svgs)
+    drawn = "all" if n == len(test) else f"{n} (drawn at random, seed {seed}) of the"
+    caption = (f"t-SNE (perplexity {perplexity:.3g}, seed {seed}) of the codes of {drawn} {len(test)} test samples: "
+               "top row the identity codes, bottom row the expression codes; left coloured by identity, right "
+               "by expression (one colour per label). The silhouette score is computed on the codes themselves "
+               "(Euclidean), not on the picture: a disentangled model scores high on the diagonal and near or "
+               "below zero off it (Taherkhani et al. 2023, Fig. 3).")
+    cmd = f"facefactor report {_q(r.path)} --store {_q(store_arg)} --split {_q(split)} --seed {seed} --out report.html"
+    return (f'<figure class="tsne"><h3>{html.escape(r.label)}: t-SNE of the codes</h3>'
+            f'<div class="tsne-grid">{imgs}</div><figcaption>{html.escape(caption)}</figcaption>'
+            f'<pre class="cmd">{html.escape(cmd)}</pre></figure>')
+
+
 # ---------------------------------------------------------------------------------------------
 # The page
 
@@ -310,7 +425,8 @@ table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:
 th:first-child,td:first-child{text-align:left}figure{margin:1.5em 0;border-top:1px solid #ddd}
 figure img{display:block;max-width:100%;margin:4px 0}figcaption{color:#444;margin:4px 0}
 pre.cmd{background:#f4f4f4;padding:4px 8px;margin:2px 0;white-space:pre-wrap}p.note{color:#a33}
-code{background:#f4f4f4}"""
+code{background:#f4f4f4}div.tsne-grid{display:grid;grid-template-columns:repeat(2,max-content);gap:6px}
+div.tsne-grid img{margin:0}"""
 
 
 @torch.no_grad()
@@ -383,6 +499,7 @@ def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLik
              f"facefactor report {_q(r.path)} --store {_q(store_arg)} --out report.html"]))
         if r.model.supports("disentangle"):
             r.figures.extend(_disentangle_figures(r, store, store_arg, test, cell, n_faces))
+            r.figures.append(_tsne_figure(r, store, store_arg, split, test, seed))
         else:
             r.figures.append(f'<p class="note">{html.escape(r.doc["method"])} does not disentangle identity '
                              "from expression: no decomposition, interpolation or transfer figure.</p>")

@@ -1,0 +1,502 @@
+"""Tests of the viewer's logic and HTTP server without a browser (facefactor.viz.viewer, ``facefactor serve``)."""
+
+from __future__ import annotations
+
+import http.client
+import json
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from facefactor.cli.main import main
+from facefactor.models.base import CapabilityError, Codes, FaceModel, register_model
+
+_NX, _NY = 5, 4  # the grid of the part-code toy model
+
+
+@register_model("_viewer_toy_parts")
+class _ToyParts(FaceModel):
+    """``x = mean + B [c_id, c_exp, c_nose]`` with B (3V, 6) orthonormal: identity, expression and a nose code."""
+
+    capabilities = frozenset({"reconstruct", "disentangle", "parts"})
+
+    def __init__(self, config):
+        super().__init__(config)
+        v = int(config["num_vertices"])
+        self.register_buffer("faces_buf", torch.zeros(int(config["num_faces"]), 3, dtype=torch.int64))
+        self.register_buffer("mean", torch.zeros(v, 3, dtype=torch.float64))
+        self.register_buffer("basis", torch.zeros(3 * v, 6, dtype=torch.float64))
+
+    def encode(self, verts):
+        c = (verts.double() - self.mean).reshape(verts.shape[0], -1) @ self.basis
+        return Codes(identity=c[:, 0:2], expression=c[:, 2:4], parts={"nose": c[:, 4:6]})
+
+    def _mesh(self, c):
+        return self.mean + (c @ self.basis.T).reshape(c.shape[0], -1, 3)
+
+    def decode(self, codes):
+        return self._mesh(torch.cat([codes.identity, codes.expression, codes.parts["nose"]], dim=1))
+
+    def identity_mesh(self, codes):
+        z = torch.zeros_like(codes.identity)
+        return self._mesh(torch.cat([codes.identity, z, z], dim=1))
+
+    def expression_mesh(self, codes):
+        z = torch.zeros_like(codes.expression)
+        return self._mesh(torch.cat([z, codes.expression, z], dim=1))
+
+
+def _grid_faces(nx: int = _NX, ny: int = _NY) -> np.ndarray:
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="ij")
+    a = (i * ny + j).ravel()
+    return np.concatenate([np.stack([a, a + ny, a + 1], 1), np.stack([a + 1, a + ny, a + ny + 1], 1)]).astype(np.int64)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """A tiny procedural store, a linear and a PCA run on it, and a store of another topology."""
+    from facefactor.data.synth import SynthConfig, synthesize
+    from facefactor.train.run import train_run
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("viewer")
+    store = root / "store"
+    synthesize(SynthConfig(preset="fw", source="procedural", ids=10, resolution=24), store, progress=lambda m: None)
+    other = root / "other"
+    synthesize(SynthConfig(preset="fw", source="procedural", ids=3, resolution=26), other, progress=lambda m: None)
+    linear = train_run("linear", store, root / "run-linear", overrides=["latent_id=6", "latent_exp=8"])
+    pca = train_run("pca", store, root / "run-pca", overrides=["latent=8"])
+    yield {"root": root, "store": store, "other": other, "linear": linear, "pca": pca}
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def app(runs):
+    from facefactor.viz.viewer import ViewerApp
+
+    return ViewerApp([runs["linear"], runs["pca"]], [runs["store"], runs["other"]], max_upload_bytes=200_000,
+                     n_directions=3)
+
+
+@pytest.fixture(scope="module")
+def fake_three(tmp_path_factory):
+    """A stand-in for the npm package three (the server's routing does not care what the JS says)."""
+    d = tmp_path_factory.mktemp("three")
+    for rel in ("package.json", "build/three.module.js", "build/three.core.js",
+                "examples/jsm/controls/OrbitControls.js"):
+        (d / rel).parent.mkdir(parents=True, exist_ok=True)
+        (d / rel).write_text("{}" if rel.endswith(".json") else f"// fake {rel}\nexport {{}};\n")
+    return d
+
+
+@pytest.fixture(scope="module")
+def server(app, fake_three):
+    from facefactor.viz.viewer import make_server
+
+    srv = make_server(app, "127.0.0.1", 0, three_dir=fake_three)
+    srv.start_background()
+    yield srv
+    srv.shutdown()
+    srv.server_close()
+
+
+def _store_face(store, i):
+    from facefactor.data import Store
+
+    return np.asarray(Store.open(store).vertices[i], dtype=np.float64)
+
+
+def _obj_bytes(tmp_path, verts, faces) -> bytes:
+    from facefactor.io import write_mesh
+
+    return write_mesh(tmp_path / "f.obj", verts, faces).read_bytes()
+
+
+def _pca_reference(codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """std and directions of codes (N, L) from the eigenvectors of their sample covariance (naive)."""
+    c = codes - codes.mean(axis=0)
+    cov = c.T @ c / (len(codes) - 1)
+    w, v = np.linalg.eigh(cov)
+    order = np.argsort(w)[::-1]
+    return np.sqrt(np.clip(w[order], 0, None)), v[:, order].T
+
+
+# ---------------------------------------------------------------------------------------------
+# The logic
+
+
+def test_info_lists_runs_codes_and_stores(app, runs):
+    info = app.info()
+    lin, pca = info["runs"]
+    assert (lin["method"], pca["method"]) == ("linear", "pca")
+    assert [f["name"] for f in lin["factors"]] == ["identity", "expression"]
+    assert [f["name"] for f in pca["factors"]] == ["latent"]
+    assert all(f["directions"] == 3 and len(f["std"]) == 3 for f in lin["factors"])
+    assert lin["transfer"] and lin["intensity"] and not pca["transfer"] and not pca["intensity"]
+    assert lin["stores"] == [0] and pca["stores"] == [0]  # the other store has another topology
+    assert [s["name"] for s in info["stores"]] == ["store", "other"]
+    assert info["max_upload_bytes"] == 200_000 and len(info["colorbar"]) == 11
+
+
+def test_slider_directions_are_the_pca_of_the_training_identity_codes(app, runs):
+    from facefactor.data import Store
+    from facefactor.train.run import resolve_split
+
+    run = app.runs[0]
+    store = Store.open(runs["store"])
+    _, train = resolve_split(store, None, "train")
+    train = np.asarray(train)
+    s = store.samples
+    firsts = {}
+    for i in train:  # one neutral per training identity, by a plain loop
+        if s.is_neutral[i] and s.identity[i] not in firsts:
+            firsts[s.identity[i]] = i
+    x = torch.as_tensor(np.asarray(store.vertices[sorted(firsts.values())]), dtype=torch.float32)
+    codes = run.model.encode(x).identity.double().numpy()
+    std, dirs = _pca_reference(codes)
+    st = run.stats["identity"]
+    np.testing.assert_allclose(st.std[:3], std[:3], rtol=1e-4)
+    for k in range(3):  # directions up to sign
+        assert abs(abs(float(st.directions[k] @ dirs[k])) - 1.0) < 1e-4
+
+
+def test_compute_edits_along_principal_directions(app, runs):
+    run = app.runs[0]
+    model = run.model
+    req = {"run": 0, "face": {"store": 0, "index": 7},
+           "edits": {"identity": [0.0, 1.5], "expression": [-1.0, 0.0, 0.5]}}
+    out = app.compute(req)
+    x = _store_face(runs["store"], 7)
+    with torch.no_grad():
+        codes = model.encode(torch.as_tensor(x[None], dtype=torch.float32))
+        ident, expr = codes.identity.double().numpy()[0], codes.expression.double().numpy()[0]
+        si, se = run.stats["identity"], run.stats["expression"]
+        ident = ident + 1.5 * si.std[1] * si.directions[1]
+        expr = expr - 1.0 * se.std[0] * se.directions[0] + 0.5 * se.std[2] * se.directions[2]
+        edited = codes.with_(identity=torch.as_tensor(ident[None], dtype=torch.float32),
+                             expression=torch.as_tensor(expr[None], dtype=torch.float32))
+        want = model.decode(edited).double().numpy()[0]
+        recon = model.reconstruct(torch.as_tensor(x[None], dtype=torch.float32)).double().numpy()[0]
+        want_id = model.identity_mesh(edited).double().numpy()[0]
+        want_ex = model.expression_mesh(edited).double().numpy()[0]
+    m = out["meshes"]
+    assert list(m) == ["input", "reconstruction", "edited", "identity", "expression"]
+    np.testing.assert_array_equal(m["input"], x)
+    np.testing.assert_allclose(m["edited"], want, atol=1e-3)
+    np.testing.assert_allclose(m["reconstruction"], recon, atol=1e-4)
+    np.testing.assert_allclose(m["identity"], want_id, atol=1e-3)
+    np.testing.assert_allclose(m["expression"], want_ex, atol=1e-3)
+    assert np.abs(m["edited"] - m["reconstruction"]).max() > 1.0  # the edit moved the face (mm)
+    err = np.array([np.sqrt(sum((m["reconstruction"][v, c] - x[v, c]) ** 2 for c in range(3)))
+                    for v in range(len(x))])
+    np.testing.assert_allclose(out["error"], err, atol=1e-9)
+    assert out["summary"]["e_avd"] == pytest.approx(err.mean())
+    assert out["colors"]["edited"].dtype == np.uint8 and out["colors"]["edited"].shape == (len(x), 3)
+    assert out["vmax"] >= max(out["error"].max(), out["change"].max())
+    # no edit: the edited face is the reconstruction
+    plain = app.compute({"run": 0, "face": {"store": 0, "index": 7}, "edits": {"identity": [0, 0]}})
+    np.testing.assert_array_equal(plain["meshes"]["edited"], plain["meshes"]["reconstruction"])
+
+
+def test_compute_transfer_and_intensity_match_the_apps(app, runs):
+    from facefactor.apps.transfer import transfer_expression
+
+    a, b = _store_face(runs["store"], 3), _store_face(runs["store"], 40)
+    out = app.compute({"run": 0, "face": {"store": 0, "index": 3}, "expression": {"store": 0, "index": 40},
+                       "intensity": 0.5})
+    want = transfer_expression(app.runs[0].model, a[None], b[None], intensity=0.5).double().numpy()[0]
+    np.testing.assert_allclose(out["meshes"]["edited"], want, atol=1e-4)
+    assert out["expression"].startswith("store#40 (")
+    neg = app.compute({"run": 0, "face": {"store": 0, "index": -1}})  # negative index from the end
+    assert neg["face"].startswith(f"store#{len(app.stores[0].store) - 1} (")
+
+
+def test_compute_refuses_what_a_model_cannot_do(app):
+    with pytest.raises(CapabilityError, match="does not disentangle"):
+        app.compute({"run": 1, "face": {"store": 0, "index": 0}, "expression": {"store": 0, "index": 1}})
+    with pytest.raises(CapabilityError, match="no expression code"):
+        app.compute({"run": 1, "face": {"store": 0, "index": 0}, "intensity": 0.5})
+    with pytest.raises(CapabilityError, match="no 'identity' code; its codes: latent"):
+        app.compute({"run": 1, "face": {"store": 0, "index": 0}, "edits": {"identity": [1.0]}})
+    out = app.compute({"run": 1, "face": {"store": 0, "index": 0}, "edits": {"latent": [1.0]}})
+    assert list(out["meshes"]) == ["input", "reconstruction", "edited"]
+
+
+@pytest.mark.parametrize("request_, match", [
+    ({"run": 5, "face": {"store": 0, "index": 0}}, "no run 5"),
+    ({"run": "0", "face": {"store": 0, "index": 0}}, "run: expected an integer"),
+    ({"run": 0, "face": {"store": 9, "index": 0}}, "no store 9"),
+    ({"run": 0, "face": {"store": 1, "index": 0}}, r"vertices, but model 'linear' has \d+ vertices"),
+    ({"run": 0, "face": {"store": 0, "index": 10**6}}, "out of range"),
+    ({"run": 0, "face": {"upload": "nope"}}, "unknown upload"),
+    ({"run": 0, "face": "store#0"}, "expected"),
+    ({"run": 0, "face": {"store": 0, "index": 0}, "intensity": "x"}, "intensity: expected a number"),
+    ({"run": 0, "face": {"store": 0, "index": 0}, "edits": {"identity": [0, 0, 0, 1]}}, "4 amounts, but the viewer offers 3 principal directions"),
+    ({"run": 0, "face": {"store": 0, "index": 0}, "edits": {"identity": 1}}, "list of amounts"),
+])
+def test_compute_bad_requests(app, request_, match):
+    with pytest.raises(ValueError, match=match):
+        app.compute(request_)
+
+
+def test_uploads_use_the_strict_readers(app, runs, tmp_path):
+    from facefactor.data import Store
+
+    st = Store.open(runs["store"])
+    x = _store_face(runs["store"], 12)
+    up = app.add_upload(0, "C:\\faces\\mine.OBJ", _obj_bytes(tmp_path, x, st.faces))
+    assert up["name"] == "mine.OBJ" and up["vertices"] == st.num_vertices
+    a = app.compute({"run": 0, "face": {"upload": up["token"]}, "edits": {"expression": [1.0]}})
+    b = app.compute({"run": 0, "face": {"store": 0, "index": 12}, "edits": {"expression": [1.0]}})
+    np.testing.assert_allclose(a["meshes"]["edited"], b["meshes"]["edited"], atol=1e-9)
+    assert a["face"] == "mine.OBJ"
+    other = Store.open(runs["other"])
+    wrong = _obj_bytes(tmp_path, np.asarray(other.vertices[0], np.float64), other.faces)
+    with pytest.raises(ValueError, match=rf"^other\.obj: {other.num_vertices} vertices, but model 'linear' has "
+                                         rf"{st.num_vertices} vertices"):
+        app.add_upload(0, "other.obj", wrong)
+    with pytest.raises(ValueError, match=r"^broken\.obj:1: "):
+        app.add_upload(0, "broken.obj", b"v 1.0 2.0\nf 1 2 3\n")
+    with pytest.raises(ValueError, match=r"expected an \.obj or \.ply mesh file, got suffix '\.stl'"):
+        app.add_upload(0, "x.stl", b"solid x\n")
+    with pytest.raises(ValueError, match="over the upload cap of 200000 bytes"):
+        app.add_upload(0, "big.obj", b"#" * 200_001)
+    assert not list(tmp_path.glob("facefactor-upload-*"))
+
+
+def test_download_writes_the_edited_mesh(app, runs, tmp_path):
+    from facefactor.io import read_mesh
+
+    req = {"run": 0, "face": {"store": 0, "index": 5}, "edits": {"identity": [2.0]}}
+    name, data = app.download(req)
+    assert name.endswith(".obj") and "/" not in name
+    (tmp_path / "d.obj").write_bytes(data)
+    mesh = read_mesh(tmp_path / "d.obj")
+    np.testing.assert_array_equal(mesh.vertices, app.compute(req)["meshes"]["edited"])
+    np.testing.assert_array_equal(mesh.faces, app.topology(0))
+
+
+# ---------------------------------------------------------------------------------------------
+# HTTP
+
+
+def _get(server, path, headers=None):
+    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=20)
+    conn.request("GET", path, headers=headers or {})
+    r = conn.getresponse()
+    body = r.read()
+    conn.close()
+    return r.status, r.getheader("Content-Type"), body
+
+
+def _post(server, path, body: bytes, content_type="application/json"):
+    req = urllib.request.Request(server.url.rstrip("/") + path, data=body, headers={"Content-Type": content_type})
+    try:
+        with urllib.request.urlopen(req, timeout=30) as r:
+            return r.status, r.headers, r.read()
+    except urllib.error.HTTPError as err:
+        return err.code, err.headers, err.read()
+
+
+def test_server_serves_the_page_and_api(server):
+    status, ctype, body = _get(server, "/")
+    assert status == 200 and ctype.startswith("text/html") and b'id="view"' in body
+    status, ctype, body = _get(server, "/vendor/three/three.module.js")
+    assert status == 200 and b"fake build/three.module.js" in body
+    status, ctype, body = _get(server, "/api/info")
+    assert status == 200 and ctype == "application/json" and len(json.loads(body)["runs"]) == 2
+    status, _, body = _get(server, "/api/topology?run=0")
+    doc = json.loads(body)
+    assert doc["faces"]["dtype"] == "u4" and doc["faces"]["shape"][1] == 3
+    assert json.loads(_get(server, "/api/topology?run=x")[2])["error"].startswith("run: expected an integer")
+    status, _, body = _post(server, "/api/compute", json.dumps({"run": 0, "face": {"store": 0, "index": 2}}).encode())
+    doc = json.loads(body)
+    assert status == 200 and set(doc["meshes"]) == {"input", "reconstruction", "edited", "identity", "expression"}
+    v = np.frombuffer(__import__("base64").b64decode(doc["meshes"]["input"]["b64"]), "<f4").reshape(-1, 3)
+    np.testing.assert_allclose(v, server.app.compute({"run": 0, "face": {"store": 0, "index": 2}})["meshes"]["input"],
+                               atol=1e-4)
+
+
+@pytest.mark.parametrize("path", [
+    "/static/../session.py", "/static/%2e%2e/session.py", "/static/..%2fsession.py", "/../../etc/passwd",
+    "/vendor/three/../package.json", "/vendor/three/../../three/package.json", "//etc/passwd",
+    "/static/viewer.js/../../__init__.py", "/static/", "/static", "/index.html/..", "/api/../static/viewer.js",
+    "/%2e%2e/%2e%2e/etc/passwd", "/static\\..\\session.py",
+])
+def test_server_path_traversal_is_404(server, runs, path):
+    status, ctype, body = _get(server, path)
+    assert status == 404 and ctype == "application/json"
+    assert json.loads(body)["error"].startswith("not found")
+    assert b"import" not in body and b"root:" not in body
+
+
+def test_server_serves_nothing_of_runs_or_stores(server, runs):
+    for p in (runs["linear"] / "model.json", runs["store"] / "meta.json", runs["linear"] / "config.json"):
+        status, _, body = _get(server, str(p))
+        assert status == 404 and b"format_version" not in body and b"num_vertices" not in body
+
+
+def test_server_refuses_foreign_host_headers(server):
+    status, _, body = _get(server, "/api/info", headers={"Host": "evil.example:80"})
+    assert status == 403 and "localhost" in json.loads(body)["error"]
+    assert _get(server, "/api/info", headers={"Host": f"localhost:{server.port}"})[0] == 200
+
+
+def test_server_upload_errors_are_messages(server, runs, tmp_path):
+    status, _, body = _post(server, "/api/upload?run=0&name=broken.obj", b"v 1 2 3\nf 1 2 9\n",
+                            "application/octet-stream")
+    msg = json.loads(body)["error"]
+    assert status == 400 and msg.startswith("broken.obj:2: ")
+    from facefactor.data import Store
+
+    other = Store.open(runs["other"])
+    data = _obj_bytes(tmp_path, np.asarray(other.vertices[0], np.float64), other.faces)
+    status, _, body = _post(server, "/api/upload?run=0&name=o.obj", data, "application/octet-stream")
+    assert status == 400 and f"{other.num_vertices} vertices, but model 'linear' has" in json.loads(body)["error"]
+    # a body over the cap is refused from its Content-Length, before it is sent
+    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=20)
+    conn.putrequest("POST", "/api/upload?run=0&name=big.obj")
+    conn.putheader("Content-Length", str(10**9))
+    conn.endheaders()
+    r = conn.getresponse()
+    assert r.status == 413 and "over the cap of 200000 bytes" in json.loads(r.read())["error"]
+    conn.close()
+    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=20)
+    conn.putrequest("POST", "/api/upload?run=0&name=x.obj")
+    conn.endheaders()  # no Content-Length
+    r = conn.getresponse()
+    assert r.status == 411
+    conn.close()
+    status, _, body = _post(server, "/api/compute", b"{not json")
+    assert status == 400 and "not valid JSON" in json.loads(body)["error"]
+    status, _, body = _post(server, "/api/compute", json.dumps({"run": 1, "face": {"store": 0, "index": 0},
+                                                                "expression": {"store": 0, "index": 1}}).encode())
+    assert status == 400 and "does not disentangle" in json.loads(body)["error"]
+    assert _get(server, "/api/info")[0] == 200  # still serving
+
+
+def test_server_download_is_an_obj_attachment(server, tmp_path):
+    from facefactor.io import read_mesh
+
+    req = {"run": 0, "face": {"store": 0, "index": 4}, "edits": {"expression": [0.0, -2.0]}}
+    status, headers, body = _post(server, "/api/download", json.dumps(req).encode())
+    assert status == 200 and headers["Content-Type"] == "model/obj"
+    assert headers["Content-Disposition"].startswith('attachment; filename="') and ".obj" in headers["Content-Disposition"]
+    (tmp_path / "d.obj").write_bytes(body)
+    np.testing.assert_array_equal(read_mesh(tmp_path / "d.obj").vertices, server.app.compute(req)["meshes"]["edited"])
+
+
+# ---------------------------------------------------------------------------------------------
+# Set-up and CLI
+
+
+def test_find_three_says_how_to_install(tmp_path, monkeypatch):
+    from facefactor.viz.viewer import find_three
+
+    monkeypatch.setenv("FACEFACTOR_THREE", str(tmp_path / "none"))
+    with pytest.raises(FileNotFoundError, match="three.js not found.*npm install --prefix .* three@0.187.0"):
+        find_three()
+
+
+def test_serve_cli(runs, fake_three, monkeypatch, capsys):
+    import argparse
+
+    from facefactor.cli.main import build_parser
+    from facefactor.cli.serve import build_server
+
+    args = build_parser().parse_args(["serve", str(runs["linear"]), "--store", str(runs["store"])])
+    assert (args.host, args.port, args.max_upload_mb) == ("127.0.0.1", 8765, 20.0)
+    monkeypatch.setenv("FACEFACTOR_THREE", str(fake_three))
+    ns = argparse.Namespace(**{**vars(args), "port": 0, "max_upload_mb": 0.5})
+    srv = build_server(ns)
+    try:
+        assert srv.loopback and srv.url.startswith("http://127.0.0.1:") and srv.app.max_upload_bytes == 2**19
+    finally:
+        srv.server_close()
+    assert main(["serve", str(runs["root"] / "nope")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("facefactor: error:") and "nope" in err and err.count("\n") == 1
+    with pytest.raises(SystemExit) as exc:
+        main(["serve", str(runs["linear"]), "--max-upload-mb", "0"])
+    assert exc.value.code == 2
+    assert "--max-upload-mb" in capsys.readouterr().err
+
+
+def test_three_version_matches_the_makefile():
+    import re
+
+    from facefactor.viz.viewer import THREE_VERSION
+
+    makefile = (Path(__file__).resolve().parents[2] / "Makefile").read_text()
+    assert re.search(r"^THREE_VERSION := (\S+)$", makefile, flags=re.M).group(1) == THREE_VERSION
+
+
+@pytest.fixture(scope="module")
+def parts_run(tmp_path_factory):
+    """A saved part-code toy model (no config.json) and a store of its faces."""
+    from facefactor.data import StoreWriter
+
+    root = tmp_path_factory.mktemp("viewer-parts")
+    v, faces = _NX * _NY, _grid_faces()
+    model = _ToyParts({"num_vertices": v, "num_faces": len(faces)})
+    rng = np.random.default_rng(3)
+    gx, gy = np.meshgrid(np.arange(_NX) * 10.0, np.arange(_NY) * 10.0, indexing="ij")
+    model.mean.copy_(torch.as_tensor(np.stack([gx.ravel(), gy.ravel(), np.zeros(v)], 1)))
+    model.basis.copy_(torch.as_tensor(np.linalg.qr(rng.normal(size=(3 * v, 6)))[0]))
+    model.faces_buf.copy_(torch.as_tensor(faces))
+    run = model.save(root / "run")
+    with StoreWriter(root / "store", name="toy", faces=faces, num_vertices=v) as w:
+        for i in range(4):
+            ident = rng.normal(scale=5.0, size=2)
+            for e in range(3):
+                c = np.concatenate([ident, rng.normal(scale=3.0, size=2) * (e > 0), rng.normal(scale=2.0, size=2)])
+                w.add(model._mesh(torch.as_tensor(c[None]))[0].numpy(), identity=f"id{i}", expression=f"e{e}",
+                      is_neutral=e == 0)
+        w.add_split("default", train=np.arange(3, 12), test=np.arange(3))
+    return {"run": run, "store": root / "store", "model": model}
+
+
+def test_part_codes_get_sliders(parts_run):
+    from facefactor.viz.viewer import ViewerApp
+
+    app = ViewerApp([parts_run["run"]], [parts_run["store"]])
+    run = app.runs[0]
+    assert run.factors == ["identity", "expression", "nose"]
+    factors = {f["name"]: f for f in app.info()["runs"][0]["factors"]}
+    assert factors["nose"]["directions"] == 2
+    # no config.json: the directions come from the viewer's store
+    assert all(str(parts_run["store"]) in f["source"] for f in factors.values())
+    base = app.compute({"run": 0, "face": {"store": 0, "index": 4}})
+    out = app.compute({"run": 0, "face": {"store": 0, "index": 4}, "edits": {"nose": [0.0, -1.5]}})
+    st = run.stats["nose"]
+    step = np.concatenate([np.zeros(4), -1.5 * st.std[1] * st.directions[1]])
+    want = base["meshes"]["edited"] + (parts_run["model"].basis.numpy() @ step).reshape(-1, 3)
+    np.testing.assert_allclose(out["meshes"]["edited"], want, atol=1e-9)
+    # a nose edit leaves the identity and expression meshes as they were
+    np.testing.assert_allclose(out["meshes"]["identity"], base["meshes"]["identity"], atol=1e-9)
+    np.testing.assert_allclose(out["meshes"]["expression"], base["meshes"]["expression"], atol=1e-9)
+
+
+def test_no_statistics_means_no_sliders_and_a_reason(parts_run, tmp_path):
+    from facefactor.viz.viewer import ViewerApp
+
+    app = ViewerApp([parts_run["run"]])  # no store, no config.json
+    info = app.info()["runs"][0]
+    assert all(f["directions"] == 0 and "config.json" in f["why"] for f in info["factors"])
+    face = _upload_face(app, parts_run, tmp_path)
+    assert app.compute({"run": 0, "face": face, "edits": {"nose": [0.0]}})["face"] == "toy.obj"
+    with pytest.raises(ValueError, match="nose: no principal directions"):
+        app.compute({"run": 0, "face": face, "edits": {"nose": [1.0]}})
+
+
+def _upload_face(app, parts_run, tmp_path):
+    from facefactor.data import Store
+
+    st = Store.open(parts_run["store"])
+    data = _obj_bytes(tmp_path, np.asarray(st.vertices[2], np.float64), st.faces)
+    return {"upload": app.add_upload(0, "toy.obj", data)["token"]}
