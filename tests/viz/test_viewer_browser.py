@@ -80,6 +80,12 @@ def _download(page, tmp_path: Path, name: str) -> np.ndarray:
     return read_mesh(path).vertices
 
 
+def _same_mesh(got: np.ndarray, want: np.ndarray) -> None:
+    """The downloaded OBJ equals the server's mesh up to float32 rounding (1e-5 mm): the server's
+    own recomputation may differ in the last bit with the thread count."""
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
+
+
 def _wait_computed(page, n: int) -> None:
     page.wait_for_function(f"window.facefactorViewer.computed >= {n} && !window.facefactorViewer.busy",
                            timeout=30_000)
@@ -126,7 +132,7 @@ def test_viewer_in_headless_chromium(served, tmp_path):
             assert "store#17 (" in page.inner_text("#label-input")
             before = _download(page, tmp_path, "before.obj")
             req = {"run": 0, "face": {"store": 0, "index": 17}}
-            np.testing.assert_array_equal(before, app.compute(req)["meshes"]["edited"])
+            _same_mesh(before, app.compute(req)["meshes"]["edited"])
 
             # move the identity pc1 slider to its end with the keyboard, as a user would
             n = page.evaluate("window.facefactorViewer.computed")
@@ -138,7 +144,7 @@ def test_viewer_in_headless_chromium(served, tmp_path):
             after = _download(page, tmp_path, "after.obj")
             assert np.linalg.norm(after - before, axis=1).max() > 1.0  # the mesh changed (mm)
             want = app.compute({**req, "edits": {"identity": [3.0, 0.0, 0.0]}})["meshes"]["edited"]
-            np.testing.assert_array_equal(after, want)
+            _same_mesh(after, want)
 
             # the heatmap
             page.check("#heatmap")
@@ -168,7 +174,7 @@ def test_viewer_in_headless_chromium(served, tmp_path):
             assert f"{other.num_vertices} vertices, but model 'linear' has {app.runs[0].model.num_vertices}" in msg
             page.screenshot(path=str(tmp_path / "viewer-error.png"))
             assert "store#17 (" in page.inner_text("#label-input")
-            np.testing.assert_array_equal(_download(page, tmp_path, "still.obj"), want)
+            _same_mesh(_download(page, tmp_path, "still.obj"), want)
 
             # a good upload replaces the face
             x = np.asarray(Store.open(served["store"]).vertices[3], np.float64)
@@ -199,7 +205,7 @@ def test_viewer_in_headless_chromium(served, tmp_path):
             got = _download(page, tmp_path, "transfer.obj")
             want = app.compute({"run": 0, "face": {"store": 0, "index": 17}, "expression": {"store": 0, "index": 30},
                                 "intensity": 0.5})["meshes"]["edited"]
-            np.testing.assert_array_equal(got, want)
+            _same_mesh(got, want)
 
             # another run: PCA has one code, no transfer and no intensity
             n = page.evaluate("window.facefactorViewer.computed")
@@ -217,7 +223,7 @@ def test_viewer_in_headless_chromium(served, tmp_path):
             got = _download(page, tmp_path, "pca.obj")
             want = app.compute({"run": 1, "face": {"store": 0, "index": 0},
                                 "edits": {"latent": [0.0, -3.0, 0.0]}})["meshes"]["edited"]
-            np.testing.assert_array_equal(got, want)
+            _same_mesh(got, want)
             assert errors == []
         finally:
             browser.close()
