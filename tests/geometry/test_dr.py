@@ -211,9 +211,6 @@ def test_bad_input(sphere_mesh):
         DRSolver(ref, faces, inverse="exact")
     with pytest.raises(TypeError, match="torch.Tensor"):
         dr_to_vertices_torch(solver, np.zeros((1, 162, 9)))
-    two = np.vstack([ref, ref + 5.0])
-    with pytest.raises(ValueError, match="2 connected components"):
-        DRSolver(two, np.vstack([faces, faces + 162]))
     with pytest.raises(ValueError, match="isolated vertices"):
         DRSolver(np.vstack([ref, [[9.0, 9, 9]]]), faces)
 
@@ -243,3 +240,46 @@ def test_dense_backends_match_the_sparse_solve(backend, tol):
     np.testing.assert_allclose(dense.vertices(feats), sparse.vertices(feats), atol=tol)
     with pytest.raises(ValueError, match="expected backend one of"):
         DRSolver(ref, faces, backend="gpu")
+
+
+def test_several_components_round_trip_and_keep_their_offsets(sphere_mesh):
+    """A mesh of three spheres (a face and two eyeballs): each component rotates and deforms with
+    its features and sits at its reference offset from the whole mesh's centroid."""
+    import torch
+    from scipy.spatial.transform import Rotation
+
+    ref1, f1 = sphere_mesh
+    n1 = len(ref1)
+    ref = np.vstack([ref1 * 10.0, ref1 * 2.0 + [12.0, 4.0, 0.0], ref1 * 2.0 + [-12.0, 4.0, 0.0]])
+    faces = np.vstack([f1, f1 + n1, f1 + 2 * n1])
+    solver = DRSolver(ref, faces)
+    assert solver.poisson.num_components == 3
+    rot = Rotation.from_rotvec([0.3, -0.2, 0.1]).as_matrix()
+    deformed = ref.copy()
+    deformed[:n1] = ref[:n1] * [1.1, 0.9, 1.0]  # the "face" squashed in place
+    for k in (1, 2):  # each "eyeball" rotated about its own centre (centre unchanged)
+        sl = slice(k * n1, (k + 1) * n1)
+        c = ref[sl].mean(0)
+        deformed[sl] = (ref[sl] - c) @ rot.T + c
+    feats = solver.features(deformed)
+    back = solver.vertices(feats)
+    # (the default inverse is a regularised least squares, not exact; gao_weight=0 is exact on
+    # irregular meshes but ill-posed on a regular icosphere, so it is not used here)
+    np.testing.assert_allclose(back, deformed, atol=0.05)
+    for k in range(3):  # every component's centroid where the reference puts it
+        sl = slice(k * n1, (k + 1) * n1)
+        np.testing.assert_allclose(back[sl].mean(0), ref[sl].mean(0), atol=1e-9)
+    # the torch inverse agrees with numpy, and gradients flow
+    ft = torch.tensor(feats[None], dtype=torch.float64, requires_grad=True)
+    out = dr_to_vertices_torch(solver, ft)
+    np.testing.assert_allclose(out.detach().numpy()[0], back, atol=1e-9)
+    out.square().sum().backward()
+    assert torch.isfinite(ft.grad).all()
+    # large rotations of one component: branches stay consistent within each component
+    big = ref.copy()
+    sl = slice(n1, 2 * n1)
+    c = ref[sl].mean(0)
+    big[sl] = (ref[sl] - c) @ Rotation.from_rotvec([0.0, 0.0, 3.0]).as_matrix().T + c
+    np.testing.assert_allclose(solver.vertices(solver.features(big)), big, atol=0.05)
+    # the rotation moved that component by centimetres, so the round trip above is not trivial
+    assert np.abs(big - ref).max() > 3.0

@@ -399,7 +399,7 @@ def test_cli_train(store, tmp_path) -> None:
 
 
 def test_procedural_store(tmp_path) -> None:
-    """The procedural face (eyes are separate components): coordinates train; DR says why it cannot."""
+    """The procedural face (eyes are separate components): both representations train."""
     try:
         from facefactor.data.synth import SynthConfig, synthesize
 
@@ -415,8 +415,10 @@ def test_procedural_store(tmp_path) -> None:
     with torch.no_grad():
         codes = model.encode(v)
         assert model.decode(codes).shape == v.shape and torch.isfinite(model.expression_mesh(codes)).all()
-    with pytest.raises(ValueError, match="connected components"):
-        prepare_training_data(st, train, _tiny(augment=0))
+    # the DR representation works there too (the eyeballs are separate components)
+    dr_model = DRVAE.train_model(st, train, _tiny(epochs=1, augment=0), tmp_path / "run-dr")
+    with torch.no_grad():
+        assert torch.isfinite(dr_model.decode(dr_model.encode(v))).all()
 
 
 def test_resume_restores_finished_phases(trained, store) -> None:

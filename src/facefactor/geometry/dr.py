@@ -26,7 +26,11 @@ multi-right-hand-side solve). Two formulations (:class:`PoissonSolver`):
 
 The system is singular (translations): vertex 0 is pinned during the solve and the result is
 translated so that its centroid (the plain vertex mean) equals the reference's centroid, or a
-given ``centroid``: DR features do not encode translation.
+given ``centroid``: DR features do not encode translation. A mesh of several connected
+components (a face with separate eyeballs) has one translation per component that the features
+cannot see: one vertex per component is pinned, and each component's centroid is put at its
+offset from the whole mesh's centroid in the reference (so eyeballs rotate and deform with their
+features but stay where the reference has them relative to the face).
 
 Rotation branches: ``log`` returns angles in [0, pi], so a vertex rotated by a little more than
 pi gets a flipped axis and an angle just under pi, unlike its neighbours. As Gao et al. do, the
@@ -130,8 +134,7 @@ class PoissonSolver:
             inverse, built from the sparse factor: V^2 memory, one BLAS product per solve).
 
     Raises:
-        ValueError: if the mesh is not connected, the method is unknown or the system is
-            singular.
+        ValueError: if the method is unknown or the system is singular.
     """
 
     def __init__(self, ref_verts, faces, *, weights: str = "cotangent_clamped",
@@ -155,7 +158,7 @@ class PoissonSolver:
             raise ValueError(f"expected gao_weight >= 0, got {gao_weight}")
         self.gao_weight = float(gao_weight)
         e, w = edge_weights(ref, f, weights)
-        self._check_connected(e, n)
+        self._components(e, n)
         lap, rhs = self._gao_system(ref, e, w, n)
         if method == "consistent":
             if gradients is None:
@@ -169,13 +172,15 @@ class PoissonSolver:
         self.system_matrix = lap.tocsr()
         self._rhs = rhs.tocsr()
         self._rhs.sum_duplicates()
-        reduced = self.system_matrix[1:, 1:].tocsc()
+        free = self._free
+        reduced = self.system_matrix[free][:, free].tocsc()
         self._lu = splu(reduced, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                         options={"SymmetricMode": True})
         # the compiled multi-right-hand-side triangular solves with the same factor (3-5x faster
         # than SuperLU's own solve for a batch's 3B columns; identical to rounding)
         self._csolve = _kernels.lu_solve(self._lu) if _kernels.AVAILABLE else None
-        probe = self._lu.solve(np.ones(n - 1))
+        m = n - self.num_components
+        probe = self._lu.solve(np.ones(m))
         if not np.isfinite(probe).all():
             raise ValueError("the reference's gradient system is singular")
         self._inverse = None
@@ -184,23 +189,34 @@ class PoissonSolver:
             # factor: a solve is then one dense matrix product (BLAS, all cores). Memory V^2
             # (180 MB in float32 at V = 6,706); float32 adds ~5e-4 mm to a face's positions.
             dtype = np.float32 if backend == "dense32" else np.float64
-            inv = np.empty((n - 1, n - 1), dtype=dtype)
+            inv = np.empty((m, m), dtype=dtype)
             eye_block = 256
-            for c0 in range(0, n - 1, eye_block):
-                c1 = min(c0 + eye_block, n - 1)
-                e = np.zeros((n - 1, c1 - c0))
+            for c0 in range(0, m, eye_block):
+                c1 = min(c0 + eye_block, m)
+                e = np.zeros((m, c1 - c0))
                 e[np.arange(c0, c1), np.arange(c1 - c0)] = 1.0
                 inv[:, c0:c1] = self._lu.solve(e)
             self._inverse = inv
 
-    @staticmethod
-    def _check_connected(e: np.ndarray, n: int) -> None:
-        ncomp, _ = sp.csgraph.connected_components(
+    def _components(self, e: np.ndarray, n: int) -> None:
+        """Connected components: one pinned vertex each (its lowest index), and what
+        :meth:`_finish` needs to place each component (features carry no translation)."""
+        ncomp, labels = sp.csgraph.connected_components(
             sp.csr_matrix((np.ones(e.shape[1]), (e[0], e[1])), shape=(n, n)), directed=False)
-        if ncomp != 1:
-            raise ValueError(
-                f"the mesh has {ncomp} connected components (or isolated vertices): the solve "
-                "fixes one translation, so it needs a connected mesh")
+        self.num_components = int(ncomp)
+        self.component_labels = labels
+        if ncomp == 1:
+            self._free = slice(1, None)  # vertex 0 pinned; a view, no copies in the solves
+            self._comp_mean = None
+            self._comp_offset = None
+            return
+        pins = np.unique(labels, return_index=True)[1]
+        self._free = np.setdiff1d(np.arange(n), pins)
+        size = np.bincount(labels, minlength=ncomp).astype(np.float64)
+        # (ncomp, V) averaging operator over each component's vertices
+        self._comp_mean = sp.csr_matrix((1.0 / size[labels], (labels, np.arange(n))), shape=(ncomp, n))
+        ref_means = self._comp_mean @ self.ref_verts  # (ncomp, 3)
+        self._comp_offset = ref_means - self.centroid  # each component's place relative to the whole
 
     @staticmethod
     def _gao_system(ref, e, w, n):
@@ -259,15 +275,19 @@ class PoissonSolver:
         """
         out = np.zeros_like(rhs)
         k = rhs.shape[1]
+        free = self._free
         if self._inverse is not None:
-            out[1:] = self._inverse @ rhs[1:].astype(self._inverse.dtype, copy=False)
+            out[free] = self._inverse @ rhs[free].astype(self._inverse.dtype, copy=False)
             return out
         if self._csolve is not None:
-            out[1:] = self._csolve(np.ascontiguousarray(rhs[1:], dtype=np.float64))
+            out[free] = self._csolve(np.ascontiguousarray(rhs[free], dtype=np.float64))
             return out
+        sub = rhs[free]
+        res = np.empty_like(sub)
         for c0 in range(0, k, _RHS_CHUNK):  # SuperLU is fastest with a few columns at a time
             c1 = min(c0 + _RHS_CHUNK, k)
-            out[1:, c0:c1] = self._lu.solve(np.asfortranarray(rhs[1:, c0:c1]))
+            res[:, c0:c1] = self._lu.solve(np.asfortranarray(sub[:, c0:c1]))
+        out[free] = res
         return out
 
     def rhs_matrix(self) -> sp.csr_matrix:
@@ -285,9 +305,15 @@ class PoissonSolver:
         return out.reshape(3 * n, 3 * b)
 
     def _finish(self, x: np.ndarray, b: int, centroid) -> np.ndarray:
-        """(V, 3B) pinned solution -> (B, V, 3) with the centroid fixed."""
+        """(V, 3B) pinned solution -> (B, V, 3) with the centroid fixed (and, for a mesh of
+        several components, each component's centroid at its reference offset from it)."""
         p = x.reshape(self.num_vertices, b, 3).transpose(1, 0, 2)
-        p = p - p.mean(axis=1, keepdims=True)
+        if self._comp_mean is None:
+            p = p - p.mean(axis=1, keepdims=True)
+        else:
+            means = (self._comp_mean @ x).reshape(self.num_components, b, 3).transpose(1, 0, 2)
+            lab = self.component_labels
+            p = p - means[:, lab] + self._comp_offset[lab][None]
         if centroid is None:
             c = self.centroid[None, None]
         else:
@@ -350,7 +376,8 @@ class DRSolver:
             product per batch: the fast choice for training loops on one reference).
 
     Raises:
-        ValueError: for isolated vertices, a disconnected mesh or degenerate one-rings.
+        ValueError: for isolated vertices or degenerate one-rings (a mesh of several connected
+            components is fine: see the module docstring).
 
     Example::
 
@@ -441,21 +468,31 @@ class DRSolver:
         return np.ascontiguousarray(out.reshape(n, b, 9).transpose(1, 0, 2))
 
     def _bfs_levels(self):
+        """Breadth-first levels ``[(kids, parents), ...]`` from a central root of every
+        connected component (depth 1 first), and the roots."""
         if self._bfs is None:
             n = self.num_vertices
             e = self.gradients.edges
             adj = sp.csr_matrix((np.ones(2 * e.shape[1]), (np.r_[e[0], e[1]], np.r_[e[1], e[0]])),
                                 shape=(n, n))
-            root = int(np.argmin(np.linalg.norm(self.ref_verts - self.ref_verts.mean(0), axis=1)))
-            order, pred = sp.csgraph.breadth_first_order(adj, root, directed=False)
+            labels = self.poisson.component_labels
             depth = np.zeros(n, dtype=np.int64)
-            for v in order[1:]:
-                depth[v] = depth[pred[v]] + 1
+            parent = np.full(n, -1, dtype=np.int64)
+            roots = []
+            for c in range(self.poisson.num_components):
+                idx = np.flatnonzero(labels == c)
+                pts = self.ref_verts[idx]
+                root = int(idx[np.argmin(np.linalg.norm(pts - pts.mean(0), axis=1))])
+                roots.append(root)
+                order, pred = sp.csgraph.breadth_first_order(adj, root, directed=False)
+                for v in order[1:]:
+                    depth[v] = depth[pred[v]] + 1
+                parent[order[1:]] = pred[order[1:]]
             levels = []
-            for d in range(1, int(depth.max()) + 1 if n > 1 else 1):
+            for d in range(1, int(depth.max()) + 1):
                 kids = np.flatnonzero(depth == d)
-                levels.append((kids, pred[kids]))
-            self._bfs = (root, levels)
+                levels.append((kids, parent[kids]))
+            self._bfs = (roots, levels)
         return self._bfs
 
     def _make_consistent(self, feats: np.ndarray, *, copy: bool = True) -> np.ndarray:
@@ -469,6 +506,8 @@ class DRSolver:
             feats = np.array(feats, dtype=np.float64, order="C")
         _, levels = self._bfs_levels()
         if _kernels.AVAILABLE:
+            if self._bfs_flat is None and not levels:
+                return feats  # every component a single vertex: nothing to walk
             if self._bfs_flat is None:
                 self._bfs_flat = (
                     np.ascontiguousarray(np.concatenate([k for k, _ in levels]), dtype=np.int64),
@@ -549,6 +588,14 @@ class DRSolver:
                 "faces": torch.as_tensor(self.faces, device=device),
                 "centroid": torch.as_tensor(self.poisson.centroid, dtype=dtype, device=device),
             }
+            ps = self.poisson
+            if ps.num_components > 1:
+                lab = ps.component_labels
+                self._torch_cache[key].update(
+                    labels=torch.as_tensor(lab, dtype=torch.long, device=device),
+                    sizes=torch.as_tensor(np.bincount(lab, minlength=ps.num_components), dtype=dtype,
+                                          device=device),
+                    offset=torch.as_tensor(ps._comp_offset, dtype=dtype, device=device))
         return self._torch_cache[key]
 
 
@@ -666,7 +713,12 @@ def dr_to_vertices_torch(solver: DRSolver, feats, centroid=None):
     rhs = torch.sparse.mm(buf["rhs"], stacked)  # (V, 3B)
     x = _solve_function().apply(rhs, solver.poisson)
     p = x.reshape(n, b, 3).permute(1, 0, 2)
-    p = p - p.mean(dim=1, keepdim=True)
+    if "labels" in buf:  # several components: each at its reference offset (PoissonSolver._finish)
+        lab = buf["labels"]
+        sums = torch.zeros(b, len(buf["sizes"]), 3, dtype=p.dtype, device=p.device).index_add(1, lab, p)
+        p = p - (sums / buf["sizes"][None, :, None])[:, lab] + buf["offset"][lab][None]
+    else:
+        p = p - p.mean(dim=1, keepdim=True)
     c = buf["centroid"] if centroid is None else torch.as_tensor(centroid).to(p)
     if c.ndim == 1:
         c = c[None]
