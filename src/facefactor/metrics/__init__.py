@@ -12,6 +12,7 @@
 Inputs are numpy arrays or torch tensors, computed in float64, in millimetres.
 """
 
+from facefactor.metrics.clusters import silhouette_samples, silhouette_score
 from facefactor.metrics.curves import (
     LinearModelFit,
     ModelCurves,
@@ -71,6 +72,8 @@ from facefactor.metrics.surface import (
 )
 
 __all__ = [
+    "silhouette_samples",
+    "silhouette_score",
     # reconstruction
     "average_vertex_distance",
     "edge_difference_deviation",

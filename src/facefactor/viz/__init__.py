@@ -15,8 +15,11 @@ from .render import (
     text_size,
     view_rotation,
 )
+from .tsne import tsne, tsne_affinities
 
 __all__ = [
+    "tsne",
+    "tsne_affinities",
     "COLORMAPS",
     "PART_PALETTE",
     "VIEWS",
