@@ -161,36 +161,47 @@ def add_ratios(rows: list[dict[str, Any]], base: dict[str, Any]) -> None:
 
 
 # -- experiments -------------------------------------------------------------------------------
-def experiment_table1(prof: dict[str, Any], work: Path) -> tuple[list[dict[str, Any]], str, dict[str, Any]]:
+def experiment_table1(prof: dict[str, Any], work: Path, variants: list[str] | None = None,
+                      extra: list[str] | None = None,
+                      skip_coma: bool = False) -> tuple[list[dict[str, Any]], str, dict[str, Any]]:
     store = ensure_store(work, "fw", prof["fw"])
     li, le = latent_caps(store)
     rows = []
-    for name, method, yaml_path, overrides in (
-            ("bilinear", "bilinear", None, [f"latent_id={li}", f"latent_exp={le}"]),
-            ("linear", "linear", None, [f"latent_id={li}", f"latent_exp={le}"]),
-            ("CoMA AE (75)", "coma", "configs/coma.yaml", ["latent=75", *prof["coma_model"]])):
+    baselines = [("bilinear", "bilinear", None, [f"latent_id={li}", f"latent_exp={le}"]),
+                 ("linear", "linear", None, [f"latent_id={li}", f"latent_exp={le}"])]
+    if not skip_coma:
+        baselines.append(("CoMA AE (75)", "coma", "configs/coma.yaml", ["latent=75", *prof["coma_model"]]))
+    for name, method, yaml_path, overrides in baselines:
         model, summary = ensure_run(work, store, method, yaml_path, overrides)
         rows.append(metrics_row(name, evaluate_run(model, store), summary))
-    for name, overrides in DR_VARIANTS.items():
+    n_base = len(rows)
+    for name in variants or list(DR_VARIANTS):
         model, summary = ensure_run(work, store, "dr-vae", prof["dr_vae"],
-                                    [f"latent_id={li}", f"latent_exp={le}", *overrides])
+                                    [f"latent_id={li}", f"latent_exp={le}", *DR_VARIANTS[name], *(extra or [])])
         rows.append(metrics_row(name, evaluate_run(model, store), summary))
     add_ratios(rows, rows[0])
     by = {r["model"]: r for r in rows}
 
-    def beats(a: str, b: str, key: str = "e_avd_mean") -> bool:
+    def beats(a: str, b: str, key: str = "e_avd_mean") -> bool | None:
+        if a not in by or b not in by:
+            return None  # that variant was not run
         return by[a][key] < by[b][key]
 
-    full = by["dr-vae"]
+    def both(x: bool | None, y: bool | None) -> bool | None:
+        return None if x is None and y is None else bool((x is None or x) and (y is None or y))
+
+    full = by.get("dr-vae")
     checks = {
-        "dr_beats_euclidean_e_avd": (beats("dr-vae", "dr-vae w/o DR")
-                                     and beats("dr-vae w/o fusion", "dr-vae w/o DR & fusion")),
-        "fusion_beats_additive_e_avd": (beats("dr-vae", "dr-vae w/o fusion")
-                                        and beats("dr-vae w/o DR", "dr-vae w/o DR & fusion")),
+        "dr_beats_euclidean_e_avd": both(beats("dr-vae", "dr-vae w/o DR"),
+                                         beats("dr-vae w/o fusion", "dr-vae w/o DR & fusion")),
+        "fusion_beats_additive_e_avd": both(beats("dr-vae", "dr-vae w/o fusion"),
+                                            beats("dr-vae w/o DR", "dr-vae w/o DR & fusion")),
         "fusion_beats_additive_e_exp": beats("dr-vae", "dr-vae w/o fusion", "e_exp_mean"),
-        "paper_ratios_reached": {k: (full[f"{k}_ratio"] is not None and full[f"{k}_ratio"] <= v)
-                                 for k, v in ISSUE_TARGETS.items()},
-        "best_e_avd_ratio": min(r["e_avd_ratio"] for r in rows[3:]),
+        "paper_ratios_reached": None if full is None else {
+            k: (full[f"{k}_ratio"] is not None and full[f"{k}_ratio"] <= v) for k, v in ISSUE_TARGETS.items()},
+        "best_e_avd_ratio": min((r["e_avd_ratio"] for r in rows[n_base:]), default=None),
+        "variants_run": variants or list(DR_VARIANTS),
+        "extra_overrides": extra or [],
     }
     notes = (f"fw preset store {Path(store.path).name}, {len(store.split('default').train)} train / "
              f"{len(store.split('default').test)} test samples, latents {li}/{le}. Ratios are to the bilinear "
@@ -347,6 +358,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--estimate", action="store_true", help="predict training times only")
     parser.add_argument("--timing", action="store_true", help="time one branch at 2,025 vertices only")
     parser.add_argument("--no-save", action="store_true", help="do not write bench/results")
+    parser.add_argument("--variants", default=None,
+                        help="experiment 1: comma-separated DR-VAE variants (default all: " + ", ".join(DR_VARIANTS) + ")")
+    parser.add_argument("--dr-overrides", nargs="*", default=[],
+                        help="experiment 1: extra key=value for every DR-VAE run (e.g. epochs=4)")
+    parser.add_argument("--skip-coma", action="store_true", help="experiment 1: leave the CoMA AE row out")
+    parser.add_argument("--tag", default=None, help="suffix of the result name (default: the profile)")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -362,11 +379,17 @@ def main(argv: list[str] | None = None) -> int:
         unknown = chosen - {1, 2, 3, 4}
         if unknown:
             parser.error(f"unknown experiments {sorted(unknown)}; expected 1, 2, 3, 4")
-        table = {1: ("table1", lambda: experiment_table1(prof, work)),
+        variants = None
+        if args.variants:
+            variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+            bad = [v for v in variants if v not in DR_VARIANTS]
+            if bad:
+                parser.error(f"unknown variants {bad}; expected some of {', '.join(DR_VARIANTS)}")
+        table = {1: ("table1", lambda: experiment_table1(prof, work, variants, args.dr_overrides, args.skip_coma)),
                  2: ("table3", lambda: experiment_table3(prof, work)),
                  3: ("coma_extrapolation", lambda: experiment_coma(prof, work, args.folds or prof["folds"])),
                  4: ("latent_sizes", lambda: experiment_latents(prof, work))}
-        jobs += [(f"dr_vae_{table[k][0]}_{args.profile}", table[k][1]) for k in sorted(chosen)]
+        jobs += [(f"dr_vae_{table[k][0]}_{args.tag or args.profile}", table[k][1]) for k in sorted(chosen)]
     for name, fn in jobs:
         t0 = time.perf_counter()
         rows, notes, params = fn()
