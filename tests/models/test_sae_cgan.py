@@ -52,7 +52,7 @@ def run_au(store_path, tmp_path_factory) -> Path:
     from facefactor.train.run import train_run
 
     return train_run("sae-cgan", store_path, tmp_path_factory.mktemp("sae_cgan") / "run_au", config_yaml=TINY,
-                     overrides=["condition=au", "z_id=gaussian", "epochs=10", "gan_epochs=20"])
+                     overrides=["condition=au", "z_id=gaussian", "gan_epochs=20"])
 
 
 def _log(path: Path) -> list[dict[str, str]]:
@@ -112,6 +112,17 @@ def test_gan_losses_match_naive_log_likelihoods():
                                                          + ce(fake[2][i].tolist(), int(exc[i])))
     assert float(discriminator_loss(real, fake, idc, exc, 0.7)) == pytest.approx(d_ref / 3, rel=1e-5)
     assert float(generator_loss(fake, idc, exc, 0.7)) == pytest.approx(g_ref / 3, rel=1e-5)
+    # AU targets: mean squared errors weighted by au_weight, the identity terms by class_weight
+    au = torch.randn(3, 2, generator=g)
+    d_ref, g_ref = 0.0, 0.0
+    for i in range(3):
+        se_r = sum((float(real[2][i][j]) - float(au[i][j])) ** 2 for j in range(2)) / 2
+        se_f = sum((float(fake[2][i][j]) - float(au[i][j])) ** 2 for j in range(2)) / 2
+        d_ref += nll_sig(float(real[0][i]), 1) + nll_sig(float(fake[0][i]), 0) + 2.5 * (se_r + se_f)
+        d_ref += 0.7 * (ce(real[1][i].tolist(), int(idc[i])) + ce(fake[1][i].tolist(), int(idc[i])))
+        g_ref += nll_sig(float(fake[0][i]), 1) + 0.7 * ce(fake[1][i].tolist(), int(idc[i])) + 2.5 * se_f
+    assert float(discriminator_loss(real, fake, idc, au, 0.7, au_weight=2.5)) == pytest.approx(d_ref / 3, rel=1e-5)
+    assert float(generator_loss(fake, idc, au, 0.7, au_weight=2.5)) == pytest.approx(g_ref / 3, rel=1e-5)
 
 
 def test_config_rejects_bad_switches():
@@ -274,6 +285,60 @@ def test_action_unit_condition_and_gaussian_identities(run_au, store_path):
     k = model.expression_names.index("HA")
     np.testing.assert_allclose(model.au_class_mean[k].numpy(),
                                labels[all_rows[exp_names[all_rows] == "HA"]].mean(0), rtol=1e-5, atol=1e-6)
+
+
+def test_au_standardisation_buffers_saved_and_legacy_load(run_au, store_path, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    model = load_model(run_au)
+    store = Store.open(store_path)
+    labels = np.asarray(store.labels("au"), dtype=np.float64)[_train_rows(store, model)]
+    k = len(model.au_columns)
+    mean = [sum(labels[:, j]) / len(labels) for j in range(k)]
+    std = [math.sqrt(sum((x - mean[j]) ** 2 for x in labels[:, j]) / len(labels)) for j in range(k)]
+    std = [s if s > 1e-6 else 1.0 for s in std]  # a column constant in training: std 1
+    np.testing.assert_allclose(model.au_mean.numpy(), mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(model.au_std.numpy(), std, rtol=1e-5, atol=1e-6)
+    assert 1.0 in std and min(std) < 0.5  # the store has unused columns and sparse used ones
+    # a model saved before the buffers existed loads unstandardised (mean 0, std 1), as it was trained
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(run_au, old, ignore=shutil.ignore_patterns("sae", "gan"))
+    state = load_file(str(old / "model.safetensors"))
+    save_file({n: t for n, t in state.items() if n not in ("au_mean", "au_std")}, str(old / "model.safetensors"))
+    legacy = load_model(old)
+    assert torch.equal(legacy.au_mean, torch.zeros(k)) and torch.equal(legacy.au_std, torch.ones(k))
+    assert torch.equal(legacy.gen_exp.out.weight, model.gen_exp.out.weight)
+
+
+def test_generator_follows_the_action_units(run_au, store_path):
+    """With the true AU vectors of the training samples, the generated face moves from the one
+    generated for zero AUs (the neutral's vector) by a clear part of how far the true face moves
+    from its neutral: before the AU standardisation it moved by < 1% of it (0.007 of 1.17 mm)."""
+    model = load_model(run_au)
+    store = Store.open(store_path)
+    ident = np.asarray(store.samples.identity).astype(str)
+    neutral = np.asarray(store.samples.is_neutral, dtype=bool)
+    rows = np.flatnonzero(np.isin(ident, model.identity_names) & ~neutral)
+    neu_rows = np.array([int(store.neutral_index(i)) for i in ident[rows]])
+    verts = np.asarray(store.vertices, dtype=np.float32)
+    true = np.linalg.norm(verts[rows] - verts[neu_rows], axis=-1).mean()
+    au = torch.as_tensor(np.asarray(store.labels("au"), dtype=np.float32)[rows])
+    zero = torch.zeros_like(au)
+    with torch.no_grad():
+        c_id = model.id_table[torch.as_tensor([model.identity_names.index(i) for i in ident[rows]])]
+        noise = torch.randn(len(rows), model.noise_dim, generator=torch.Generator().manual_seed(0))
+
+        def gen(a):
+            return model.decode(model.destandardize(model.generate_std(noise, c_id, a)))
+
+        moved = float((gen(au) - gen(zero)).norm(dim=-1).mean())
+        codes = model.encode(torch.as_tensor(verts[neu_rows]))
+        moved_cond = float((model.decode(model.condition_au(codes, au))
+                            - model.decode(model.condition_au(codes, zero))).norm(dim=-1).mean())
+    assert moved > 0.1 * true, (moved, true)
+    assert moved_cond > 0.1 * true, (moved_cond, true)
 
 
 def test_build_errors():

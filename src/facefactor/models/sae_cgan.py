@@ -31,6 +31,15 @@ Appearance" (WACV 2023), §3.1 and §4.2-4.4. Two stages:
    generators minimise the non-saturating BCE(fake -> real) + CE(id | fake) + CE(exp | fake).
    The GAN works on codes standardised per dimension by the training codes' mean and std.
 
+With ``condition=au`` the AU vectors are standardised per column by the training samples' mean
+and std (buffers ``au_mean``/``au_std``; a column constant in training gets std 1) wherever they
+enter a loss or a network: the SAE's AU regression target, the discriminator's AU target and the
+generator's c_exp input. The public methods take and give AU weights in the store's units. The
+AU terms of both GAN losses are weighted by ``au_weight`` instead of ``gan_class_weight``. (Raw
+ICT weights lie in [0, 1] and are mostly 0, std 0.14-0.25 per column, so an unstandardised MSE is
+~30x smaller than a standardised one and negligible beside the adversarial and identity terms;
+the discriminator's AU head then learnt little and G_exp barely followed c_exp.)
+
 Interface: ``encode`` gives Codes(identity=mu_id, expression=mu_exp); ``decode`` runs the shared
 decoder. The neutral expression code ``neutral_code`` is the mean SAE expression code of the
 training samples marked neutral (of all training samples if there are none); ``identity_mesh``
@@ -101,6 +110,11 @@ class SaeCganConfig(TrainConfig):
         gan_epochs: epochs of the GAN stage.
         gan_batch_size: its batch.
         gan_class_weight: weight of the auxiliary class terms in both GAN losses.
+        au_weight: with ``condition=au``, weight of the AU regression terms (mean squared error of
+            the standardised AU vectors) in both GAN losses, in place of ``gan_class_weight``.
+            Default 1: a standardised MSE is 1 for an uninformed prediction, the size of the
+            adversarial BCE (log 4 ~ 1.4 for D at equilibrium, ~0.7-1 for G), so the AU signal
+            to G_exp weighs as much as the real/fake one.
         optimizer: the SAE's optimizer and schedule.
         gen_optimizer, dis_optimizer: the generators' and the discriminator's.
     """
@@ -124,6 +138,7 @@ class SaeCganConfig(TrainConfig):
     gan_epochs: int = 300
     gan_batch_size: int = 64
     gan_class_weight: float = 1.0
+    au_weight: float = 1.0
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
     gen_optimizer: OptimizerConfig = field(default_factory=_gan_optimizer)
     dis_optimizer: OptimizerConfig = field(default_factory=_gan_optimizer)
@@ -142,7 +157,7 @@ class SaeCganConfig(TrainConfig):
             raise ValueError(f"config z_id: expected one of {list(Z_ID_MODES)}, got {self.z_id!r}")
         if self.condition not in CONDITIONS:
             raise ValueError(f"config condition: expected one of {list(CONDITIONS)}, got {self.condition!r}")
-        for name in ("recon_weight", "id_weight", "exp_weight", "gan_class_weight"):
+        for name in ("recon_weight", "id_weight", "exp_weight", "gan_class_weight", "au_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
         for opt in (self.optimizer, self.gen_optimizer, self.dis_optimizer):
@@ -199,28 +214,40 @@ def _exp_loss(out: Tensor, target: Tensor) -> Tensor:
     return F.mse_loss(out, target.to(out.dtype))
 
 
+def _exp_weight(exp_target: Tensor, class_weight: float, au_weight: float | None) -> float:
+    if exp_target.dtype == torch.int64 or au_weight is None:
+        return float(class_weight)
+    return float(au_weight)
+
+
 def discriminator_loss(real: tuple[Tensor, Tensor, Tensor], fake: tuple[Tensor, Tensor, Tensor],
-                       id_class: Tensor, exp_target: Tensor, class_weight: float = 1.0) -> Tensor:
+                       id_class: Tensor, exp_target: Tensor, class_weight: float = 1.0,
+                       au_weight: float | None = None) -> Tensor:
     """AC-GAN discriminator loss (eq. 2-4 maximised): BCE of the source + class terms on both.
 
     Args:
         real, fake: discriminator outputs (source logit (B,), identity logits (B, C_id),
             expression logits (B, C_exp) or AU predictions (B, K)) of real and fake codes.
         id_class: (B,) identity classes of both (the fakes were generated for the reals' classes).
-        exp_target: (B,) expression classes or (B, K) AU vectors, likewise.
+        exp_target: (B,) expression classes or (B, K) AU vectors (standardised), likewise.
+        class_weight: weight of the identity terms and of the expression class terms.
+        au_weight: weight of the two AU mean-squared-error terms when ``exp_target`` is float
+            (None: ``class_weight``).
     """
     src = F.binary_cross_entropy_with_logits(real[0], torch.ones_like(real[0])) + \
         F.binary_cross_entropy_with_logits(fake[0], torch.zeros_like(fake[0]))
-    cls = F.cross_entropy(real[1], id_class) + F.cross_entropy(fake[1], id_class) + \
-        _exp_loss(real[2], exp_target) + _exp_loss(fake[2], exp_target)
-    return src + class_weight * cls
+    ids = F.cross_entropy(real[1], id_class) + F.cross_entropy(fake[1], id_class)
+    exp = _exp_loss(real[2], exp_target) + _exp_loss(fake[2], exp_target)
+    return src + class_weight * ids + _exp_weight(exp_target, class_weight, au_weight) * exp
 
 
 def generator_loss(fake: tuple[Tensor, Tensor, Tensor], id_class: Tensor, exp_target: Tensor,
-                   class_weight: float = 1.0) -> Tensor:
-    """The generators' loss: non-saturating BCE (fake judged real) + class terms of the fakes."""
+                   class_weight: float = 1.0, au_weight: float | None = None) -> Tensor:
+    """The generators' loss: non-saturating BCE (fake judged real) + class terms of the fakes
+    (the AU term weighted by ``au_weight`` when ``exp_target`` is float; None: ``class_weight``)."""
     src = F.binary_cross_entropy_with_logits(fake[0], torch.ones_like(fake[0]))
-    return src + class_weight * (F.cross_entropy(fake[1], id_class) + _exp_loss(fake[2], exp_target))
+    return src + class_weight * F.cross_entropy(fake[1], id_class) + \
+        _exp_weight(exp_target, class_weight, au_weight) * _exp_loss(fake[2], exp_target)
 
 
 # -- the model -----------------------------------------------------------------------------------
@@ -232,7 +259,8 @@ class SaeCgan(FaceModel):
     ``id_table`` (C_id, D_id) identity conditions; ``code_mean``/``code_std`` (L_id + L_exp,)
     the GAN's standardisation; ``neutral_code`` (L_exp,); ``mean_identity_code`` (L_id,);
     ``au_class_mean`` (C_exp, K) the mean training AU vector of each expression class (K = 0
-    without AU labels).
+    without AU labels); ``au_mean``/``au_std`` (K,) the per-column standardisation of AU vectors
+    (models saved before it existed load with 0 / 1, i.e. unstandardised, as they were trained).
 
     Config keys (``model.json``): num_vertices, num_faces, latent_id, latent_exp,
     encoder_hidden, decoder_hidden, gen_hidden, dis_hidden, activation, noise_dim, z_id,
@@ -270,6 +298,8 @@ class SaeCgan(FaceModel):
         self.register_buffer("neutral_code", torch.zeros(self.latent_exp))
         self.register_buffer("mean_identity_code", torch.zeros(self.latent_id))
         self.register_buffer("au_class_mean", torch.zeros(n_exp, k))
+        self.register_buffer("au_mean", torch.zeros(k))
+        self.register_buffer("au_std", torch.ones(k))
         self.id_encoder = MLP(3 * v, cfg["encoder_hidden"], self.latent_id, act)
         self.exp_encoder = MLP(3 * v, cfg["encoder_hidden"], self.latent_exp, act)
         self.decoder = MLP(lat, cfg["decoder_hidden"], 3 * v, act)
@@ -284,6 +314,14 @@ class SaeCgan(FaceModel):
         self.dis_src = nn.Linear(trunk_out, 1)
         self.dis_id = nn.Linear(trunk_out, n_id)
         self.dis_exp = nn.Linear(trunk_out, exp_dim)
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                              error_msgs):
+        # models saved before the AU standardisation existed: identity standardisation (as trained)
+        for name in ("au_mean", "au_std"):
+            state_dict.setdefault(prefix + name, getattr(self, name).detach().clone())
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                                      error_msgs)
 
     # -- construction ---------------------------------------------------------------------------
     @classmethod
@@ -385,10 +423,20 @@ class SaeCgan(FaceModel):
         return self._to_mesh(self.decode_offsets(self.mean_identity_code.to(ze.dtype).expand(ze.shape[0], -1), ze))
 
     def classify(self, codes: Codes) -> tuple[Tensor, Tensor]:
-        """The SAE heads: identity logits (B, C_id) and expression logits (B, C_exp) (or AU
-        predictions (B, K) with ``condition=au``)."""
-        return (self.id_head(self._code(codes, "identity", "sae-cgan.classify")),
-                self.exp_head(self._code(codes, "expression", "sae-cgan.classify")))
+        """The SAE heads: identity logits (B, C_id) and expression logits (B, C_exp) (or, with
+        ``condition=au``, AU predictions (B, K) in the store's units)."""
+        exp = self.exp_head(self._code(codes, "expression", "sae-cgan.classify"))
+        if self.condition == "au":
+            exp = self.unstandardize_au(exp)
+        return self.id_head(self._code(codes, "identity", "sae-cgan.classify")), exp
+
+    def standardize_au(self, au: Tensor) -> Tensor:
+        """AU vectors (B, K) in the store's units -> standardised ``(au - au_mean) / au_std``."""
+        return (au - self.au_mean.to(au.dtype)) / self.au_std.to(au.dtype)
+
+    def unstandardize_au(self, au_std: Tensor) -> Tensor:
+        """The inverse of :meth:`standardize_au`."""
+        return au_std * self.au_std.to(au_std.dtype) + self.au_mean.to(au_std.dtype)
 
     def scale_expression(self, codes: Codes, x: float | Tensor) -> Codes:
         """Codes with the expression's intensity scaled: ``neutral + x (expression - neutral)``.
@@ -417,8 +465,11 @@ class SaeCgan(FaceModel):
         """Standardised fake codes (B, L_id + L_exp) = (G_id(z, c_id), G_exp(z, c_id', c_exp)).
 
         ``c_id_exp`` (default ``c_id``) is the identity condition given to G_exp: another
-        identity's transfers its identity-specific expression details (style transfer).
+        identity's transfers its identity-specific expression details (style transfer). With
+        ``condition=au``, ``c_exp`` (B, K) is in the store's AU units and is standardised here.
         """
+        if self.condition == "au":
+            c_exp = self.standardize_au(c_exp)
         gi = self.gen_id(torch.cat([noise, c_id], dim=1))
         ge = self.gen_exp(torch.cat([noise, c_id if c_id_exp is None else c_id_exp, c_exp], dim=1))
         return torch.cat([gi, ge], dim=1)
@@ -569,7 +620,7 @@ class SaeCgan(FaceModel):
                              f"({b}, {len(self.au_columns)}), got {tuple(c.shape)}")
         c_id = torch.softmax(self.id_head(zi), dim=1) @ self.id_table.to(zi.dtype)
         noise = zi.new_zeros(b, self.noise_dim)
-        ge = self.gen_exp(torch.cat([noise, c_id, c.to(zi.dtype)], dim=1))
+        ge = self.gen_exp(torch.cat([noise, c_id, self.standardize_au(c.to(zi.dtype))], dim=1))
         mean, std = self.code_mean[self.latent_id:], self.code_std[self.latent_id:]
         return self.scale_expression(codes.with_(expression=ge * std + mean), intensity)
 
@@ -627,6 +678,10 @@ class SaeCgan(FaceModel):
             np.add.at(table, exp_class, au)
             table /= np.bincount(exp_class, minlength=len(exp_names))[:, None]
             model.au_class_mean.copy_(torch.from_numpy(table))
+            au64 = au.astype(np.float64)
+            sd = au64.std(0)
+            model.au_mean.copy_(torch.from_numpy(au64.mean(0)))
+            model.au_std.copy_(torch.from_numpy(np.where(sd > 1e-6, sd, 1.0)))
 
         use_au = config.condition == "au"
         data = _SaeDataset(store.torch_dataset(idx), id_class, exp_class, au if use_au else None)
@@ -636,7 +691,7 @@ class SaeCgan(FaceModel):
         def sae_step(m: SaeCgan, batch: dict[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
             x = m.offsets(batch["vertices"])
             zi, ze = m.id_encoder(x), m.exp_encoder(x)
-            target = batch["au"] if use_au else batch["exp_class"]
+            target = m.standardize_au(batch["au"]) if use_au else batch["exp_class"]
             loss, logs = sae_loss(m.decode_offsets(zi, ze), x, m.id_head(zi), batch["id_class"], m.exp_head(ze),
                                   target, weights)
             with torch.no_grad():
@@ -680,7 +735,7 @@ class SaeCgan(FaceModel):
         scheds = {k: s for k, s in (("gen", make_scheduler(g_opt, config.gen_optimizer, config.gan_epochs)),
                                     ("dis", make_scheduler(d_opt, config.dis_optimizer, config.gan_epochs)))
                   if s is not None}
-        Trainer(model, codes, gan_cfg, run_dir / "gan", step=_GanStep(config.gan_class_weight),
+        Trainer(model, codes, gan_cfg, run_dir / "gan", step=_GanStep(config.gan_class_weight, config.au_weight),
                 optimizers={"dis": d_opt, "gen": g_opt}, schedulers=scheds or None).fit()
         return model.cpu().eval()
 
@@ -720,23 +775,28 @@ class _CodeDataset(torch.utils.data.Dataset):
 
 class _GanStep:
     """One cGAN step: the discriminator on the batch's real codes and fakes generated for the
-    same conditions, then the generators."""
+    same conditions, then the generators. AU targets arrive in the store's units; the losses get
+    them standardised, the generator standardises its c_exp input itself."""
 
-    def __init__(self, class_weight: float = 1.0):
-        self.class_weight = float(class_weight)
+    def __init__(self, class_weight: float = 1.0, au_weight: float = 1.0):
+        self.class_weight, self.au_weight = float(class_weight), float(au_weight)
 
     def __call__(self, ctx: StepContext, batch: dict[str, Tensor]) -> dict[str, Any]:
         model: SaeCgan = ctx.model
         real = batch["codes"]
         idc, target = batch["id_class"], batch["exp_target"]
         c_id = model.id_table[idc]
-        c_exp = target.to(real.dtype) if model.condition == "au" else model.exp_condition(batch["exp_class"])
+        if model.condition == "au":
+            c_exp = target.to(real.dtype)
+            target = model.standardize_au(c_exp)
+        else:
+            c_exp = model.exp_condition(batch["exp_class"])
         noise = torch.randn(real.shape[0], model.noise_dim, device=real.device, dtype=real.dtype)
         fake = model.generate_std(noise, c_id, c_exp)
         d_real, d_fake = model.discriminate(real), model.discriminate(fake.detach())
-        d_loss = discriminator_loss(d_real, d_fake, idc, target, self.class_weight)
+        d_loss = discriminator_loss(d_real, d_fake, idc, target, self.class_weight, self.au_weight)
         ctx.optimize("dis", d_loss)
-        g_loss = generator_loss(model.discriminate(fake), idc, target, self.class_weight)
+        g_loss = generator_loss(model.discriminate(fake), idc, target, self.class_weight, self.au_weight)
         ctx.optimize("gen", g_loss)
         with torch.no_grad():
             acc = 0.5 * ((d_real[0] > 0).float().mean() + (d_fake[0] < 0).float().mean())
