@@ -27,15 +27,24 @@ Every model is trained with ``facefactor.train.run.train_run`` on ``configs/vae-
 ``facefactor.metrics.protocol.evaluate``. Trained runs are kept under ``--runs`` (default
 ``runs/bench-vae-gan/<profile>``) and reused by later experiments unless ``--retrain``.
 
-Profiles (the ``cpu`` and ``paper`` sizes are estimates from the measured per-sample cost of the
-joint step, about 1.2 samples/s at 2,020 vertices with the paper widths on one loaded CPU core:
-revisit after one measured run):
+Profiles:
 
 - ``quick``: ~300-vertex topology, few identities (CoMA 4 x 12 frames: frame 9 of 12 is expressive;
   with 10 frames every test frame is the neutral end of its sequence), narrow PointNets, 10 epochs:
   that it runs, not numbers to hold against the targets.
-- ``cpu``: ~500 vertices, CoMA 12 identities x 15 frames, BU-3DFE 40 identities, FaceScape 100;
-  PointNets 32-64-256 with 128-wide heads; 16 epochs (D_ID pretrained 5), Adam 1e-3 x0.7 every 5.
+- ``cpu`` (the numbers held against the targets; measured, 1 torch thread, on the 2-core machine
+  shared with other jobs): 500-vertex topology (decimated ICT face), FaceScape 100 identities x 20
+  expressions (70 train / 30 test identities: 1,400 / 600 faces), BU-3DFE 40 identities x 25
+  (36 / 4: 900 / 100); PointNets 32-64-256 with 128-wide heads, 256-wide decoders; D_ID pretrained
+  5 epochs, joint training 14 epochs, Adam 1e-3 x0.7 every 4 epochs (generator and D_ID), Gu's
+  batches (32 FaceScape, 8 BU-3DFE) and lambdas. Measured per epoch of the joint step with D_ID:
+  FaceScape 25.6 s alone, 36-47 s beside two other jobs (pretraining 12.9 s alone); BU-3DFE 17.0 s
+  alone (pretraining 6 s). The default datasets are ``scape,bu``: CoMA (12 x 12 sequences x 15
+  frames, ~1,900 training faces) does not fit the 80-minute budget beside them (``--datasets
+  coma`` runs it). DR-VAE is not trained in this profile (its own cpu profile takes ~30 min a
+  dataset; see bench_dr_vae.py). ``--lambda3-scale 10 --tag l3x10 --reuse-runs
+  runs/bench-vae-gan/cpu`` reruns the variants with D_ID at 10 x Gu's lambda3 (the variants
+  without D_ID do not depend on it and are reused).
 - ``paper``: Gu's sizes (CoMA 12 identities x 140 frames, BU-3DFE 100, FaceScape 847 at 4,547
   vertices) and the presets' widths and schedules.
 """
@@ -71,6 +80,10 @@ _CPU = ["encoder_point_channels=[32, 64, 256]", "encoder_head_channels=[128]", "
         "dis_point_channels=[32, 64, 256]", "dis_head_channels=[128]"]
 _FAST_ADAM = ["optimizer.lr=1e-3", "dis_optimizer.lr=1e-3"]
 _LOOP = ["progress=false", "log_every=0", "tensorboard=false"]
+# The whole schedule, spelled out: a partial override of a nested config (optimizer.lr=...) rebuilds it from
+# OptimizerConfig's defaults (schedule "constant"), not from vae-gan's Gu defaults (facefactor.config).
+_STEP_DECAY = [f"{opt}.{k}" for opt in ("optimizer", "dis_optimizer")
+               for k in ("schedule=step", "gamma=0.7", "step_size=4")]
 
 PROFILES: dict[str, dict[str, Any]] = {
     "quick": {
@@ -82,12 +95,12 @@ PROFILES: dict[str, dict[str, Any]] = {
         "dr_vae_config": "dr-vae-quick.yaml",
     },
     "cpu": {
+        "datasets": ("scape", "bu"),  # coma does not fit the 80-minute budget beside them (--datasets coma)
         "stores": {"coma": {"ids": 12, "frames": 15, "decimate": 500}, "bu": {"ids": 40, "decimate": 500},
                    "scape": {"ids": 100, "decimate": 500}},
         "overrides": _CPU + _FAST_ADAM + _LOOP + [
-            "epochs=16", "dis_pretrain_epochs=5", "optimizer.step_size=5", "dis_optimizer.step_size=5",
-            "device=cpu"],
-        "dr_vae_config": "dr-vae-cpu.yaml",
+            "epochs=14", "dis_pretrain_epochs=5", "device=cpu"] + _STEP_DECAY,
+        "dr_vae_config": None,  # DR-VAE's own cpu profile alone takes ~30 min a dataset: not trained here
     },
     "paper": {
         "stores": {"coma": {"ids": 12}, "bu": {"ids": 100}, "scape": {"ids": 847, "decimate": 4547}},
@@ -111,20 +124,24 @@ PAPER = {
     ("bu", "-ne-gt -id-dis"): {"E_dis": 1.211, "AVD_neu": 4.108, "E_rec": 1.469},
     ("bu", "-ne-gt +id-dis"): {"E_dis": 0.443, "AVD_neu": 2.429, "E_rec": 1.421, "rank1": 1.0},
     ("bu", "+ne-gt -id-dis"): {"E_dis": 0.345, "AVD_neu": 1.885, "E_rec": 1.509},
-    ("bu", "+ne-gt +id-dis"): {"E_dis": 0.348, "AVD_neu": 1.894, "E_rec": 1.500},
+    ("bu", "+ne-gt +id-dis"): {"E_dis": 0.348, "AVD_neu": 1.894, "E_rec": 1.500, "rank1": 1.0},
     ("scape", "-ne-gt -id-dis"): {"E_dis": 1.791, "AVD_neu": 12.020, "E_rec": 1.187},
     ("scape", "-ne-gt +id-dis"): {"E_dis": 0.765, "AVD_neu": 3.112, "E_rec": 1.157, "rank1": 0.9866},
     ("scape", "+ne-gt -id-dis"): {"E_dis": 0.582, "AVD_neu": 1.927, "E_rec": 1.393},
-    ("scape", "+ne-gt +id-dis"): {"E_dis": 0.569, "AVD_neu": 1.927, "E_rec": 1.370},
+    ("scape", "+ne-gt +id-dis"): {"E_dis": 0.569, "AVD_neu": 1.927, "E_rec": 1.370, "rank1": 0.9939},
 }
 
 
 class Bench:
     """Stores, trained runs and evaluations of one profile, each made once and cached."""
 
-    def __init__(self, profile: str, runs: Path, retrain: bool, workers: int):
+    def __init__(self, profile: str, runs: Path, retrain: bool, workers: int, extra: list[str] | None = None,
+                 reuse_runs: Path | None = None, lambda3_scale: float = 1.0):
         self.profile, self.prof = profile, PROFILES[profile]
         self.runs, self.retrain, self.workers = runs, retrain, workers
+        self.extra = list(extra or [])
+        self.reuse_runs = reuse_runs
+        self.lambda3_scale = float(lambda3_scale)
         self._stores: dict[str, Path] = {}
         self._evals: dict[tuple[str, str], dict[str, Any]] = {}
 
@@ -145,8 +162,20 @@ class Bench:
         return run
 
     def vae_gan(self, dataset: str, variant: str) -> Path:
-        return self.train(dataset, f"vae-gan {variant}", "vae-gan", ROOT / "configs" / f"vae-gan-{dataset}.yaml",
-                          self.prof["overrides"] + VARIANTS[variant])
+        name = f"vae-gan {variant}"
+        if self.reuse_runs is not None and "-id-dis" in variant:
+            # Variants without D_ID do not depend on the D_ID settings (lambda3, dis_*) that --set changes
+            # typically: take them from another set of runs when it has them.
+            other = self.reuse_runs / dataset / name.replace(" ", "_")
+            if (other / "model.json").is_file():
+                return other
+        config = ROOT / "configs" / f"vae-gan-{dataset}.yaml"
+        extra = list(self.extra)
+        if self.lambda3_scale != 1.0:  # Gu's lambda3 of this dataset (the preset's), scaled
+            import yaml
+
+            extra.append(f"lambda3={float(yaml.safe_load(config.read_text())['lambda3']) * self.lambda3_scale:g}")
+        return self.train(dataset, name, "vae-gan", config, self.prof["overrides"] + VARIANTS[variant] + extra)
 
     def evaluation(self, dataset: str, name: str, run: Path) -> dict[str, Any]:
         key = (dataset, name)
@@ -198,11 +227,14 @@ def experiment1(bench: Bench, datasets: list[str]) -> tuple[list[dict[str, Any]]
             row.update({f"paper_{k}": v for k, v in PAPER.get((ds, variant), {}).items() if k != "rank1"})
             rows.append(row)
         store = Store.open(bench.store(ds))
-        n_ids = len(set(store.samples.identity[store.split("default").train]))
+        train_idx = store.split("default").train
+        n_ids = len(set(store.samples.identity[train_idx]))
+        n_exp = len(set(store.samples.expression[train_idx]))
         lat = LATENT[ds]
         baselines = [("linear", "linear", None, [f"latent_id={min(lat, n_ids - 1)}", f"latent_exp={lat}"]),
-                     ("bilinear", "bilinear", None, [f"latent_id={min(lat, n_ids - 1)}", f"latent_exp={lat}"])]
-        if "dr-vae" in available_models():
+                     ("bilinear", "bilinear", None,  # the core tensor's ranks: identities x expressions
+                      [f"latent_id={min(lat, n_ids - 1)}", f"latent_exp={min(lat, n_exp)}"])]
+        if "dr-vae" in available_models() and bench.prof.get("dr_vae_config"):
             cfg = ROOT / "configs" / bench.prof["dr_vae_config"]
             baselines.append(("dr-vae", "dr-vae", cfg if cfg.is_file() else None, []))
         for name, method, cfg, overrides in baselines:
@@ -253,7 +285,7 @@ def experiment2(bench: Bench, datasets: list[str]) -> tuple[list[dict[str, Any]]
 def experiment3(bench: Bench, datasets: list[str]) -> tuple[list[dict[str, Any]], list[str], str]:
     rows = []
     for ds in [d for d in datasets if d in ("scape", "bu")]:
-        for variant in ("-ne-gt +id-dis", "+ne-gt +id-dis"):
+        for variant in VARIANTS:
             doc = bench.evaluation(ds, f"vae-gan {variant}", bench.vae_gan(ds, variant))
             rec = doc.get("recognition", {})
             rows.append({"dataset": ds, "model": f"vae-gan {variant}", "rank1": rec.get("rank1"),
@@ -272,23 +304,33 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--experiment", choices=("1", "2", "3", "all"), default="all")
     ap.add_argument("--profile", choices=sorted(PROFILES), default="quick")
-    ap.add_argument("--datasets", default=",".join(DATASETS), help="comma-separated subset of coma,bu,scape")
+    ap.add_argument("--datasets", default=None,
+                    help="comma-separated subset of coma,bu,scape (default: the profile's, else all three)")
     ap.add_argument("--runs", type=Path, default=None, help="run directories (default runs/bench-vae-gan/PROFILE)")
     ap.add_argument("--retrain", action="store_true", help="train and evaluate again even if runs exist")
     ap.add_argument("--workers", type=int, default=2, help="processes for making the synthetic stores")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--no-save", action="store_true", help="print only; do not write bench/results")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="extra vae-gan config override for every variant (repeatable), e.g. lambda3=0.05")
+    ap.add_argument("--lambda3-scale", type=float, default=1.0,
+                    help="multiply each dataset's lambda3 (Gu's, from configs/vae-gan-<dataset>.yaml) by this")
+    ap.add_argument("--tag", default="", help="suffix of the runs directory and of the results names")
+    ap.add_argument("--reuse-runs", type=Path, default=None,
+                    help="take the -id-dis variants from these runs when present (they ignore the D_ID settings)")
     args = ap.parse_args()
     if args.threads:
         import torch
 
         torch.set_num_threads(args.threads)
-    datasets = [d for d in args.datasets.split(",") if d]
+    default = PROFILES[args.profile].get("datasets", DATASETS)
+    datasets = [d for d in (args.datasets or ",".join(default)).split(",") if d]
     unknown = sorted(set(datasets) - set(DATASETS))
     if unknown:
         ap.error(f"unknown dataset(s) {unknown}; expected a subset of {','.join(DATASETS)}")
-    bench = Bench(args.profile, args.runs or ROOT / "runs" / "bench-vae-gan" / args.profile, args.retrain,
-                  args.workers)
+    tag = f"-{args.tag}" if args.tag else ""
+    bench = Bench(args.profile, args.runs or ROOT / "runs" / "bench-vae-gan" / f"{args.profile}{tag}", args.retrain,
+                  args.workers, extra=args.set, reuse_runs=args.reuse_runs, lambda3_scale=args.lambda3_scale)
     experiments = ("1", "2", "3") if args.experiment == "all" else (args.experiment,)
     for exp in experiments:
         t0 = time.perf_counter()
@@ -299,9 +341,15 @@ def main() -> None:
         print(format_table(rows, [c for c in cols if any(c in r for r in rows)]))
         if not args.no_save:
             stores = {ds: {**PROFILES[args.profile]["stores"][ds], "path": str(bench.store(ds))} for ds in datasets}
-            path = write_result(f"vae_gan_exp{exp}_{args.profile}", rows, wall_time_s=wall, columns=cols,
+            path = write_result(f"vae_gan_exp{exp}_{args.profile}{tag.replace('-', '_')}", rows, wall_time_s=wall,
+                                columns=cols,
                                 params={"profile": args.profile, "datasets": datasets, "stores": stores,
-                                        "overrides": PROFILES[args.profile]["overrides"],
+                                        "overrides": PROFILES[args.profile]["overrides"] + args.set,
+                                        "reuse_runs": str(args.reuse_runs) if args.reuse_runs else None,
+                                        "lambda3_scale": args.lambda3_scale,
+                                        # training time of the runs in this table (trained once, possibly by an
+                                        # earlier invocation: wall_time_s is then only this one's evaluation)
+                                        "train_time_s_sum": sum(r.get("train_s") or 0.0 for r in rows),
                                         "threads": args.threads or None, "runs": str(bench.runs)},
                                 notes=notes)
             print(f"wrote {path}")

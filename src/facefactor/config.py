@@ -92,6 +92,15 @@ def config_from_dict(cls: type[C], data: dict[str, Any], prefix: str = "") -> C:
     unknown = sorted(set(data) - names)
     if unknown:
         raise ValueError(f"unknown config key {prefix}{unknown[0]!r}; known: {', '.join(sorted(names))}")
+    data = dict(data)
+    for f in dataclasses.fields(cls):
+        # a partial mapping for a nested config starts from this class's default for the field
+        # (e.g. a method's own optimizer schedule), not from the nested class's bare defaults
+        if f.name in data and isinstance(data[f.name], dict) and dataclasses.is_dataclass(hints[f.name]):
+            default = (f.default_factory() if f.default_factory is not dataclasses.MISSING
+                       else f.default if f.default is not dataclasses.MISSING else None)
+            if dataclasses.is_dataclass(default) and not isinstance(default, type):
+                data[f.name] = _merge(dataclasses.asdict(default), data[f.name])
     kwargs = {k: _coerce(v, hints[k], prefix + k) for k, v in data.items()}
     config = cls(**kwargs)
     validate = getattr(config, "validate", None)
