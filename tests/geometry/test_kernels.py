@@ -81,13 +81,13 @@ def test_lu_solve_matches_superlu():
     a = (a + a.T + sp.identity(n) * n * 0.1).tocsc()  # symmetric, diagonally dominant
     lu = splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     b = rng.normal(size=(n, 37))  # more columns than one block, not a multiple of it
-    np.testing.assert_allclose(_kernels.lu_solve(lu)(b), lu.solve(b), atol=1e-10)
+    np.testing.assert_allclose(_kernels.LUSolver(lu)(b), lu.solve(b), atol=1e-10)
     # a general (unsymmetric) factor with row pivoting too
     g = (sp.random(n, n, density=0.03, random_state=2) + sp.identity(n) * 2.0).tocsc()
     lu_g = splu(g)
-    np.testing.assert_allclose(_kernels.lu_solve(lu_g)(b), lu_g.solve(b), atol=1e-9)
+    np.testing.assert_allclose(_kernels.LUSolver(lu_g)(b), lu_g.solve(b), atol=1e-9)
     with pytest.raises(ValueError, match="expected 300 rows"):
-        _kernels.lu_solve(lu)(b[:10])
+        _kernels.LUSolver(lu)(b[:10])
 
 
 @needs_kernels

@@ -16,7 +16,7 @@ import os
 
 import numpy as np
 
-__all__ = ["AVAILABLE", "nu", "features", "branch_walk", "stack_t", "lu_solve"]
+__all__ = ["AVAILABLE", "nu", "features", "branch_walk", "stack_t", "LUSolver"]
 
 _F64 = np.float64
 _I64 = np.int64
@@ -98,7 +98,7 @@ def stack_t(feats: np.ndarray) -> np.ndarray:
     return out
 
 
-class lu_solve:  # noqa: N801 - used like a function object
+class LUSolver:
     """Multi-right-hand-side solves with a SuperLU factor ``Pr A Pc = L U`` (``perm_r``,
     ``perm_c``), by the compiled CSR triangular solves.
 

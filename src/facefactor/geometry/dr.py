@@ -178,7 +178,7 @@ class PoissonSolver:
                         options={"SymmetricMode": True})
         # the compiled multi-right-hand-side triangular solves with the same factor (3-5x faster
         # than SuperLU's own solve for a batch's 3B columns; identical to rounding)
-        self._csolve = _kernels.lu_solve(self._lu) if _kernels.AVAILABLE else None
+        self._csolve = _kernels.LUSolver(self._lu) if _kernels.AVAILABLE else None
         m = n - self.num_components
         probe = self._lu.solve(np.ones(m))
         if not np.isfinite(probe).all():
@@ -397,7 +397,6 @@ class DRSolver:
         self.poisson = PoissonSolver(self.ref_verts, self.faces, weights=weights, method=inverse,
                                      gao_weight=gao_weight, gradients=self.gradients, backend=backend)
         self._bfs = None
-        self._bfs_flat = None
         self._torch_cache: dict = {}
 
     # -- forward -------------------------------------------------------------------------------
@@ -468,8 +467,9 @@ class DRSolver:
         return np.ascontiguousarray(out.reshape(n, b, 9).transpose(1, 0, 2))
 
     def _bfs_levels(self):
-        """Breadth-first levels ``[(kids, parents), ...]`` from a central root of every
-        connected component (depth 1 first), and the roots."""
+        """``(roots, levels, order, parents)``: breadth-first levels ``[(kids, parents), ...]``
+        from a central root of every connected component (depth 1 first), and the same walk
+        flattened to int64 arrays (for the compiled branch walk)."""
         if self._bfs is None:
             n = self.num_vertices
             e = self.gradients.edges
@@ -492,7 +492,8 @@ class DRSolver:
             for d in range(1, int(depth.max()) + 1):
                 kids = np.flatnonzero(depth == d)
                 levels.append((kids, parent[kids]))
-            self._bfs = (roots, levels)
+            order = np.concatenate([k for k, _ in levels] or [np.empty(0, np.int64)]).astype(np.int64)
+            self._bfs = (roots, levels, order, parent[order])
         return self._bfs
 
     def _make_consistent(self, feats: np.ndarray, *, copy: bool = True) -> np.ndarray:
@@ -504,16 +505,10 @@ class DRSolver:
             return feats
         if copy or not feats.flags.c_contiguous:
             feats = np.array(feats, dtype=np.float64, order="C")
-        _, levels = self._bfs_levels()
+        _, levels, order, parents = self._bfs_levels()
         if _kernels.AVAILABLE:
-            if self._bfs_flat is None and not levels:
-                return feats  # every component a single vertex: nothing to walk
-            if self._bfs_flat is None:
-                self._bfs_flat = (
-                    np.ascontiguousarray(np.concatenate([k for k, _ in levels]), dtype=np.int64),
-                    np.ascontiguousarray(np.concatenate([p for _, p in levels]), dtype=np.int64))
             for m in need:  # contiguous (1, V, 9) views: walked in place
-                _kernels.branch_walk(feats[m:m + 1], *self._bfs_flat)
+                _kernels.branch_walk(feats[m:m + 1], order, parents)
             return feats
         w = feats[need, :, :3]  # (K, V, 3)
         for kids, parents in levels:
