@@ -12,6 +12,9 @@ Experiments (``--experiments 1,2,3,4``; each writes ``bench/results/dr_vae_<name
    expression-out (the store's ``extrapolation-<expression>`` splits), DR-VAE with latents 4 + 4
    against the linear model with 8 + 8; E_avd mean and median per held-out expression.
 4. ``latent_sizes``: supplement Table 4, DR-VAE with (identity/expression) latents 25/10, 50/25, 75/50.
+5. ``composition_floor`` (a diagnostic, not in the paper; no training): the fw test faces rebuilt
+   from their true identity and expression parts by additive composition in DR and in coordinates,
+   i.e. what the ``w/o fusion`` variants would reach with perfect branches.
 
 Profiles (``--profile``): ``quick`` (decimated topology, tiny widths, few epochs: a check that
 everything runs, experiment 1 within ~20 min on 2 free cores), ``cpu`` (the numbers held against
@@ -110,15 +113,28 @@ def ensure_store(work: Path, preset: str, spec: dict[str, Any]) -> Any:
     return Store.open(path)
 
 
+def run_dir(work: Path, store: Any, method: str, config_yaml: str | None, overrides: list[str],
+            split: str | None = None) -> Path:
+    """Where the run of ``method`` with this config file, overrides and split lives (or will)."""
+    yaml_text = (REPO / config_yaml).read_text() if config_yaml else ""
+    key = hashlib.sha1(json.dumps([method, yaml_text, overrides, split]).encode()).hexdigest()[:10]
+    return work / "runs" / Path(store.path).name / f"{method}-{key}"
+
+
+def cached_run(work: Path, store: Any, method: str, config_yaml: str | None, overrides: list[str],
+               split: str | None = None) -> Path | None:
+    """The finished run of these settings, or None when it was not trained."""
+    run = run_dir(work, store, method, config_yaml, overrides, split)
+    return run if (run / "train_summary.json").is_file() else None
+
+
 def ensure_run(work: Path, store: Any, method: str, config_yaml: str | None, overrides: list[str],
                split: str | None = None) -> tuple[Any, dict[str, Any]]:
     """Train ``method`` (or reuse an identical earlier run); returns (model, train summary)."""
     from facefactor.models import load_model
     from facefactor.train.run import train_run
 
-    yaml_text = (REPO / config_yaml).read_text() if config_yaml else ""
-    key = hashlib.sha1(json.dumps([method, yaml_text, overrides, split]).encode()).hexdigest()[:10]
-    run = work / "runs" / Path(store.path).name / f"{method}-{key}"
+    run = run_dir(work, store, method, config_yaml, overrides, split)
     summary = run / "train_summary.json"
     if not summary.is_file():
         print(f"training {method} {' '.join(overrides)} on {Path(store.path).name}"
@@ -210,25 +226,28 @@ def experiment_table1(prof: dict[str, Any], work: Path, variants: list[str] | No
     return rows, notes, {"store": str(store.path), "latent_id": li, "latent_exp": le, "checks": checks}
 
 
-def experiment_table3(prof: dict[str, Any], work: Path) -> tuple[list[dict[str, Any]], str, dict[str, Any]]:
+def experiment_table3(prof: dict[str, Any], work: Path,
+                      extra: list[str] | None = None) -> tuple[list[dict[str, Any]], str, dict[str, Any]]:
     store = ensure_store(work, "fw", prof["fw"])
     li, le = latent_caps(store)
     rows = []
     for name, overrides in (("original", ["augment=0"]), ("DR-augmented", [])):
         model, summary = ensure_run(work, store, "dr-vae", prof["dr_vae"],
-                                    [f"latent_id={li}", f"latent_exp={le}", *overrides])
+                                    [f"latent_id={li}", f"latent_exp={le}", *overrides, *(extra or [])])
         rows.append(metrics_row(name, evaluate_run(model, store), summary))
-    return rows, f"full DR-VAE on {Path(store.path).name}, latents {li}/{le}", {"store": str(store.path)}
+    return (rows, f"full DR-VAE on {Path(store.path).name}, latents {li}/{le}; extra overrides {extra or []}",
+            {"store": str(store.path), "extra_overrides": extra or []})
 
 
-def experiment_coma(prof: dict[str, Any], work: Path, folds: int) -> tuple[list[dict[str, Any]], str, dict[str, Any]]:
+def experiment_coma(prof: dict[str, Any], work: Path, folds: int,
+                    extra: list[str] | None = None) -> tuple[list[dict[str, Any]], str, dict[str, Any]]:
     store = ensure_store(work, "coma", prof["coma"])
     splits = [s for s in store.splits if s.startswith("extrapolation-")][:folds]
     rows = []
     for split in splits:
         row: dict[str, Any] = {"expression": split.split("-", 1)[1]}
         for name, method, yaml_path, overrides in (
-                ("dr_vae", "dr-vae", prof["dr_vae"], ["latent_id=4", "latent_exp=4", *prof["coma_dr_vae"]]),
+                ("dr_vae", "dr-vae", prof["dr_vae"], ["latent_id=4", "latent_exp=4", *prof["coma_dr_vae"], *(extra or [])]),
                 ("linear", "linear", None, ["latent_id=8", "latent_exp=8"])):
             model, _ = ensure_run(work, store, method, yaml_path, overrides, split=split)
             rec = evaluate_run(model, store, split)["reconstruction"]["e_avd"]
@@ -239,17 +258,130 @@ def experiment_coma(prof: dict[str, Any], work: Path, folds: int) -> tuple[list[
                                                  for k in rows[0] if k != "expression"}})
     notes = (f"coma preset store {Path(store.path).name}; leave-one-expression-out over {len(splits)} of "
              f"{sum(s.startswith('extrapolation-') for s in store.splits)} expressions; E_avd in mm. "
-             "DR-VAE expression targets: the sample's DR relative to its own neutral (§4.4).")
-    return rows, notes, {"store": str(store.path), "folds": len(splits)}
+             "DR-VAE expression targets: the sample's DR relative to its own neutral (§4.4). "
+             f"DR-VAE overrides: {[*prof['coma_dr_vae'], *(extra or [])]}")
+    return rows, notes, {"store": str(store.path), "folds": len(splits), "extra_overrides": extra or []}
 
 
-def experiment_latents(prof: dict[str, Any], work: Path) -> tuple[list[dict[str, Any]], str, dict[str, Any]]:
+def experiment_latents(prof: dict[str, Any], work: Path,
+                       extra: list[str] | None = None) -> tuple[list[dict[str, Any]], str, dict[str, Any]]:
     store = ensure_store(work, "fw", prof["fw"])
     rows = []
     for li, le in ((25, 10), (50, 25), (75, 50)):
-        model, summary = ensure_run(work, store, "dr-vae", prof["dr_vae"], [f"latent_id={li}", f"latent_exp={le}"])
+        model, summary = ensure_run(work, store, "dr-vae", prof["dr_vae"],
+                                    [f"latent_id={li}", f"latent_exp={le}", *(extra or [])])
         rows.append(metrics_row(f"dr-vae ({li}/{le})", evaluate_run(model, store), summary))
-    return rows, f"full DR-VAE on {Path(store.path).name}", {"store": str(store.path)}
+    return (rows, f"full DR-VAE on {Path(store.path).name}; extra overrides {extra or []}",
+            {"store": str(store.path), "extra_overrides": extra or []})
+
+
+def fit_identity_codes(model: Any, neutrals: torch.Tensor, steps: int = 300, lr: float = 0.05) -> torch.Tensor:
+    """z_id (B, L) minimising the L1 between the identity decoder's features and the neutrals'.
+
+    Starts from the encoder's codes; Adam, the decoder's weights fixed. A probe of what the
+    decoder can represent, apart from what the encoder infers.
+    """
+    from facefactor.models.dr_vae_losses import l1_loss
+
+    with torch.no_grad():
+        target = model.features(neutrals)
+        z0 = model.id_branch.encode(target)[0]
+    z = z0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([z], lr=lr)
+    for _ in range(steps):
+        opt.zero_grad()
+        loss = l1_loss(model.id_branch.decode(z), target)
+        loss.backward()
+        opt.step()
+    return z.detach()
+
+
+def experiment_floor(prof: dict[str, Any], work: Path,
+                     extra: list[str] | None = None) -> tuple[list[dict[str, Any]], str, dict[str, Any]]:
+    """What a perfect decomposition would reconstruct: the fw test faces from their true parts.
+
+    The parts are the targets the branches learn: the subject's neutral (identity) and the mean over
+    the training subjects of the face's expression (§4.1), composed additively (``w/o fusion``) in DR
+    features (``DR(id) + DR(exp) - DR(mean)``, then the DR inverse at the face's true centroid) or in
+    coordinates (``id + exp - mean``). The fusion network can only gain what additive composition
+    loses here; the DR round trip of the faces themselves is the inverse's own floor.
+    """
+    from facefactor.config import resolve_config
+    from facefactor.geometry.dr import IDENTITY_FEATURE, DRSolver
+    from facefactor.metrics import per_vertex_error
+    from facefactor.models.base import Codes
+    from facefactor.models.dr_vae import DRVAEConfig
+
+    store = ensure_store(work, "fw", prof["fw"])
+    cfg = resolve_config(DRVAEConfig, REPO / prof["dr_vae"], [])
+    split = store.split("default")
+    samples = store.samples
+    ident, expr = np.asarray(samples.identity), np.asarray(samples.expression).astype(str)
+    neutral = np.asarray(samples.is_neutral, dtype=bool)
+    train, test = np.sort(split.train), np.sort(split.test)
+    verts = lambda rows: np.asarray(store.vertices[np.sort(rows)], dtype=np.float64)  # noqa: E731
+    ref = verts(train[neutral[train]]).mean(axis=0)
+    exp_mean = {e: verts(train[expr[train] == e]).mean(axis=0) for e in np.unique(expr[test])}
+    neutral_of = {i: int(test[(ident[test] == i) & neutral[test]][0]) for i in np.unique(ident[test])}
+    gt = verts(test)
+    id_meshes = np.stack([np.asarray(store.vertices[neutral_of[i]], dtype=np.float64) for i in ident[test]])
+    exp_meshes = np.stack([exp_mean[e] for e in expr[test]])
+    solver = DRSolver(ref, store.faces, weights=cfg.dr_weights, inverse=cfg.dr_inverse,
+                      gao_weight=cfg.dr_gao_weight)
+    centroid = gt.mean(axis=1)
+    t0 = time.perf_counter()
+    f_gt, f_id, f_exp = (solver.features(v) for v in (gt, id_meshes, exp_meshes))
+    candidates = {
+        "DR round trip of the faces": solver.vertices(f_gt, centroid=centroid),
+        "true parts, additive in DR (w/o fusion)": solver.vertices(f_id + f_exp - IDENTITY_FEATURE, centroid=centroid),
+        "true parts, additive in coordinates (w/o DR & fusion)": id_meshes + exp_meshes - ref,
+    }
+    rows = []
+
+    def add(name: str, pred: np.ndarray, target: np.ndarray = gt, **cols: Any) -> None:
+        err = per_vertex_error(pred, target).mean(axis=1)
+        rows.append({"reconstruction": name, **cols, "e_avd_mean": float(err.mean()),
+                     "e_avd_median": float(np.median(err)), "e_avd_p95": float(np.percentile(err, 95))})
+
+    for name, pred in candidates.items():
+        add(name, pred, faces="test", part="face")
+    # The trained variants of experiment 1 (cached runs only, same overrides), part by part: the
+    # identity mesh against the subject's neutral, the expression mesh against the mean expression.
+    li, le = latent_caps(store)
+    seen_rows = train[::max(1, len(train) // len(test))]  # as many training faces as test faces
+    train_neutral = {i: int(train[(ident[train] == i) & neutral[train]][0]) for i in np.unique(ident[seen_rows])}
+    seen = (verts(seen_rows),
+            np.stack([np.asarray(store.vertices[train_neutral[i]], dtype=np.float64) for i in ident[seen_rows]]),
+            np.stack([exp_mean.get(e, None) if e in exp_mean else verts(train[expr[train] == e]).mean(axis=0)
+                      for e in expr[seen_rows]]))
+    for variant, overrides in DR_VARIANTS.items():
+        run = cached_run(work, store, "dr-vae", prof["dr_vae"],
+                         [f"latent_id={li}", f"latent_exp={le}", *overrides, *(extra or [])])
+        if run is None:
+            continue
+        from facefactor.models import load_model
+
+        model = load_model(run).eval()
+        for faces_of, (v, vid, vexp) in (("test", (gt, id_meshes, exp_meshes)), ("train", seen)):
+            with torch.no_grad():
+                codes = model.encode(torch.as_tensor(v))
+                add(variant, model.decode(codes).double().numpy(), v, faces=faces_of, part="face")
+                add(variant, model.identity_mesh(codes).double().numpy(), vid, faces=faces_of,
+                    part="identity mesh vs neutral")
+                add(variant, model.expression_mesh(codes).double().numpy(), vexp, faces=faces_of,
+                    part="expression mesh vs mean expression")
+        # Can the identity decoder represent an unseen subject at all? Fit z_id to each test
+        # neutral's features (decoder fixed), starting from the encoder's code.
+        uniq = np.unique(ident[test], return_index=True)[1]
+        z = fit_identity_codes(model, torch.as_tensor(id_meshes[uniq]))
+        with torch.no_grad():
+            fitted = model.identity_mesh(Codes(identity=z)).double().numpy()
+        add(variant, fitted, id_meshes[uniq], faces="test neutrals",
+            part="identity mesh, code fitted to the neutral (decoder only)")
+    notes = (f"fw store {Path(store.path).name}: {len(test)} test faces of {len(neutral_of)} identities; expression "
+             f"parts from {len(train)} training faces; DR inverse as configs ({cfg.dr_inverse}, gao weight "
+             f"{cfg.dr_gao_weight}); trained variants with overrides {extra or []}; {time.perf_counter() - t0:.1f} s")
+    return rows, notes, {"store": str(store.path), "extra_overrides": extra or []}
 
 
 # -- timings -----------------------------------------------------------------------------------
@@ -351,7 +483,8 @@ def estimate(prof: dict[str, Any], work: Path) -> tuple[list[dict[str, Any]], st
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--profile", choices=sorted(PROFILES), default="quick")
-    parser.add_argument("--experiments", default="1,2,3,4", help="comma-separated subset of 1,2,3,4")
+    parser.add_argument("--experiments", default="1,2,3,4",
+                        help="comma-separated subset of 1,2,3,4 (5: the composition floor diagnostic)")
     parser.add_argument("--work", type=Path, default=REPO / "runs" / "bench-dr-vae")
     parser.add_argument("--folds", type=int, default=None, help="experiment 3: number of held-out expressions")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
@@ -361,7 +494,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", default=None,
                         help="experiment 1: comma-separated DR-VAE variants (default all: " + ", ".join(DR_VARIANTS) + ")")
     parser.add_argument("--dr-overrides", nargs="*", default=[],
-                        help="experiment 1: extra key=value for every DR-VAE run (e.g. epochs=4)")
+                        help="extra key=value for every DR-VAE run of every experiment (e.g. epochs=4)")
     parser.add_argument("--skip-coma", action="store_true", help="experiment 1: leave the CoMA AE row out")
     parser.add_argument("--tag", default=None, help="suffix of the result name (default: the profile)")
     args = parser.parse_args(argv)
@@ -376,9 +509,9 @@ def main(argv: list[str] | None = None) -> int:
         jobs.append((f"dr_vae_estimate_{args.profile}", lambda: estimate(prof, work)))
     else:
         chosen = {int(x) for x in args.experiments.split(",") if x.strip()}
-        unknown = chosen - {1, 2, 3, 4}
+        unknown = chosen - {1, 2, 3, 4, 5}
         if unknown:
-            parser.error(f"unknown experiments {sorted(unknown)}; expected 1, 2, 3, 4")
+            parser.error(f"unknown experiments {sorted(unknown)}; expected 1, 2, 3, 4, 5")
         variants = None
         if args.variants:
             variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -386,9 +519,11 @@ def main(argv: list[str] | None = None) -> int:
             if bad:
                 parser.error(f"unknown variants {bad}; expected some of {', '.join(DR_VARIANTS)}")
         table = {1: ("table1", lambda: experiment_table1(prof, work, variants, args.dr_overrides, args.skip_coma)),
-                 2: ("table3", lambda: experiment_table3(prof, work)),
-                 3: ("coma_extrapolation", lambda: experiment_coma(prof, work, args.folds or prof["folds"])),
-                 4: ("latent_sizes", lambda: experiment_latents(prof, work))}
+                 2: ("table3", lambda: experiment_table3(prof, work, args.dr_overrides)),
+                 3: ("coma_extrapolation", lambda: experiment_coma(prof, work, args.folds or prof["folds"],
+                                                                   args.dr_overrides)),
+                 4: ("latent_sizes", lambda: experiment_latents(prof, work, args.dr_overrides)),
+                 5: ("composition_floor", lambda: experiment_floor(prof, work, args.dr_overrides))}
         jobs += [(f"dr_vae_{table[k][0]}_{args.tag or args.profile}", table[k][1]) for k in sorted(chosen)]
     for name, fn in jobs:
         t0 = time.perf_counter()

@@ -8,6 +8,12 @@ latent_id: 40
 latent_exp: 40
 lambda1: 250.0
 lambda3: 1.0e-3
+# lambda2 (KL) and lambda4 (L_neu) are not given by Gu; ours default to 1e-3 and 1, set with
+# FaceScape's lambda1 = 5000 in mind. Scaled here by Gu's BU-3DFE/FaceScape lambda1 ratio
+# (250 / 5000): at the defaults the identity decoder collapsed to the constant mean face in all
+# four ablation variants of the cpu profile (docs/benchmarks.md, "VAE-GAN on bu").
+lambda2: 5.0e-5
+lambda4: 0.05
 lambda5: 0.0
 dis_pretrain_epochs: 100
 dis_pretrain_batch_size: 32
