@@ -341,7 +341,10 @@ def main() -> None:
         print(format_table(rows, [c for c in cols if any(c in r for r in rows)]))
         if not args.no_save:
             stores = {ds: {**PROFILES[args.profile]["stores"][ds], "path": str(bench.store(ds))} for ds in datasets}
-            path = write_result(f"vae_gan_exp{exp}_{args.profile}{tag.replace('-', '_')}", rows, wall_time_s=wall,
+            # A subset of the profile's datasets gets its own results file, never overwriting the full one.
+            subset = "" if set(datasets) == set(default) else "_" + "_".join(datasets)
+            path = write_result(f"vae_gan_exp{exp}_{args.profile}{tag.replace('-', '_')}{subset}", rows,
+                                wall_time_s=wall,
                                 columns=cols,
                                 params={"profile": args.profile, "datasets": datasets, "stores": stores,
                                         "overrides": PROFILES[args.profile]["overrides"] + args.set,
