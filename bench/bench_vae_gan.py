@@ -132,6 +132,19 @@ PAPER = {
 }
 
 
+def stale_keys(run: Path, method: str, config: Path | None, overrides: list[str]) -> list[str]:
+    """Config keys whose value in ``run`` differs from what ``config`` + ``overrides`` resolve to now.
+
+    A cached run is reused only when this is empty (a changed configs/*.yaml retrains it).
+    """
+    from facefactor.config import config_to_dict, resolve_config
+    from facefactor.models import get_model_class
+
+    want = json.loads(json.dumps(config_to_dict(resolve_config(get_model_class(method).Config, config, overrides))))
+    have = json.loads((run / "train_summary.json").read_text()).get("config", {})
+    return sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+
+
 class Bench:
     """Stores, trained runs and evaluations of one profile, each made once and cached."""
 
@@ -156,7 +169,11 @@ class Bench:
     def train(self, dataset: str, name: str, method: str, config: Path | None, overrides: list[str]) -> Path:
         run = self.runs / dataset / name.replace(" ", "_")
         if (run / "model.json").is_file() and not self.retrain:
-            return run
+            stale = stale_keys(run, method, config, overrides)
+            if not stale:
+                return run
+            print(f"[{self.profile}] {run} was trained with other settings ({', '.join(stale)}): retraining",
+                  file=sys.stderr, flush=True)
         print(f"[{self.profile}] training {dataset} {name} ...", file=sys.stderr, flush=True)
         train_run(method, self.store(dataset), run, config_yaml=config, overrides=overrides, overwrite=True)
         return run
