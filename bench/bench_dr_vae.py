@@ -226,15 +226,23 @@ def experiment_table1(prof: dict[str, Any], work: Path, variants: list[str] | No
     return rows, notes, {"store": str(store.path), "latent_id": li, "latent_exp": le, "checks": checks}
 
 
-def experiment_table3(prof: dict[str, Any], work: Path,
-                      extra: list[str] | None = None) -> tuple[list[dict[str, Any]], str, dict[str, Any]]:
+def experiment_table3(prof: dict[str, Any], work: Path, extra: list[str] | None = None,
+                      augments: list[int] | None = None) -> tuple[list[dict[str, Any]], str, dict[str, Any]]:
+    """Table 3: the full model without and with DR augmentation (``augments``: the numbers of
+    augmented identities, default 0 and the profile config's; more sizes make a curve)."""
+    from facefactor.config import resolve_config
+    from facefactor.models.dr_vae import DRVAEConfig
+
     store = ensure_store(work, "fw", prof["fw"])
     li, le = latent_caps(store)
+    default = resolve_config(DRVAEConfig, REPO / prof["dr_vae"], []).augment
     rows = []
-    for name, overrides in (("original", ["augment=0"]), ("DR-augmented", [])):
+    for n_aug in augments or [0, default]:
+        name = "original" if n_aug == 0 else f"DR-augmented ({n_aug})"
+        overrides = [] if n_aug == default else [f"augment={n_aug}"]  # the default's run is table 1's
         model, summary = ensure_run(work, store, "dr-vae", prof["dr_vae"],
                                     [f"latent_id={li}", f"latent_exp={le}", *overrides, *(extra or [])])
-        rows.append(metrics_row(name, evaluate_run(model, store), summary))
+        rows.append({"augment": n_aug, **metrics_row(name, evaluate_run(model, store), summary)})
     return (rows, f"full DR-VAE on {Path(store.path).name}, latents {li}/{le}; extra overrides {extra or []}",
             {"store": str(store.path), "extra_overrides": extra or []})
 
@@ -495,6 +503,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="experiment 1: comma-separated DR-VAE variants (default all: " + ", ".join(DR_VARIANTS) + ")")
     parser.add_argument("--dr-overrides", nargs="*", default=[],
                         help="extra key=value for every DR-VAE run of every experiment (e.g. epochs=4)")
+    parser.add_argument("--augment", default=None,
+                        help="experiment 2: comma-separated numbers of augmented identities (default: 0 and the "
+                             "config's)")
     parser.add_argument("--skip-coma", action="store_true", help="experiment 1: leave the CoMA AE row out")
     parser.add_argument("--tag", default=None, help="suffix of the result name (default: the profile)")
     args = parser.parse_args(argv)
@@ -512,6 +523,14 @@ def main(argv: list[str] | None = None) -> int:
         unknown = chosen - {1, 2, 3, 4, 5}
         if unknown:
             parser.error(f"unknown experiments {sorted(unknown)}; expected 1, 2, 3, 4, 5")
+        augments = None
+        if args.augment:
+            try:
+                augments = [int(a) for a in args.augment.split(",") if a.strip()]
+            except ValueError:
+                augments = []
+            if not augments or min(augments) < 0:
+                parser.error(f"--augment: expected comma-separated counts >= 0, got {args.augment!r}")
         variants = None
         if args.variants:
             variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -519,7 +538,7 @@ def main(argv: list[str] | None = None) -> int:
             if bad:
                 parser.error(f"unknown variants {bad}; expected some of {', '.join(DR_VARIANTS)}")
         table = {1: ("table1", lambda: experiment_table1(prof, work, variants, args.dr_overrides, args.skip_coma)),
-                 2: ("table3", lambda: experiment_table3(prof, work, args.dr_overrides)),
+                 2: ("table3", lambda: experiment_table3(prof, work, args.dr_overrides, augments)),
                  3: ("coma_extrapolation", lambda: experiment_coma(prof, work, args.folds or prof["folds"],
                                                                    args.dr_overrides)),
                  4: ("latent_sizes", lambda: experiment_latents(prof, work, args.dr_overrides)),
