@@ -296,11 +296,16 @@ def fit_identity_codes(model: Any, neutrals: torch.Tensor, steps: int = 300, lr:
         z0 = model.id_branch.encode(target)[0]
     z = z0.clone().requires_grad_(True)
     opt = torch.optim.Adam([z], lr=lr)
+    frozen = [p for p in model.id_branch.parameters() if p.requires_grad]
+    for p in frozen:
+        p.requires_grad_(False)
     for _ in range(steps):
         opt.zero_grad()
         loss = l1_loss(model.id_branch.decode(z), target)
         loss.backward()
         opt.step()
+    for p in frozen:
+        p.requires_grad_(True)
     return z.detach()
 
 
@@ -329,7 +334,7 @@ def experiment_floor(prof: dict[str, Any], work: Path,
     train, test = np.sort(split.train), np.sort(split.test)
     verts = lambda rows: np.asarray(store.vertices[np.sort(rows)], dtype=np.float64)  # noqa: E731
     ref = verts(train[neutral[train]]).mean(axis=0)
-    exp_mean = {e: verts(train[expr[train] == e]).mean(axis=0) for e in np.unique(expr[test])}
+    exp_mean = {e: verts(train[expr[train] == e]).mean(axis=0) for e in np.unique(expr[train])}
     neutral_of = {i: int(test[(ident[test] == i) & neutral[test]][0]) for i in np.unique(ident[test])}
     gt = verts(test)
     id_meshes = np.stack([np.asarray(store.vertices[neutral_of[i]], dtype=np.float64) for i in ident[test]])
@@ -360,8 +365,7 @@ def experiment_floor(prof: dict[str, Any], work: Path,
     train_neutral = {i: int(train[(ident[train] == i) & neutral[train]][0]) for i in np.unique(ident[seen_rows])}
     seen = (verts(seen_rows),
             np.stack([np.asarray(store.vertices[train_neutral[i]], dtype=np.float64) for i in ident[seen_rows]]),
-            np.stack([exp_mean.get(e, None) if e in exp_mean else verts(train[expr[train] == e]).mean(axis=0)
-                      for e in expr[seen_rows]]))
+            np.stack([exp_mean[e] for e in expr[seen_rows]]))
     for variant, overrides in DR_VARIANTS.items():
         run = cached_run(work, store, "dr-vae", prof["dr_vae"],
                          [f"latent_id={li}", f"latent_exp={le}", *overrides, *(extra or [])])
