@@ -1,0 +1,340 @@
+"""Facial part swapping: composite faces {nose_a, eyes_a, mouth_a, rest_b} (Gu 2024, section 4.1.4).
+
+Parts are the store's per-vertex labels (``regions.npy`` with ``meta["region_names"]``, e.g.
+rest / nose / eyes / mouth, see :mod:`facefactor.data.face_parts`). All meshes share one
+topology, so b's graft site for a part is the same vertex set.
+
+Putting part ``P`` of face ``a`` onto face ``b``:
+
+1. *Fit.* The least-squares affine map (or similarity, ``fit="similarity"``) ``T`` taking a's
+   peripheral ring of ``P`` (the part's vertices with a neighbour outside it) onto b's ring.
+2. *Transplant.* ``x = b`` outside ``P``, ``x = T(a)`` on ``P`` (``blend="affine"``: done; the
+   ring keeps the fit's residual, a visible seam).
+3. *Blend* (``blend="laplacian"``, the thesis' Laplacian deformation). Keep the Laplacian
+   coordinates of the transplanted part, ``delta = (I - D^-1 A) T(a)``, while its border meets b:
+   every vertex outside ``P`` is held at b's position and ``P``'s vertices solve
+   ``min |L x - delta|^2`` (:class:`~facefactor.geometry.LaplacianEditor`, uniform Laplacian,
+   factorised once per part and reused for every pair).
+
+Several parts go on in the order nose, eyes, mouth (the thesis' network order), each onto the
+result of the previous. :meth:`PartSwapper.sequential_targets` gives the four targets of the
+parts networks (thesis Fig. 4.4 / 4.8): the composite, then with the template's nose, then also
+the template's eyes, then also the template's mouth. :func:`seam_metrics` measures the seam, and
+:class:`PartSwapAugment` mixes identities by parts as a training augmentation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+from facefactor.geometry import (
+    LaplacianEditor,
+    affine_fit,
+    apply_transform,
+    check_faces,
+    edges,
+    similarity_fit,
+)
+
+__all__ = ["SWAP_PARTS", "BLENDS", "FITS", "PartSwapper", "PartSwapAugment", "SeamMetrics",
+           "seam_metrics", "swap_parts", "part_ring"]
+
+#: Parts that can be swapped, in the order they are applied.
+SWAP_PARTS = ("nose", "eyes", "mouth")
+BLENDS = ("laplacian", "affine")
+FITS = ("affine", "similarity")
+
+
+def _regions(regions: Any, region_names: Any, num_vertices: int) -> tuple[np.ndarray, list[str]]:
+    if regions is None or region_names is None:
+        raise ValueError("part swapping needs per-vertex part labels: the store has no regions.npy "
+                         "(region_names in meta.json); add them with facefactor.data.face_parts")
+    r = np.asarray(regions)
+    if r.shape != (num_vertices,) or not np.issubdtype(r.dtype, np.integer):
+        raise ValueError(f"regions: expected ({num_vertices},) integer part labels, got "
+                         f"{r.dtype} {r.shape}")
+    names = [str(n) for n in region_names]
+    if r.size and (r.min() < 0 or r.max() >= len(names)):
+        raise ValueError(f"regions: labels must lie in [0, {len(names)}) for {names}")
+    return r.astype(np.int64), names
+
+
+def part_ring(faces: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The peripheral ring of a part: its vertices with a neighbour outside it, (R,) int64 sorted."""
+    e = edges(faces)
+    cross = mask[e[0]] != mask[e[1]]
+    ends = e[:, cross].ravel()
+    return np.unique(ends[mask[ends]])
+
+
+def _check_parts(parts: Any, names: Sequence[str]) -> tuple[str, ...]:
+    if isinstance(parts, str):
+        parts = [p for p in parts.split(",") if p.strip()]
+    out = []
+    for p in parts:
+        p = str(p).strip()
+        if p not in SWAP_PARTS or p not in names:
+            known = [n for n in SWAP_PARTS if n in names]
+            raise ValueError(f"unknown part {p!r}: expected some of {known} (the store's "
+                             f"region_names are {list(names)})")
+        if p in out:
+            raise ValueError(f"part {p!r} is listed twice")
+        out.append(p)
+    if not out:
+        raise ValueError("no part to swap (expected some of nose, eyes, mouth)")
+    return tuple(sorted(out, key=SWAP_PARTS.index))
+
+
+class PartSwapper:
+    """Swap facial parts between faces of one topology, the Laplacian systems factorised once.
+
+    Args:
+        faces: (F, 3) int triangles.
+        regions: (V,) int part label of every vertex (indices into ``region_names``).
+        region_names: the label names; must contain the parts swapped.
+        blend: "laplacian" (default) or "affine" (no seam removal; the ablation of Table 4.7).
+        fit: "affine" (default, the thesis) or "similarity" (rotation, uniform scale, shift).
+
+    Raises:
+        ValueError: missing or malformed labels, unknown options, a part with no vertices or
+            whose ring cannot determine the fit (fewer than 4 non-coplanar ring vertices).
+    """
+
+    def __init__(self, faces: Any, regions: Any, region_names: Any, *, blend: str = "laplacian",
+                 fit: str = "affine"):
+        if blend not in BLENDS:
+            raise ValueError(f"blend: expected one of {BLENDS}, got {blend!r}")
+        if fit not in FITS:
+            raise ValueError(f"fit: expected one of {FITS}, got {fit!r}")
+        r0 = None if regions is None else np.asarray(regions)
+        nv = None if r0 is None else int(r0.shape[0])
+        self.faces = check_faces(faces, nv)
+        self.num_vertices = int(nv) if nv is not None else int(self.faces.max()) + 1
+        self.regions, self.region_names = _regions(regions, region_names, self.num_vertices)
+        self.blend = blend
+        self.fit = fit
+        self.masks: dict[str, np.ndarray] = {}
+        self.rings: dict[str, np.ndarray] = {}
+        for p in SWAP_PARTS:
+            if p not in self.region_names:
+                continue
+            mask = self.regions == self.region_names.index(p)
+            if mask.any():
+                self.masks[p] = mask
+                self.rings[p] = part_ring(self.faces, mask)
+        self._editors: dict[str, LaplacianEditor] = {}
+
+    def _editor(self, part: str, like: np.ndarray) -> LaplacianEditor:
+        ed = self._editors.get(part)
+        if ed is None:
+            # the uniform Laplacian depends on the triangles only; ``like`` just fills the slot
+            ed = LaplacianEditor(like, self.faces, ~self.masks[part], laplacian="uniform")
+            self._editors[part] = ed
+        return ed
+
+    def _check_mesh(self, x: Any, name: str) -> np.ndarray:
+        if hasattr(x, "detach"):
+            x = x.detach().cpu().numpy()
+        a = np.asarray(x, dtype=np.float64)
+        if a.shape != (self.num_vertices, 3):
+            raise ValueError(f"{name}: expected vertices of shape ({self.num_vertices}, 3), got "
+                             f"{a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}: contains NaN or inf")
+        return a
+
+    def transform(self, part: str, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The fit of ``a``'s ring of ``part`` onto ``b``'s: (A (3, 3), t (3,)), x -> A x + t."""
+        ring = self.rings[part]
+        if ring.size < 4:
+            raise ValueError(f"part {part!r}: its ring has {ring.size} vertices, need at least 4 "
+                             "to fit the transform")
+        if self.fit == "affine":
+            try:
+                return affine_fit(a[ring], b[ring])
+            except ValueError as exc:
+                raise ValueError(f"part {part!r}: cannot fit an affine map to its ring ({exc}); "
+                                 "use fit='similarity'") from exc
+        s, rot, t = similarity_fit(a[ring], b[ring])
+        return s * rot, t
+
+    def put(self, part: str, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``b`` with ``part`` taken from ``a`` (fit, transplant, blend): (V, 3) float64."""
+        mask = self.masks[part]
+        lin, t = self.transform(part, a, b)
+        ta = apply_transform(a, lin, t)
+        if self.blend == "affine":
+            out = b.copy()
+            out[mask] = ta[mask]
+            return out
+        return self._editor(part, b).solve(b[~mask], source=ta)
+
+    def swap(self, a: Any, b: Any, parts: Any = SWAP_PARTS) -> np.ndarray:
+        """The composite with ``parts`` of ``a`` on ``b``: (V, 3) float64.
+
+        Args:
+            a: (V, 3) float, the face giving the parts.
+            b: (V, 3) float, the face giving the rest.
+            parts: names (or "nose,eyes") among :data:`SWAP_PARTS`; applied nose, eyes, mouth.
+
+        Raises:
+            ValueError: bad shapes, an unknown part or one the labels do not have.
+        """
+        av = self._check_mesh(a, "a")
+        out = self._check_mesh(b, "b")
+        for p in _check_parts(parts, list(self.masks)):
+            out = self.put(p, av, out)
+        return out
+
+    def sequential_targets(self, a: Any, b: Any, template: Any) -> np.ndarray:
+        """The parts networks' targets (thesis Fig. 4.4 / 4.8): (4, V, 3) float64.
+
+        Row 0: {nose_a, eyes_a, mouth_a, rest_b}; row 1: row 0 with the template's nose;
+        row 2: also the template's eyes; row 3: also the template's mouth (rest of b only).
+        """
+        av = self._check_mesh(a, "a")
+        bv = self._check_mesh(b, "b")
+        tv = self._check_mesh(template, "template")
+        parts = [p for p in SWAP_PARTS if p in self.masks]
+        rows = [self.swap(av, bv, parts)]
+        for p in parts:
+            rows.append(self.put(p, tv, rows[-1]))
+        return np.stack(rows)
+
+
+def swap_parts(a: Any, b: Any, faces: Any, regions: Any, region_names: Any,
+               parts: Any = SWAP_PARTS, *, blend: str = "laplacian", fit: str = "affine") -> np.ndarray:
+    """One composite: ``parts`` of ``a`` on ``b`` (see :class:`PartSwapper`, which caches)."""
+    return PartSwapper(faces, regions, region_names, blend=blend, fit=fit).swap(a, b, parts)
+
+
+@dataclass(frozen=True)
+class SeamMetrics:
+    """The seam of a part border, against a reference mesh (mean over the border).
+
+    Attributes:
+        dihedral_deg: mean |dihedral angle - reference's| (degrees) over the interior edges of
+            the triangles that straddle the border.
+        edge_distortion: mean |length / reference length - 1| over the edges crossing it.
+        dihedral_abs_deg: mean dihedral angle itself over those edges (degrees).
+    """
+
+    dihedral_deg: float
+    edge_distortion: float
+    dihedral_abs_deg: float
+
+
+def _dihedral(v: np.ndarray, f: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    p = v[f]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    c = np.clip(np.einsum("ij,ij->i", n[pairs[:, 0]], n[pairs[:, 1]]), -1.0, 1.0)
+    return np.degrees(np.arccos(c))
+
+
+def _seam_sets(f: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(crossing edges (2, C), face pairs (K, 2) across the edges of straddling triangles)."""
+    e = edges(f)
+    cross = e[:, mask[e[0]] != mask[e[1]]]
+    inside = mask[f]
+    straddle = np.flatnonzero(inside.any(axis=1) & ~inside.all(axis=1))
+    half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])  # (3F, 2)
+    owner = np.tile(np.arange(f.shape[0]), 3)
+    key = np.sort(half, axis=1)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    ks, ow = key[order], owner[order]
+    same = np.all(ks[1:] == ks[:-1], axis=1)
+    pairs = np.stack([ow[:-1][same], ow[1:][same]], axis=1)  # interior edges' two faces
+    keep = np.isin(pairs, straddle).any(axis=1)
+    return cross, pairs[keep]
+
+
+def seam_metrics(verts: Any, faces: Any, mask: Any, reference: Any) -> SeamMetrics:
+    """Seam of a part (``mask`` (V,) bool) on ``verts`` against ``reference`` (both (V, 3)).
+
+    With ``reference`` the template (or mean face), an unswapped face gives the natural level of
+    the numbers, a composite with a seam a higher one.
+    """
+    f = check_faces(faces)
+    v = np.asarray(verts, dtype=np.float64)
+    ref = np.asarray(reference, dtype=np.float64)
+    m = np.asarray(mask, dtype=bool)
+    if v.shape != ref.shape or m.shape != v.shape[:1]:
+        raise ValueError(f"seam_metrics: verts {v.shape}, reference {ref.shape} and mask "
+                         f"{m.shape} disagree")
+    cross, pairs = _seam_sets(f, m)
+    if cross.shape[1] == 0:
+        raise ValueError("seam_metrics: the part has no border (mask empty or everything)")
+    dv, dr = _dihedral(v, f, pairs), _dihedral(ref, f, pairs)
+    lv = np.linalg.norm(v[cross[0]] - v[cross[1]], axis=1)
+    lr = np.linalg.norm(ref[cross[0]] - ref[cross[1]], axis=1)
+    return SeamMetrics(dihedral_deg=float(np.abs(dv - dr).mean()),
+                       edge_distortion=float(np.abs(lv / lr - 1.0).mean()),
+                       dihedral_abs_deg=float(dv.mean()))
+
+
+class PartSwapAugment:
+    """Identity mixing by parts, as an augmentation any method's training can use.
+
+    Each call replaces, with probability ``prob``, a face of the batch by a composite: the
+    ``parts`` of a face drawn from ``pool`` (e.g. the training neutrals) put onto it (or, with
+    ``onto_pool=True``, its parts put onto a pool face). The random draws come from ``seed``.
+
+    Args:
+        faces, regions, region_names: the topology and part labels (a store's).
+        pool: (P, V, 3) float faces to draw parts from.
+        prob: chance that a face is replaced, in [0, 1].
+        parts: the parts to swap (default all three).
+        blend, fit: as :class:`PartSwapper`.
+        seed: int seed of the draws.
+
+    Call with (B, V, 3) numpy or torch vertices; returns the same type, dtype and device.
+    """
+
+    def __init__(self, faces: Any, regions: Any, region_names: Any, pool: Any, *,
+                 prob: float = 0.5, parts: Any = SWAP_PARTS, blend: str = "laplacian",
+                 fit: str = "affine", onto_pool: bool = False, seed: int = 0):
+        if not (0.0 <= float(prob) <= 1.0):
+            raise ValueError(f"prob: expected a probability in [0, 1], got {prob!r}")
+        self.swapper = PartSwapper(faces, regions, region_names, blend=blend, fit=fit)
+        self.parts = _check_parts(parts, list(self.swapper.masks))
+        pool_arr = np.asarray(pool, dtype=np.float64)
+        if pool_arr.ndim != 3 or pool_arr.shape[1:] != (self.swapper.num_vertices, 3) or not len(pool_arr):
+            raise ValueError(f"pool: expected (P, {self.swapper.num_vertices}, 3) faces, got "
+                             f"{pool_arr.shape}")
+        self.pool = pool_arr
+        self.prob = float(prob)
+        self.onto_pool = bool(onto_pool)
+        self.rng = np.random.default_rng(seed)
+
+    @classmethod
+    def from_store(cls, store: Any, indices: Any = None, **kwargs: Any) -> "PartSwapAugment":
+        """Pool = the neutral faces of ``store`` among ``indices`` (all neutrals by default)."""
+        idx = np.arange(len(store)) if indices is None else np.asarray(indices, dtype=np.int64)
+        neutral = idx[np.asarray(store.samples.is_neutral)[idx]]
+        if neutral.size == 0:
+            neutral = idx
+        pool = np.asarray(store.vertices[np.sort(neutral)], dtype=np.float64)
+        return cls(store.faces, store.regions, store.region_names, pool, **kwargs)
+
+    def __call__(self, verts: Any) -> Any:
+        is_torch = hasattr(verts, "detach")
+        x = verts.detach().cpu().numpy() if is_torch else np.asarray(verts)
+        if x.ndim != 3 or x.shape[1:] != (self.swapper.num_vertices, 3):
+            raise ValueError(f"PartSwapAugment: expected (B, {self.swapper.num_vertices}, 3) "
+                             f"vertices, got {tuple(x.shape)}")
+        out = np.array(x, dtype=np.float64)
+        hit = self.rng.random(x.shape[0]) < self.prob
+        donors = self.rng.integers(0, self.pool.shape[0], size=x.shape[0])
+        for i in np.flatnonzero(hit):
+            d = self.pool[donors[i]]
+            out[i] = (self.swapper.swap(out[i], d, self.parts) if self.onto_pool
+                      else self.swapper.swap(d, out[i], self.parts))
+        if is_torch:
+            import torch
+
+            return torch.as_tensor(out, dtype=verts.dtype, device=verts.device)
+        return out.astype(x.dtype, copy=False)
