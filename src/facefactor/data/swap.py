@@ -40,7 +40,7 @@ from facefactor.geometry import (
 )
 
 __all__ = ["SWAP_PARTS", "BLENDS", "FITS", "PartSwapper", "PartSwapAugment", "SeamMetrics",
-           "seam_metrics", "swap_parts", "part_ring"]
+           "seam_metrics", "swap_parts", "part_ring", "random_pairs", "write_swap_store"]
 
 #: Parts that can be swapped, in the order they are applied.
 SWAP_PARTS = ("nose", "eyes", "mouth")
@@ -70,7 +70,8 @@ def part_ring(faces: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.unique(ends[mask[ends]])
 
 
-def _check_parts(parts: Any, names: Sequence[str]) -> tuple[str, ...]:
+def _check_parts(parts: Any, names: Sequence[str], region_names: Sequence[str] | None = None
+                 ) -> tuple[str, ...]:
     if isinstance(parts, str):
         parts = [p for p in parts.split(",") if p.strip()]
     out = []
@@ -78,8 +79,8 @@ def _check_parts(parts: Any, names: Sequence[str]) -> tuple[str, ...]:
         p = str(p).strip()
         if p not in SWAP_PARTS or p not in names:
             known = [n for n in SWAP_PARTS if n in names]
-            raise ValueError(f"unknown part {p!r}: expected some of {known} (the store's "
-                             f"region_names are {list(names)})")
+            raise ValueError(f"unknown part {p!r}: expected some of {known} (the part labels "
+                             f"are {list(region_names or names)})")
         if p in out:
             raise ValueError(f"part {p!r} is listed twice")
         out.append(p)
@@ -185,7 +186,7 @@ class PartSwapper:
         """
         av = self._check_mesh(a, "a")
         out = self._check_mesh(b, "b")
-        for p in _check_parts(parts, list(self.masks)):
+        for p in _check_parts(parts, list(self.masks), self.region_names):
             out = self.put(p, av, out)
         return out
 
@@ -300,7 +301,7 @@ class PartSwapAugment:
         if not (0.0 <= float(prob) <= 1.0):
             raise ValueError(f"prob: expected a probability in [0, 1], got {prob!r}")
         self.swapper = PartSwapper(faces, regions, region_names, blend=blend, fit=fit)
-        self.parts = _check_parts(parts, list(self.swapper.masks))
+        self.parts = _check_parts(parts, list(self.swapper.masks), self.swapper.region_names)
         pool_arr = np.asarray(pool, dtype=np.float64)
         if pool_arr.ndim != 3 or pool_arr.shape[1:] != (self.swapper.num_vertices, 3) or not len(pool_arr):
             raise ValueError(f"pool: expected (P, {self.swapper.num_vertices}, 3) faces, got "
@@ -338,3 +339,70 @@ class PartSwapAugment:
 
             return torch.as_tensor(out, dtype=verts.dtype, device=verts.device)
         return out.astype(x.dtype, copy=False)
+
+
+def random_pairs(store: Any, n: int, *, seed: int = 0) -> np.ndarray:
+    """``n`` (a, b) pairs of neutral samples of different identities: (n, 2) int64.
+
+    Raises:
+        ValueError: fewer than two identities with a neutral face.
+    """
+    neutral = np.flatnonzero(np.asarray(store.samples.is_neutral))
+    ident = np.asarray(store.samples.identity)[neutral]
+    _, first = np.unique(ident, return_index=True)
+    pool = neutral[np.sort(first)]  # one neutral per identity
+    if pool.size < 2:
+        raise ValueError(f"{store.path}: part swapping needs neutral faces of at least two "
+                         f"identities, found {pool.size}")
+    rng = np.random.default_rng(seed)
+    out = np.empty((int(n), 2), dtype=np.int64)
+    for k in range(int(n)):
+        i, j = rng.choice(pool.size, size=2, replace=False)
+        out[k] = pool[i], pool[j]
+    return out
+
+
+def write_swap_store(store: Any, out: Any, pairs: Any, *, parts: Any = SWAP_PARTS,
+                     blend: str = "laplacian", fit: str = "affine", sequential: bool = False,
+                     overwrite: bool = False) -> Any:
+    """Write a store of composites (parts of ``a`` on ``b``) for each (a, b) of ``pairs``.
+
+    Identity ``"<identity of a>+<identity of b>"``; expression ``"swap"`` (the composite, marked
+    neutral) and with ``sequential`` also ``"seq_nose"``, ``"seq_eyes"``, ``"seq_mouth"`` (the
+    template's parts put on one after the other; the template is the store's mean neutral face).
+    Regions and landmarks are copied. Returns the new store's path.
+    """
+    from facefactor.data.store import StoreWriter
+
+    sw = PartSwapper(store.faces, store.regions, store.region_names, blend=blend, fit=fit)
+    chosen = _check_parts(parts, list(sw.masks), sw.region_names)
+    p = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    if p.size == 0:
+        raise ValueError("no pair to swap")
+    if p.min() < 0 or p.max() >= len(store):
+        raise ValueError(f"pairs: sample index out of range 0..{len(store) - 1}")
+    ident = np.asarray(store.samples.identity)
+    template = None
+    if sequential:
+        neutral = np.flatnonzero(np.asarray(store.samples.is_neutral))
+        template = store.mean_face(neutral if neutral.size else None)
+    names = ["swap"] + [f"seq_{q}" for q in SWAP_PARTS if q in sw.masks] if sequential else ["swap"]
+    with StoreWriter(out, name=f"{store.name}-swap", faces=store.faces,
+                     num_vertices=store.num_vertices, num_samples=len(p) * len(names),
+                     overwrite=overwrite) as w:
+        for a, b in p:
+            va = np.asarray(store.vertices[a], dtype=np.float64)
+            vb = np.asarray(store.vertices[b], dtype=np.float64)
+            rows = (sw.sequential_targets(va, vb, template) if sequential
+                    else sw.swap(va, vb, chosen)[None])
+            w.add(rows, identity=f"{ident[a]}+{ident[b]}", expression=names,
+                  is_neutral=[k == 0 for k in range(len(names))],
+                  source=f"swap {','.join(chosen)} of sample {a} onto {b} ({blend})")
+        if store.regions is not None:
+            w.set_regions(store.regions, store.region_names)
+        if store.landmarks is not None:
+            w.set_landmarks(store.landmarks, store.landmark_names)
+        w.meta["provenance"]["swap"] = {"store": str(store.path), "parts": list(chosen),
+                                        "blend": blend, "fit": fit, "sequential": bool(sequential),
+                                        "pairs": p.tolist()}
+    return out

@@ -157,3 +157,8 @@ __all__ += [
     "LaplacianEditor",
     "laplacian_edit",
 ]
+
+# --- signed distances and SDF samples (libigl, optional: facefactor[sdf]) ---
+from .sdf import SIGN_METHODS, SDFSamples, close_holes, sample_sdf, signed_distance, uniform_ball
+
+__all__ += ["SIGN_METHODS", "SDFSamples", "close_holes", "sample_sdf", "signed_distance", "uniform_ball"]
