@@ -14,7 +14,8 @@ Putting part ``P`` of face ``a`` onto face ``b``:
    coordinates of the transplanted part, ``delta = (I - D^-1 A) T(a)``, while its border meets b:
    every vertex outside ``P`` is held at b's position and ``P``'s vertices solve
    ``min |L x - delta|^2`` (:class:`~facefactor.geometry.LaplacianEditor`, uniform Laplacian,
-   factorised once per part and reused for every pair).
+   factorised once per part and reused for every pair). A connected piece of the mesh lying
+   wholly inside the part (an eyeball) has no border and keeps its fitted position ``T(a)``.
 
 Several parts go on in the order nose, eyes, mouth (the thesis' network order), each onto the
 result of the previous. :meth:`PartSwapper.sequential_targets` gives the four targets of the
@@ -29,6 +30,8 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
 
 from facefactor.geometry import (
     LaplacianEditor,
@@ -132,7 +135,18 @@ class PartSwapper:
         ed = self._editors.get(part)
         if ed is None:
             # the uniform Laplacian depends on the triangles only; ``like`` just fills the slot
-            ed = LaplacianEditor(like, self.faces, ~self.masks[part], laplacian="uniform")
+            mask = self.masks[part]
+            # a connected piece lying wholly inside the part (an eyeball, say) has no border to
+            # meet b: it is held at its fitted position T(a) (the editor's fixed vertices)
+            e = edges(self.faces)
+            adj = sp.coo_matrix((np.ones(e.shape[1]), (e[0], e[1])),
+                                shape=(self.num_vertices,) * 2)
+            _, label = csgraph.connected_components(adj, directed=False)
+            touches = np.zeros(label.max() + 1, dtype=bool)
+            touches[label[~mask]] = True
+            loose = mask & ~touches[label]
+            ed = LaplacianEditor(like, self.faces, ~mask, fixed_idx=np.flatnonzero(loose),
+                                 laplacian="uniform")
             self._editors[part] = ed
         return ed
 
@@ -171,7 +185,9 @@ class PartSwapper:
             out = b.copy()
             out[mask] = ta[mask]
             return out
-        return self._editor(part, b).solve(b[~mask], source=ta)
+        out = self._editor(part, b).solve(b[~mask], source=ta)
+        out[~mask] = b[~mask]  # exactly b's (the solve returns them up to round-off)
+        return out
 
     def swap(self, a: Any, b: Any, parts: Any = SWAP_PARTS) -> np.ndarray:
         """The composite with ``parts`` of ``a`` on ``b``: (V, 3) float64.
