@@ -388,7 +388,7 @@ def write_swap_store(store: Any, out: Any, pairs: Any, *, parts: Any = SWAP_PART
     template's parts put on one after the other; the template is the store's mean neutral face).
     Regions and landmarks are copied. Returns the new store's path.
     """
-    from facefactor.data.store import StoreWriter
+    from facefactor.data import StoreWriter
 
     sw = PartSwapper(store.faces, store.regions, store.region_names, blend=blend, fit=fit)
     chosen = _check_parts(parts, list(sw.masks), sw.region_names)

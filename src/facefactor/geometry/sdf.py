@@ -33,8 +33,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .sampling import _check_faces, _check_points, _rng, sample_surface
-from .topology import boundary_edges, boundary_loops
+from .sampling import sample_surface
+from .topology import boundary_edges, boundary_loops, check_faces
 
 __all__ = ["SIGN_METHODS", "SDFSamples", "close_holes", "signed_distance", "sample_sdf",
            "uniform_ball"]
@@ -43,6 +43,21 @@ __all__ = ["SIGN_METHODS", "SDFSamples", "close_holes", "signed_distance", "samp
 #: ``pseudonormal`` (angle-weighted pseudo-normal of the closest feature; exact on closed
 #: manifold meshes without self-intersections, and slightly cheaper).
 SIGN_METHODS = ("winding", "pseudonormal")
+
+
+def _points(x: Any, name: str, *, allow_empty: bool = False) -> np.ndarray:
+    """``x`` as a finite (P, 3) float64 array, or a ValueError naming ``name``."""
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name}: expected a numeric array, got {type(x).__name__}") from exc
+    if arr.ndim != 2 or arr.shape[1] != 3 or (arr.shape[0] == 0 and not allow_empty):
+        raise ValueError(f"{name}: expected shape (P, 3) with P >= 1, got {tuple(arr.shape)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains NaN or inf")
+    return arr
 
 
 def _igl() -> Any:
@@ -105,8 +120,8 @@ def close_holes(verts: Any, faces: Any, *, lid_depth: float = 0.5,
         ValueError: bad shapes, a non-manifold boundary (a vertex on two loops), a negative
             ``lid_depth`` or a zero ``forward``.
     """
-    v = _check_points(verts, "verts")
-    f = _check_faces(faces, v.shape[0])
+    v = _points(verts, "verts")
+    f = check_faces(faces, v.shape[0])
     if not (np.isfinite(lid_depth) and lid_depth >= 0):
         raise ValueError(f"lid_depth: expected a non-negative number, got {lid_depth!r}")
     loops = boundary_loops(f)
@@ -173,9 +188,9 @@ def signed_distance(points: Any, verts: Any, faces: Any, *, sign: str = "winding
     """
     if sign not in SIGN_METHODS:
         raise ValueError(f"sign: expected one of {SIGN_METHODS}, got {sign!r}")
-    p = _check_points(points, "points", allow_empty=True)
-    v = _check_points(verts, "verts")
-    f = _check_faces(faces, v.shape[0])
+    p = _points(points, "points", allow_empty=True)
+    v = _points(verts, "verts")
+    f = check_faces(faces, v.shape[0])
     if check:
         _check_closed(f)
     if p.shape[0] == 0:
@@ -201,7 +216,7 @@ def uniform_ball(n: int, center: Any, radius: float, *, seed: Any = None) -> np.
     if not (np.isfinite(radius) and radius > 0):
         raise ValueError(f"radius: expected a positive number, got {radius!r}")
     c = np.asarray(center, dtype=np.float64).reshape(3)
-    rng = _rng(seed)
+    rng = np.random.default_rng(seed)
     d = rng.standard_normal((int(n), 3))
     d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
     r = radius * rng.random(int(n)) ** (1.0 / 3.0)
@@ -237,9 +252,9 @@ def sample_sdf(verts: Any, faces: Any, *, surface: int, near: int, uniform: int,
     sig = np.asarray(near_sigma, dtype=np.float64).reshape(-1)
     if sig.size == 0 or not np.all(np.isfinite(sig) & (sig > 0)):
         raise ValueError(f"near_sigma: expected positive standard deviations, got {near_sigma!r}")
-    v = _check_points(verts, "verts")
-    f = _check_faces(faces, v.shape[0])
-    rng = _rng(seed)
+    v = _points(verts, "verts")
+    f = check_faces(faces, v.shape[0])
+    rng = np.random.default_rng(seed)
     from .deformation import vertex_normals
 
     vn = vertex_normals(v, f)
