@@ -143,8 +143,33 @@ def test_augment(store):
     ty = again(tx)
     assert isinstance(ty, torch.Tensor) and ty.dtype == torch.float32
     np.testing.assert_array_equal(ty.numpy(), out)
-    from_store = PartSwapAugment.from_store(store, prob=0.5)
-    assert from_store.pool.shape == pool.shape
+
+
+def test_augment_collate_matches_expressions_and_is_reproducible(store):
+    idx = np.arange(len(store))
+    items = [store.torch_dataset(idx)[k] for k in (0, 50, 100, 140)]
+    aug = PartSwapAugment.from_store(store, idx, prob=1.0, seed=1)
+    batch = aug.collate(items)
+    assert batch["vertices"].shape == (4, store.num_vertices, 3)
+    exp = np.asarray(store.expression_ids)
+    for r in range(4):
+        i = int(batch["index"][r])
+        g = np.random.default_rng([1, i, 0])
+        g.random()
+        ident = np.asarray(store.identity_ids)
+        same = np.flatnonzero((aug.pool_expressions == exp[i]) & (aug.pool_identities != ident[i]))
+        assert same.size  # 3 identities, every expression: another identity's face is there
+        donor = aug.pool[same[g.integers(same.size)]]
+        want = aug.swapper.swap(donor, np.asarray(store.vertices[i], dtype=np.float64))
+        np.testing.assert_allclose(batch["vertices"][r].numpy(), want, atol=1e-4)
+    fresh = PartSwapAugment.from_store(store, idx, prob=1.0, seed=1)
+    np.testing.assert_array_equal(fresh.collate(items)["vertices"].numpy(),
+                                  batch["vertices"].numpy())
+    # the second draw of a sample is a new one
+    second = aug.collate(items)["vertices"].numpy()
+    assert not np.array_equal(second, batch["vertices"].numpy())
+    neutral = PartSwapAugment.from_store(store, neutral_only=True, prob=0.5)
+    assert neutral.pool.shape == (3, store.num_vertices, 3) and neutral.pool_expressions is None
 
 
 def test_bad_input(store, tmp_path):

@@ -296,24 +296,39 @@ def seam_metrics(verts: Any, faces: Any, mask: Any, reference: Any) -> SeamMetri
 class PartSwapAugment:
     """Identity mixing by parts, as an augmentation any method's training can use.
 
-    Each call replaces, with probability ``prob``, a face of the batch by a composite: the
-    ``parts`` of a face drawn from ``pool`` (e.g. the training neutrals) put onto it (or, with
-    ``onto_pool=True``, its parts put onto a pool face). The random draws come from ``seed``.
+    Each face of a batch is replaced, with probability ``prob``, by a composite: the ``parts``
+    of a donor face drawn from ``pool`` put onto it (with ``onto_pool=True``, its parts put onto
+    the donor). With ``pool_expressions`` and per-sample ``expressions`` the donor has the same
+    expression label (so a smile gets a smiling mouth), and with ``pool_identities`` and
+    per-sample ``identities`` another identity, whenever the pool has such a face.
+
+    Draws: called with ``indices`` (the store sample of each row), sample ``i``'s ``k``-th draw
+    uses ``numpy.random.default_rng([seed, i, k])``, so a run from scratch is reproducible
+    (with ``num_workers=0``; each DataLoader worker keeps its own counts); without ``indices``
+    one generator seeded by ``seed`` is used in call order.
+
+    As a DataLoader collate function (``Trainer(..., collate_fn=augment.collate)``) it collates
+    the store's items with torch's ``default_collate`` and augments ``batch["vertices"]``.
 
     Args:
         faces, regions, region_names: the topology and part labels (a store's).
-        pool: (P, V, 3) float faces to draw parts from.
+        pool: (P, V, 3) float faces to draw donors from.
         prob: chance that a face is replaced, in [0, 1].
         parts: the parts to swap (default all three).
         blend, fit: as :class:`PartSwapper`.
+        onto_pool: put the sample's parts on the donor instead.
+        pool_expressions: optional (P,) int expression ids of the pool faces.
+        pool_identities: optional (P,) int identity ids of the pool faces.
         seed: int seed of the draws.
 
-    Call with (B, V, 3) numpy or torch vertices; returns the same type, dtype and device.
+    Call with (B, V, 3) numpy or torch vertices; returns the same type, dtype and device. Cost:
+    one composite of the three parts of the 6,706-vertex ICT face takes about 25 ms.
     """
 
     def __init__(self, faces: Any, regions: Any, region_names: Any, pool: Any, *,
                  prob: float = 0.5, parts: Any = SWAP_PARTS, blend: str = "laplacian",
-                 fit: str = "affine", onto_pool: bool = False, seed: int = 0):
+                 fit: str = "affine", onto_pool: bool = False, pool_expressions: Any = None,
+                 pool_identities: Any = None, seed: int = 0):
         if not (0.0 <= float(prob) <= 1.0):
             raise ValueError(f"prob: expected a probability in [0, 1], got {prob!r}")
         self.swapper = PartSwapper(faces, regions, region_names, blend=blend, fit=fit)
@@ -323,38 +338,99 @@ class PartSwapAugment:
             raise ValueError(f"pool: expected (P, {self.swapper.num_vertices}, 3) faces, got "
                              f"{pool_arr.shape}")
         self.pool = pool_arr
+        self.pool_expressions = self.pool_identities = None
+        for name, ids in (("pool_expressions", pool_expressions), ("pool_identities", pool_identities)):
+            if ids is not None:
+                arr = np.asarray(ids, dtype=np.int64).reshape(-1)
+                if arr.shape != (len(pool_arr),):
+                    raise ValueError(f"{name}: expected ({len(pool_arr)},), got {arr.shape}")
+                setattr(self, name, arr)
         self.prob = float(prob)
         self.onto_pool = bool(onto_pool)
+        self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
+        self._draws: dict[int, int] = {}
 
     @classmethod
-    def from_store(cls, store: Any, indices: Any = None, **kwargs: Any) -> "PartSwapAugment":
-        """Pool = the neutral faces of ``store`` among ``indices`` (all neutrals by default)."""
+    def from_store(cls, store: Any, indices: Any = None, *, neutral_only: bool = False,
+                   **kwargs: Any) -> "PartSwapAugment":
+        """Pool = ``store``'s faces among ``indices`` (default all), expression-matched.
+
+        With ``neutral_only`` the pool is the neutral faces only (no expression matching).
+        """
         idx = np.arange(len(store)) if indices is None else np.asarray(indices, dtype=np.int64)
-        neutral = idx[np.asarray(store.samples.is_neutral)[idx]]
-        if neutral.size == 0:
-            neutral = idx
-        pool = np.asarray(store.vertices[np.sort(neutral)], dtype=np.float64)
+        idx = np.sort(idx)
+        if neutral_only:
+            neutral = idx[np.asarray(store.samples.is_neutral)[idx]]
+            idx = neutral if neutral.size else idx
+        else:
+            kwargs.setdefault("pool_expressions", np.asarray(store.expression_ids)[idx])
+        kwargs.setdefault("pool_identities", np.asarray(store.identity_ids)[idx])
+        pool = np.asarray(store.vertices[idx], dtype=np.float64)
         return cls(store.faces, store.regions, store.region_names, pool, **kwargs)
 
-    def __call__(self, verts: Any) -> Any:
+    def _generator(self, index: Any) -> np.random.Generator:
+        if index is None:
+            return self.rng
+        i = int(index)
+        k = self._draws.get(i, 0)
+        self._draws[i] = k + 1
+        return np.random.default_rng([self.seed, i, k])
+
+    def __call__(self, verts: Any, indices: Any = None, expressions: Any = None,
+                 identities: Any = None) -> Any:
         is_torch = hasattr(verts, "detach")
         x = verts.detach().cpu().numpy() if is_torch else np.asarray(verts)
         if x.ndim != 3 or x.shape[1:] != (self.swapper.num_vertices, 3):
             raise ValueError(f"PartSwapAugment: expected (B, {self.swapper.num_vertices}, 3) "
                              f"vertices, got {tuple(x.shape)}")
+        b = x.shape[0]
+        idx, exp, ide = (None if a is None else np.asarray(a.cpu().numpy() if hasattr(a, "cpu") else a
+                                                            ).reshape(-1)
+                         for a in (indices, expressions, identities))
+        for name, arr in (("indices", idx), ("expressions", exp), ("identities", ide)):
+            if arr is not None and arr.shape != (b,):
+                raise ValueError(f"PartSwapAugment: expected {b} {name}, got shape {arr.shape}")
         out = np.array(x, dtype=np.float64)
-        hit = self.rng.random(x.shape[0]) < self.prob
-        donors = self.rng.integers(0, self.pool.shape[0], size=x.shape[0])
-        for i in np.flatnonzero(hit):
-            d = self.pool[donors[i]]
-            out[i] = (self.swapper.swap(out[i], d, self.parts) if self.onto_pool
-                      else self.swapper.swap(d, out[i], self.parts))
+        if idx is None:  # one stream, in call order
+            hit = self.rng.random(b) < self.prob
+            donors = self.rng.integers(0, self.pool.shape[0], size=b)
+        for r in range(b):
+            if idx is not None:
+                g = self._generator(idx[r])
+                if not g.random() < self.prob:
+                    continue
+                ok = np.ones(self.pool.shape[0], dtype=bool)
+                if exp is not None and self.pool_expressions is not None:
+                    ok &= self.pool_expressions == exp[r]
+                if ide is not None and self.pool_identities is not None:
+                    other = ok & (self.pool_identities != ide[r])
+                    ok = other if other.any() else ok
+                choices = np.flatnonzero(ok)
+                d = (int(choices[g.integers(choices.size)]) if choices.size
+                     else int(g.integers(self.pool.shape[0])))
+            else:
+                if not hit[r]:
+                    continue
+                d = int(donors[r])
+            donor = self.pool[d]
+            out[r] = (self.swapper.swap(out[r], donor, self.parts) if self.onto_pool
+                      else self.swapper.swap(donor, out[r], self.parts))
         if is_torch:
             import torch
 
             return torch.as_tensor(out, dtype=verts.dtype, device=verts.device)
         return out.astype(x.dtype, copy=False)
+
+    def collate(self, items: Sequence[dict[str, Any]]) -> dict[str, Any]:
+        """Collate store items (``StoreDataset``) and augment their ``vertices``."""
+        from torch.utils.data import default_collate
+
+        batch = default_collate(list(items))
+        batch["vertices"] = self(batch["vertices"], indices=batch.get("index"),
+                                 expressions=batch.get("expression"),
+                                 identities=batch.get("identity"))
+        return batch
 
 
 def random_pairs(store: Any, n: int, *, seed: int = 0) -> np.ndarray:
