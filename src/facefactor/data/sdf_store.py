@@ -55,7 +55,7 @@ class SDFConfig:
     The defaults are sized for the parts-SDF model of Gu's thesis (section 4.2.3 draws 235,000
     surface and 15,000 signed off-surface points per mesh): the 15,000 signed points are kept
     (10,000 near the face, 5,000 in the ball), the surface points, cheap to redraw, are cut to
-    50,000 so 1,000 faces take 1.2 GB.
+    50,000 so 1,000 faces take 1.44 GB.
     """
 
     surface: int = 50_000
