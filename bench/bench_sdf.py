@@ -48,6 +48,7 @@ def main() -> int:
     ap.add_argument("--faces", type=int, default=200)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--mc-step", type=float, default=1.5)
+    ap.add_argument("--skip-checks", action="store_true", help="only (a), the speed")
     ap.add_argument("--out", type=Path, default=CACHE / "bench_sdf.sdf")
     args = ap.parse_args()
     t_start = time.perf_counter()
@@ -59,9 +60,14 @@ def main() -> int:
 
     # (a) speed
     load0 = os.getloadavg()[0]
+    kids0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    c_main = _cpu()
     t0 = time.perf_counter()
     write_sdf_store(store, args.out, cfg, indices=range(n), workers=args.workers, overwrite=True)
     wall = time.perf_counter() - t0
+    kids1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_store = (kids1.ru_utime + kids1.ru_stime - kids0.ru_utime - kids0.ru_stime
+                 + _cpu() - c_main) / n  # the workers' and the writer's CPU per face
     load1 = os.getloadavg()[0]
     d = SDFStore.open(args.out)
     per_face = sum(np.dtype(np.float32).itemsize * a.size
@@ -82,10 +88,17 @@ def main() -> int:
     rows.append({"measure": "all samples/s (surface + near + uniform)",
                  "value": round(rate * (signed + cfg.surface))})
     rows.append({"measure": "1,000 faces, minutes (measured rate)", "value": round(1000 / rate / 60, 2)})
-    rows.append({"measure": "CPU s per face, one thread", "value": round(cpu_face, 3)})
+    rows.append({"measure": "CPU s per face in the store writer (workers + writer)",
+                 "value": round(cpu_store, 3)})
+    rows.append({"measure": "1,000 faces on 2 idle cores, minutes (from the writer's CPU s)",
+                 "value": round(1000 * cpu_store / 2 / 60, 2)})
+    rows.append({"measure": "CPU s per face, sample_sdf alone, one thread", "value": round(cpu_face, 3)})
     rows.append({"measure": "1,000 faces on 2 idle cores, minutes (from CPU s)",
                  "value": round(1000 * cpu_face / 2 / 60, 2)})
     rows.append({"measure": "MB per face on disk", "value": round(per_face / 1e6, 2)})
+
+    if args.skip_checks:
+        return _finish(rows, path, store, n, args, cfg, None, t_start, load0, load1)
 
     # (b) signs
     agree = total = 0
@@ -123,12 +136,18 @@ def main() -> int:
                  "value": round(float(np.percentile(proj.distance, 99)), 4)})
     rows.append({"measure": "MC on the face part, mean mm",
                  "value": round(float(proj.distance[on_face].mean()), 4)})
+    return _finish(rows, path, store, n, args, cfg, grid_s, t_start, load0, load1)
+
+
+def _finish(rows, path, store, n, args, cfg, grid_s, t_start, load0, load1) -> int:
     total_wall = time.perf_counter() - t_start
     notes = (f"project CPU machine, 2 cores shared with other jobs (load average {load0:.1f} before "
-             f"(a), {load1:.1f} after); grid SDF {grid_s:.0f} s")
+             f"(a), {load1:.1f} after)" + ("" if grid_s is None else f"; grid SDF {grid_s:.0f} s"))
+    h = args.mc_step
     print(f"store {path}: {len(store)} meshes, {store.num_vertices} vertices")
     print(format_table(rows, ["measure", "value"]))
-    out = write_result("sdf_samples", rows, params={"store": str(path), "faces": n,
+    name = "sdf_samples_speed" if grid_s is None else "sdf_samples"
+    out = write_result(name, rows, params={"store": str(path), "faces": n,
                        "workers": args.workers, "counts": {"surface": cfg.surface, "near": cfg.near,
                                                             "uniform": cfg.uniform},
                        "near_sigma": list(cfg.near_sigma), "mc_step_mm": h},
