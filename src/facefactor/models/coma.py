@@ -71,10 +71,6 @@ class ComaConfig(TrainConfig):
         loss: ``"l1"`` (paper) or ``"l2"`` (mean squared error), on normalised coordinates.
         val_fraction: share of the training samples held out for validation (chosen by
             ``seed``); with validation the returned model is the best one on it.
-        part_swap: probability that a training face is replaced by a composite with the nose,
-            eyes and mouth of another identity's face of the same expression (Gu 2024,
-            section 4.1.4; :class:`facefactor.data.PartSwapAugment`; needs the store's part
-            labels); 0 (default) turns it off.
         optimizer: optimizer and learning-rate schedule.
     """
 
@@ -87,7 +83,6 @@ class ComaConfig(TrainConfig):
     activation: str = "elu"
     loss: str = "l1"
     val_fraction: float = 0.0
-    part_swap: float = 0.0
     optimizer: OptimizerConfig = field(default_factory=_coma_optimizer)
 
     def validate(self) -> None:
@@ -107,8 +102,6 @@ class ComaConfig(TrainConfig):
             raise ValueError(f"config loss: expected one of {list(_LOSSES)}, got {self.loss!r}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"config val_fraction: expected a value in [0, 1), got {self.val_fraction}")
-        if not 0.0 <= self.part_swap <= 1.0:
-            raise ValueError(f"config part_swap: expected a probability in [0, 1], got {self.part_swap}")
         self.optimizer.validate()
 
 
@@ -311,14 +304,8 @@ class Coma(FaceModel):
         def loss_fn(m: "Coma", batch: dict[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
             return coma_loss(m, batch["vertices"], loss_kind)
 
-        collate = None
-        if config.part_swap > 0:
-            from facefactor.data import PartSwapAugment
-
-            collate = PartSwapAugment.from_store(store, fit_idx, prob=config.part_swap,
-                                                 seed=config.seed).collate
         trainer = Trainer(model, store.torch_dataset(fit_idx), config, run_dir, loss_fn=loss_fn,
-                          optimizers=opt, schedulers=sched, collate_fn=collate,
+                          optimizers=opt, schedulers=sched,
                           val_data=store.torch_dataset(val_idx) if n_val else None)
         result = trainer.fit()
         if n_val and config.keep_best and result.best_epoch is not None:
