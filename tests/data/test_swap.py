@@ -217,3 +217,18 @@ def test_cli_store_without_regions(store, tmp_path, capsys):
     assert "regions.npy" in err and "\n" not in err
     with pytest.raises(ValueError, match="regions.npy"):
         write_swap_store(Store.open(bare), tmp_path / "z", [[0, 1]])
+
+
+def test_augment_as_a_dataloader_collate(store):
+    torch = pytest.importorskip("torch")
+    idx = np.flatnonzero(np.asarray(store.expression_ids) < 2)  # 3 identities x 2 expressions
+    aug = PartSwapAugment.from_store(store, idx, prob=1.0, seed=0)
+    loader = torch.utils.data.DataLoader(store.torch_dataset(idx), batch_size=3, shuffle=False,
+                                         collate_fn=aug.collate)
+    batches = list(loader)
+    assert [b["vertices"].shape[0] for b in batches] == [3, 3]
+    for b in batches:
+        plain = torch.from_numpy(np.asarray(store.vertices[b["index"].numpy()], dtype=np.float32))
+        rest = ~(aug.swapper.masks["nose"] | aug.swapper.masks["eyes"] | aug.swapper.masks["mouth"])
+        assert torch.equal(b["vertices"][:, rest], plain[:, rest])  # b's rest is kept
+        assert not torch.equal(b["vertices"], plain)  # the parts came from other identities
