@@ -36,15 +36,6 @@ from facefactor.data.store import (
     export_store,
     open_store,
 )
-from facefactor.data.swap import (
-    SWAP_PARTS,
-    PartSwapAugment,
-    PartSwapper,
-    SeamMetrics,
-    seam_metrics,
-    swap_parts,
-)
-from facefactor.data.sdf_store import SDFConfig, SDFStore, write_sdf_store
 
 __all__ = [
     "FORMAT_VERSION",
@@ -67,17 +58,21 @@ __all__ = [
     "scan_layout",
     "import_dataset",
     "import_meshes",
-    # part swapping (Gu 2024, section 4.1.4) and SDF samples
-    "SWAP_PARTS",
-    "PartSwapper",
-    "PartSwapAugment",
-    "SeamMetrics",
-    "seam_metrics",
-    "swap_parts",
-    "SDFConfig",
-    "SDFStore",
-    "write_sdf_store",
 ]
+
+# --- part swapping (Gu 2024, section 4.1.4) and SDF samples ---
+from facefactor.data.sdf_store import SDFConfig, SDFStore, write_sdf_store  # noqa: E402
+from facefactor.data.swap import (  # noqa: E402
+    SWAP_PARTS,
+    PartSwapAugment,
+    PartSwapper,
+    SeamMetrics,
+    seam_metrics,
+    swap_parts,
+)
+
+__all__ += ["SWAP_PARTS", "PartSwapper", "PartSwapAugment", "SeamMetrics", "seam_metrics",
+            "swap_parts", "SDFConfig", "SDFStore", "write_sdf_store"]
 
 
 def __getattr__(name: str) -> Any:
