@@ -99,7 +99,8 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--blend", choices=BLENDS, default="laplacian")
     p.add_argument("--fit", choices=FITS, default="affine")
     p.add_argument("--sequential", action="store_true",
-                   help="also the parts networks' targets: template nose, then eyes, then mouth")
+                   help="also the parts networks' targets (all three parts): template nose, then "
+                        "eyes, then mouth")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=_swap)

@@ -27,7 +27,7 @@ import json
 import multiprocessing as mp
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -56,6 +56,15 @@ class SDFConfig:
     surface and 15,000 signed off-surface points per mesh): the 15,000 signed points are kept
     (10,000 near the face, 5,000 in the ball), the surface points, cheap to redraw, are cut to
     50,000 so 1,000 faces take 1.44 GB.
+
+    Attributes:
+        surface, near, uniform: samples per face of each kind.
+        near_sigma: noise scales (mm) of the near points, used in turn.
+        sign: "winding" or "pseudonormal" (:data:`facefactor.geometry.sdf.SIGN_METHODS`).
+        lid_depth: see :func:`facefactor.geometry.sdf.close_holes`.
+        ball_margin: ball radius over the farthest vertex from its centre.
+        seed: the seed of every draw.
+        center, radius: a ball to use instead of the store's (both or neither).
     """
 
     surface: int = 50_000
@@ -68,7 +77,6 @@ class SDFConfig:
     seed: int = 0
     center: tuple[float, float, float] | None = None
     radius: float | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def _ball(store: Any, margin: float) -> tuple[np.ndarray, float]:
@@ -161,7 +169,11 @@ def write_sdf_store(store: Any, out: str | os.PathLike, config: SDFConfig | None
             raise ValueError(f"indices: out of range 0..{len(store) - 1}")
     if idx.size == 0:
         raise ValueError("no samples to compute (empty store or selection)")
-    if cfg.center is None or cfg.radius is None:
+    if (cfg.center is None) != (cfg.radius is None):
+        raise ValueError("center and radius: give both (a ball of your own) or neither (the store's)")
+    if cfg.radius is not None and not float(cfg.radius) > 0:
+        raise ValueError(f"radius: expected a positive number, got {cfg.radius!r}")
+    if cfg.center is None:
         center, radius = _ball(store, cfg.ball_margin)
     else:
         center, radius = np.asarray(cfg.center, dtype=np.float64), float(cfg.radius)
@@ -226,7 +238,6 @@ def write_sdf_store(store: Any, out: str | os.PathLike, config: SDFConfig | None
             "closure": {"method": "close_holes", "lid_depth": params["lid_depth"]},
             "seed": params["seed"],
             "seconds": round(seconds, 3),
-            "extra": dict(cfg.extra),
         }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
     return out
