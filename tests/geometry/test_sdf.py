@@ -133,3 +133,12 @@ def test_zero_level_set_of_a_small_face():
     dist = closest_points_on_mesh(verts, cv, cf).distance
     assert len(verts) > 1000
     assert dist.mean() < 0.1, dist.mean()
+
+
+def test_missing_libigl_names_the_extra(monkeypatch):
+    import sys
+
+    box = trimesh.creation.box()
+    monkeypatch.setitem(sys.modules, "igl", None)  # `import igl` now raises ImportError
+    with pytest.raises(ImportError, match=r"facefactor\[sdf\]"):
+        signed_distance(np.zeros((1, 3)), box.vertices, box.faces)
