@@ -409,7 +409,7 @@ def _parse_init(init: Any) -> tuple[float, np.ndarray, np.ndarray]:
 
 def icp(points: Any, verts: Any, faces: Any, *, init: Any = None, max_iters: int = 50,
         loss: str = "huber", delta: float | None = None, scale: bool = False,
-        point_to_plane: bool = False, tol: float = 1e-6, exact: bool = False) -> ICPResult:
+        point_to_plane: bool = False, tol: float = 1e-5, exact: bool = False) -> ICPResult:
     """Iterative closest point alignment of a point cloud to a triangle mesh.
 
     Each iteration finds, for every transformed point, its closest point on the mesh surface
@@ -438,7 +438,10 @@ def icp(points: Any, verts: Any, faces: Any, *, init: Any = None, max_iters: int
         scale: also fit a uniform scale (point-to-point only).
         point_to_plane: use the point-to-plane step.
         tol: stop when the points move less than ``tol`` times the cloud's bounding-box
-            diagonal (RMS) in one iteration.
+            diagonal (RMS) in one iteration. The closest-point map is piecewise (triangle by
+            triangle), so near the optimum the transform jitters by about 1e-6 of the extent
+            from one iteration to the next, by an amount that depends on the BLAS kernels; the
+            default 1e-5 (2 um on a 200 mm face) stops there instead of running to max_iters.
         exact: use the guaranteed-exact closest-point search (slower far from the surface).
 
     Returns:
