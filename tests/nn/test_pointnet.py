@@ -32,15 +32,19 @@ def _naive(net: PointNet, x: torch.Tensor) -> torch.Tensor:
 
 @pytest.mark.parametrize("norm", ["none", "layer", "batch"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_permutation_invariance_is_exact(norm: str, dtype: torch.dtype) -> None:
+def test_permutation_invariance(norm: str, dtype: torch.dtype) -> None:
+    # Max pooling is exactly invariant, but the per-point layers run as one matrix product, and
+    # a BLAS kernel may sum a row in another order where it sits in another tile (seen on AMD
+    # EPYC in float64): invariance holds to rounding, not bitwise.
     torch.manual_seed(0)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
     net = PointNet(3, [16, 32, 64], [32], out_channels=8, norm=norm).to(dtype).eval()
     for points in (1, 5, 257, 1000):
         x = torch.randn(3, points, 3, dtype=dtype)
         y = net(x)
         for _ in range(3):
             perm = torch.randperm(points)
-            assert torch.equal(net(x[:, perm]), y)
+            torch.testing.assert_close(net(x[:, perm]), y, rtol=tol, atol=tol)
 
 
 def test_matches_naive_per_point_reference() -> None:
