@@ -17,7 +17,7 @@ from facefactor.io import (
     resolve_max_bytes,
     write_mesh,
 )
-from facefactor.io.mesh import _fan
+from facefactor.io._common import _fan
 
 TRI_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
 TRI_OFF = "OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"

@@ -6,17 +6,8 @@ polygons as ``(p0, pi, pi+1)`` for ``i = 1..k-2``. Malformed input raises ``Mesh
 (a ``ValueError``) whose message starts with ``path:line:`` where a line applies.
 """
 
-from .mesh import (
-    DEFAULT_MAX_BYTES,
-    MAX_BYTES_ENV,
-    READ_SUFFIXES,
-    WRITE_SUFFIXES,
-    Mesh,
-    MeshFormatError,
-    read_mesh,
-    resolve_max_bytes,
-    write_mesh,
-)
+from .dispatch import READ_SUFFIXES, WRITE_SUFFIXES, read_mesh, write_mesh
+from .mesh import DEFAULT_MAX_BYTES, MAX_BYTES_ENV, Mesh, MeshFormatError, resolve_max_bytes
 from .obj import OBJ_FLOAT_FORMAT, read_obj, write_obj
 from .off import read_off
 from .ply import read_ply, write_ply

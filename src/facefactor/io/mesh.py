@@ -1,6 +1,6 @@
-"""The triangle mesh type, the mesh-file error, and reading/writing dispatched on the file suffix.
+"""The triangle mesh type, the mesh-file error and the file-size cap every reader applies.
 
-Every reader returns vertices in file order: nothing is merged, deduplicated or reordered, since
+``read_mesh`` / ``write_mesh`` (dispatch on the suffix) live in ``dispatch.py``. Every reader returns vertices in file order: nothing is merged, deduplicated or reordered, since
 dense correspondence between registered meshes depends on the order. Polygons are split into
 triangles by one fixed fan rule: a polygon ``(p0, p1, ..., pk-1)`` becomes the triangles
 ``(p0, p1, p2), (p0, p2, p3), ..., (p0, pk-2, pk-1)``, i.e. ``(0, i, i+1)`` for ``i = 1..k-2``.
@@ -9,10 +9,7 @@ triangles by one fixed fan rule: a polygon ``(p0, p1, ..., pk-1)`` becomes the t
 from __future__ import annotations
 
 import os
-import warnings
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -21,11 +18,7 @@ __all__ = [
     "MAX_BYTES_ENV",
     "Mesh",
     "MeshFormatError",
-    "READ_SUFFIXES",
-    "WRITE_SUFFIXES",
-    "read_mesh",
     "resolve_max_bytes",
-    "write_mesh",
 ]
 
 #: Default cap on the size of a mesh file a reader accepts (512 MiB).
@@ -34,12 +27,6 @@ DEFAULT_MAX_BYTES: int = 512 * 1024 * 1024
 #: Environment variable that replaces ``DEFAULT_MAX_BYTES`` when set (a byte count; ``0`` or
 #: ``none`` means no cap).
 MAX_BYTES_ENV = "FACEFACTOR_MAX_MESH_BYTES"
-
-#: Suffixes ``read_mesh`` understands (compared case-insensitively).
-READ_SUFFIXES = (".obj", ".ply", ".off", ".wrl")
-
-#: Suffixes ``write_mesh`` understands (compared case-insensitively).
-WRITE_SUFFIXES = (".obj", ".ply")
 
 
 class MeshFormatError(ValueError):
@@ -151,226 +138,3 @@ def resolve_max_bytes(max_bytes: int | None = DEFAULT_MAX_BYTES) -> int | None:
     if max_bytes < 0:
         raise ValueError(f"max_bytes must be non-negative or None, got {max_bytes}")
     return int(max_bytes)
-
-
-def _read_bytes(path: str | os.PathLike, max_bytes: int | None) -> bytes:
-    """Read a whole file after checking it against the size cap.
-
-    Raises:
-        FileNotFoundError: if ``path`` does not exist.
-        MeshFormatError: if the file is larger than the cap.
-    """
-    path = Path(path)
-    cap = resolve_max_bytes(max_bytes)
-    if not path.exists():
-        raise FileNotFoundError(f"mesh file not found: {path}")
-    if path.is_dir():
-        raise IsADirectoryError(f"expected a mesh file, got a directory: {path}")
-    size = path.stat().st_size
-    if cap is not None and size > cap:
-        raise MeshFormatError(
-            path, f"file is {size} bytes, over the cap of {cap} bytes "
-                  f"(pass max_bytes or set {MAX_BYTES_ENV} to raise it)")
-    with open(path, "rb") as fh:
-        data = fh.read(size + 1 if cap is None else min(size, cap) + 1)
-    if cap is not None and len(data) > cap:  # grew while we read it
-        raise MeshFormatError(path, f"file is over the cap of {cap} bytes")
-    return data
-
-
-def _check_finite(path, vertices: np.ndarray, line_of: Callable[[int], int | None]) -> None:
-    """Raise MeshFormatError naming the first non-finite vertex (and its line)."""
-    finite = np.isfinite(vertices)
-    if not finite.all():
-        bad = int(np.flatnonzero(~finite.all(axis=1))[0])
-        raise MeshFormatError(path, f"vertex {bad} has a non-finite coordinate "
-                                    f"{vertices[bad].tolist()}", line_of(bad))
-
-
-def _check_nonempty(path, n_vertices: int, n_faces: int) -> None:
-    if n_vertices == 0:
-        raise MeshFormatError(path, "empty mesh: no vertices")
-    if n_faces == 0:
-        raise MeshFormatError(path, f"empty mesh: {n_vertices} vertices but no faces")
-
-
-def _check_face_range(path, faces: np.ndarray, n_vertices: int,
-                      line_of: Callable[[int], int | None], base: int = 0) -> None:
-    """Raise MeshFormatError naming the first triangle with an index outside ``[0, V)``.
-
-    ``base`` is added to the indices in the message (1 for OBJ, which counts from 1).
-    """
-    if faces.size and (faces.min() < 0 or faces.max() >= n_vertices):
-        bad = int(np.flatnonzero(((faces < 0) | (faces >= n_vertices)).any(axis=1))[0])
-        row = faces[bad]
-        idx = int(row[(row < 0) | (row >= n_vertices)][0]) + base
-        raise MeshFormatError(
-            path, f"face index {idx} out of range: the file has {n_vertices} vertices "
-                  f"(valid {base}..{n_vertices - 1 + base})", line_of(bad))
-
-
-def _fan(indices: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Fan-triangulate polygons given as a flat index array and per-polygon vertex counts.
-
-    Args:
-        indices: (sum(counts),) int64 vertex indices of all polygons, concatenated.
-        counts: (P,) int64 number of vertices of each polygon, each >= 3.
-
-    Returns:
-        faces: (F, 3) int64 triangles ``(p0, pi, pi+1)`` for ``i = 1..k-2``, polygon by polygon.
-        polygon: (F,) int64 index of the polygon each triangle came from.
-    """
-    counts = np.asarray(counts, dtype=np.int64)
-    if counts.size and (counts == 3).all():
-        return indices.reshape(-1, 3), np.arange(len(counts), dtype=np.int64)
-    starts = np.cumsum(counts) - counts
-    ntri = counts - 2
-    polygon = np.repeat(np.arange(len(counts), dtype=np.int64), ntri)
-    first_tri = np.cumsum(ntri) - ntri
-    i = np.arange(int(ntri.sum()), dtype=np.int64) - first_tri[polygon] + 1  # 1..k-2
-    base = starts[polygon]
-    faces = np.stack([indices[base], indices[base + i], indices[base + i + 1]], axis=1)
-    return faces, polygon
-
-
-def _suffix(path: str | os.PathLike) -> str:
-    return Path(path).suffix.lower()
-
-
-def read_mesh(path: str | os.PathLike, *, max_bytes: int | None = DEFAULT_MAX_BYTES) -> Mesh:
-    """Read a triangle mesh, choosing the reader by suffix (.obj .ply .off .wrl, any case).
-
-    Args:
-        path: the mesh file.
-        max_bytes: refuse files larger than this many bytes (None: no cap). The default is
-            ``DEFAULT_MAX_BYTES`` (512 MiB), replaced by ``$FACEFACTOR_MAX_MESH_BYTES`` if set.
-
-    Returns:
-        The mesh, vertices in file order, polygons fan-triangulated.
-
-    Raises:
-        FileNotFoundError: if ``path`` does not exist.
-        ValueError: if the suffix is not one of READ_SUFFIXES.
-        MeshFormatError: if the file is malformed, empty or over the size cap.
-    """
-    from . import obj, off, ply, wrl
-
-    readers = {".obj": obj.read_obj, ".ply": ply.read_ply, ".off": off.read_off,
-               ".wrl": wrl.read_wrl}
-    suffix = _suffix(path)
-    if suffix not in readers:
-        raise ValueError(f"{path}: unknown mesh suffix {suffix!r}; expected one of "
-                         f"{', '.join(READ_SUFFIXES)}")
-    return readers[suffix](path, max_bytes=max_bytes)
-
-
-def _check_write_input(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
-    """Validate arrays for writing; returns them as (V, 3) float64 and (F, 3) int64.
-
-    Raises:
-        ValueError: on bad shapes, non-finite vertices, out-of-range or too-large indices, or an
-            empty mesh.
-        TypeError: on non-integer faces.
-    """
-    mesh = Mesh(vertices, faces)
-    if mesh.n_vertices == 0 or mesh.n_faces == 0:
-        raise ValueError(f"refusing to write an empty mesh (V={mesh.n_vertices}, "
-                         f"F={mesh.n_faces})")
-    return mesh.vertices, mesh.faces
-
-
-def write_mesh(path: str | os.PathLike, vertices, faces=None) -> Path:
-    """Write a triangle mesh atomically, choosing the writer by suffix (.obj or .ply, any case).
-
-    OBJ is written with ``%.17g`` (float64 round-trips exactly); PLY as binary little-endian with
-    double coordinates (exact). Use ``write_ply(..., binary=False)`` for ASCII PLY.
-
-    Args:
-        path: the output file; its directory is created if missing.
-        vertices: (V, 3) float array, or a Mesh (then ``faces`` is omitted).
-        faces: (F, 3) int array of 0-based vertex indices.
-
-    Returns:
-        ``path`` as a Path.
-
-    Raises:
-        ValueError: if the suffix is not .obj/.ply, or the arrays are malformed.
-    """
-    from . import obj, ply
-
-    if isinstance(vertices, Mesh):
-        if faces is not None:
-            raise TypeError("pass either a Mesh or (vertices, faces), not both")
-        vertices, faces = vertices.vertices, vertices.faces
-    elif faces is None:
-        raise TypeError("write_mesh needs faces (or a Mesh as its second argument)")
-    writers = {".obj": obj.write_obj, ".ply": ply.write_ply}
-    suffix = _suffix(path)
-    if suffix not in writers:
-        raise ValueError(f"{path}: cannot write suffix {suffix!r}; expected one of "
-                         f"{', '.join(WRITE_SUFFIXES)}")
-    return writers[suffix](path, vertices, faces)
-
-
-# ---------------------------------------------------------------------------------------------
-# Vectorised text parsing shared by the text readers.
-
-
-def _ws_mask(arr: np.ndarray) -> np.ndarray:
-    """(N,) bool: bytes that separate tokens (space and all control characters)."""
-    return arr <= 32
-
-
-def _token_start_mask(ws: np.ndarray) -> np.ndarray:
-    """(N,) bool: the first byte of each token, given the separator mask ``ws``."""
-    start = ~ws
-    start[1:] &= ws[:-1]
-    return start
-
-
-def _token_counts(block: bytes, n_lines: int) -> tuple[np.ndarray, np.ndarray]:
-    """Tokens per line of ``block`` (lines split by ``\\n``, tokens by whitespace).
-
-    Args:
-        block: text of ``n_lines`` lines joined by ``\\n``.
-        n_lines: number of lines (``block.count(b"\\n") + 1``, or fewer if it ends with one).
-
-    Returns:
-        counts: (n_lines,) int64 tokens on each line.
-        token_starts: (T,) int64 byte offset of each token in ``block``.
-    """
-    arr = np.frombuffer(block, dtype=np.uint8)
-    token_starts = np.flatnonzero(_token_start_mask(_ws_mask(arr)))
-    newlines = np.flatnonzero(arr == 10)
-    line_of = np.searchsorted(newlines, token_starts)
-    counts = np.bincount(line_of, minlength=n_lines)[:n_lines]
-    return counts.astype(np.int64, copy=False), token_starts
-
-
-def _fromstring(block: bytes, dtype, n_tokens: int) -> np.ndarray | None:
-    """Parse ``n_tokens`` whitespace-separated numbers; None if any token is not a number."""
-    if n_tokens == 0:
-        return np.empty(0, dtype=dtype)  # np.fromstring(b"  ") gives [-1.]
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", DeprecationWarning)
-            values = np.fromstring(block, dtype=dtype, sep=" ")
-    except (ValueError, DeprecationWarning):
-        return None
-    return values if values.size == n_tokens else None
-
-
-def _bad_token(tokens: list[bytes], dtype) -> int | None:
-    """Index of the first token that ``np.fromstring`` does not read as one ``dtype`` number."""
-    for i, tok in enumerate(tokens):
-        if _fromstring(tok, dtype, 1) is None:
-            return i
-    return None
-
-
-def _show(token: bytes, limit: int = 40) -> str:
-    """A token for an error message: decoded, quoted, shortened."""
-    text = token.decode("utf-8", errors="backslashreplace")
-    if len(text) > limit:
-        text = text[:limit] + "..."
-    return repr(text)

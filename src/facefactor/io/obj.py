@@ -23,10 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_path
-from .mesh import (
-    DEFAULT_MAX_BYTES,
-    Mesh,
-    MeshFormatError,
+from ._common import (
     _bad_token,
     _check_finite,
     _check_write_input,
@@ -38,6 +35,7 @@ from .mesh import (
     _token_start_mask,
     _ws_mask,
 )
+from .mesh import DEFAULT_MAX_BYTES, Mesh, MeshFormatError
 
 __all__ = ["read_obj", "write_obj", "OBJ_FLOAT_FORMAT"]
 

@@ -14,10 +14,7 @@ import re
 
 import numpy as np
 
-from .mesh import (
-    DEFAULT_MAX_BYTES,
-    Mesh,
-    MeshFormatError,
+from ._common import (
     _bad_token,
     _check_face_range,
     _check_finite,
@@ -28,6 +25,7 @@ from .mesh import (
     _show,
     _token_counts,
 )
+from .mesh import DEFAULT_MAX_BYTES, Mesh, MeshFormatError
 
 __all__ = ["read_off"]
 

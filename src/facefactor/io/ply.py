@@ -23,10 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_path
-from .mesh import (
-    DEFAULT_MAX_BYTES,
-    Mesh,
-    MeshFormatError,
+from ._common import (
     _bad_token,
     _check_face_range,
     _check_finite,
@@ -37,6 +34,7 @@ from .mesh import (
     _show,
     _token_counts,
 )
+from .mesh import DEFAULT_MAX_BYTES, Mesh, MeshFormatError
 
 __all__ = ["read_ply", "write_ply"]
 

@@ -21,10 +21,7 @@ import re
 
 import numpy as np
 
-from .mesh import (
-    DEFAULT_MAX_BYTES,
-    Mesh,
-    MeshFormatError,
+from ._common import (
     _bad_token,
     _check_finite,
     _check_nonempty,
@@ -34,6 +31,7 @@ from .mesh import (
     _show,
     _token_counts,
 )
+from .mesh import DEFAULT_MAX_BYTES, Mesh, MeshFormatError
 
 __all__ = ["read_wrl"]
 
