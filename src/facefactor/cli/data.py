@@ -207,7 +207,7 @@ def parse_indices(tokens: list[str]) -> list[int]:
 
 
 def _configure_export(p: argparse.ArgumentParser) -> None:
-    from facefactor.data.store import EXPORT_LAYOUTS
+    from facefactor.data import EXPORT_LAYOUTS
 
     p.add_argument("store", metavar="STORE", help="a store directory")
     p.add_argument("out", metavar="OUT", help="the folder to create")
@@ -222,7 +222,7 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
 
 
 def _run_export(args: argparse.Namespace) -> int:
-    from facefactor.data.store import Store, export_store
+    from facefactor.data import Store, export_store
 
     store = Store.open(args.store)
     indices = None

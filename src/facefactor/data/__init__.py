@@ -26,16 +26,9 @@ from facefactor.data.splits import (
     explicit_split,
     identity_split,
 )
-from facefactor.data.store import (
-    EXPORT_LAYOUTS,
-    FORMAT_VERSION,
-    SampleTable,
-    Split,
-    Store,
-    StoreWriter,
-    export_store,
-    open_store,
-)
+from facefactor.data.store import FORMAT_VERSION, SampleTable, Split, Store, open_store
+from facefactor.data.store_export import EXPORT_LAYOUTS, export_store
+from facefactor.data.store_writer import StoreWriter
 
 __all__ = [
     "FORMAT_VERSION",

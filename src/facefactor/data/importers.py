@@ -53,7 +53,8 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 import numpy as np
 
 from facefactor.data.splits import coma_extrapolation_splits, coma_interpolation_split
-from facefactor.data.store import Split, Store, StoreWriter
+from facefactor.data.store import Split, Store
+from facefactor.data.store_writer import StoreWriter
 
 __all__ = [
     "LAYOUTS",

@@ -27,7 +27,8 @@ from typing import Sequence
 
 import numpy as np
 
-from facefactor.data.store import Split, _as_index_array, _check_split_parts
+from facefactor.data._checks import _as_index_array, _check_split_parts
+from facefactor.data.store import Split
 
 __all__ = [
     "identity_split",
