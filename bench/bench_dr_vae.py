@@ -132,7 +132,7 @@ def ensure_run(work: Path, store: Any, method: str, config_yaml: str | None, ove
                split: str | None = None) -> tuple[Any, dict[str, Any]]:
     """Train ``method`` (or reuse an identical earlier run); returns (model, train summary)."""
     from facefactor.models import load_model
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     run = run_dir(work, store, method, config_yaml, overrides, split)
     summary = run / "train_summary.json"

@@ -27,7 +27,7 @@ from facefactor.bench_results import format_table, write_result  # noqa: E402
 from facefactor.data import Store  # noqa: E402
 from facefactor.metrics.protocol import evaluate  # noqa: E402
 from facefactor.models import available_models, load_model  # noqa: E402
-from facefactor.train.run import train_run  # noqa: E402
+from facefactor.workflow import train_run  # noqa: E402
 
 # CoMA on 2 CPU cores: the paper's 300 SGD epochs do not fit; Adam (lr 1e-3, cosine) converges
 # much faster in few epochs. A deviation from CoMA's schedule, stated in docs/benchmarks.md.

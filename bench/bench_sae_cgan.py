@@ -4,7 +4,7 @@
     .venv/bin/python bench/bench_sae_cgan.py --profile cpu              # the numbers (about 75 min, 1 thread)
     .venv/bin/python bench/bench_sae_cgan.py --profile paper --threads 0   # the paper's sizes, for a GPU
 
-Experiments (every model trained by ``facefactor.train.run.train_run``):
+Experiments (every model trained by ``facefactor.workflow.train_run``):
 
 1. Table 1 on the ``scape`` preset: DIV, DIV-ID, DIV-EXP (normalised by the training data, which
    is 1) and SP (mm, nearest training mesh) of ``sae-cgan`` with one-hot and with Gaussian z_id at
@@ -65,7 +65,7 @@ from facefactor.metrics.generation import generation_metrics  # noqa: E402
 from facefactor.metrics.protocol import evaluate  # noqa: E402
 from facefactor.models import Codes, load_model  # noqa: E402
 from facefactor.models import sae_cgan  # noqa: E402,F401  (registers "sae-cgan")
-from facefactor.train.run import train_run  # noqa: E402
+from facefactor.workflow import train_run  # noqa: E402
 
 _LOOP = ["progress=false", "log_every=0", "tensorboard=false"]
 _COSINE = ["optimizer.name=adam", "optimizer.lr=1e-3", "optimizer.schedule=cosine", "optimizer.min_lr=1e-5"]

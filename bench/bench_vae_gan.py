@@ -22,7 +22,7 @@ splits as Gu §3.2.1: CoMA every 10th frame of each sequence to test, BU-3DFE th
    identities (gallery: each identity's neutral; probes: its expressive scans). Target >= 98.7%
    on ``scape`` without neutral GT (Gu: 98.66%).
 
-Every model is trained with ``facefactor.train.run.train_run`` on ``configs/vae-gan-<dataset>.yaml``
+Every model is trained with ``facefactor.workflow.train_run`` on ``configs/vae-gan-<dataset>.yaml``
 (Gu §3.2.2's latents and lambdas) plus the profile's overrides, and evaluated with
 ``facefactor.metrics.protocol.evaluate``. Trained runs are kept under ``--runs`` (default
 ``runs/bench-vae-gan/<profile>``) and reused by later experiments unless ``--retrain``.
@@ -69,7 +69,7 @@ from facefactor.data import Store  # noqa: E402
 from facefactor.metrics.protocol import evaluate  # noqa: E402
 from facefactor.models import available_models, load_model  # noqa: E402
 from facefactor.models import vae_gan  # noqa: E402,F401  (registers "vae-gan")
-from facefactor.train.run import train_run  # noqa: E402
+from facefactor.workflow import train_run  # noqa: E402
 
 DATASETS = ("coma", "bu", "scape")
 LATENT = {"coma": 4, "bu": 40, "scape": 64}

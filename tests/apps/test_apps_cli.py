@@ -31,7 +31,7 @@ def _verts(path: Path) -> torch.Tensor:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory, kit) -> dict[str, Path]:
     """The toy store and a run of each baseline trained on all of it."""
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     root = tmp_path_factory.mktemp("apps_cli")
     store = kit.write_toy_store(root / "store", kit.make_toy())

@@ -11,7 +11,7 @@ import torch
 
 from facefactor.cli.main import main
 from facefactor.models import load_model
-from facefactor.train.run import prepare_run_dir, resolve_split, train_run
+from facefactor.workflow import prepare_run_dir, train_run
 
 N_ID, N_EXP, NX, NY = 8, 5, 8, 6
 SMALL = {"pca": ["latent=6"], "linear": ["latent_id=4", "latent_exp=3"],
@@ -160,16 +160,16 @@ def test_prepare_run_dir_never_touches_foreign_directories(tmp_path: Path) -> No
     assert prepare_run_dir(tmp_path / "new" / "run").is_dir()
 
 
-def test_resolve_split_default_and_errors(store: Path) -> None:
+def test_store_resolve_default_and_errors(store: Path) -> None:
     from facefactor.data import Store
 
     s = Store.open(store)
-    name, idx = resolve_split(s)
+    name, idx = s.resolve()
     assert name == "default" and idx.tolist() == list(range(30))
     with pytest.raises(ValueError, match="no val samples"):
-        resolve_split(s, "default", "val")
+        s.resolve("default", "val")
     with pytest.raises(ValueError, match="unknown split part"):
-        resolve_split(s, "default", "dev")
+        s.resolve("default", "dev")
 
 
 def test_store_without_splits_and_incomplete_grid(tmp_path: Path, capsys) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from facefactor.data.synth import SynthConfig, synthesize
 from facefactor.metrics import average_vertex_distance, identity_error
 from facefactor.metrics.protocol import EVAL_SCHEMA, evaluate, format_eval_table
 from facefactor.models import load_model
-from facefactor.train.run import train_run
+from facefactor.workflow import train_run
 
 
 @pytest.fixture(scope="module")
@@ -71,6 +72,24 @@ def test_pca_reports_what_it_cannot_do(store_path, tmp_path, capsys):
     doc = json.loads(out.read_text())
     assert "decomposition" not in doc and "e_id" in doc["unsupported"]
     assert doc["reconstruction"]["e_avd"]["mean"] > 0
+
+
+def test_eval_defaults_to_the_runs_store_and_split(store_path, tmp_path, capsys):
+    run = tmp_path / "pca"
+    assert main(["train", "pca", str(store_path), "--out", str(run), "latent=6"]) == 0
+    given, remembered = tmp_path / "given.json", tmp_path / "remembered.json"
+    flags = ["--no-generation"]
+    assert main(["eval", str(run), str(store_path), "--json", str(given), *flags]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(run), "--json", str(remembered), *flags]) == 0
+    text = capsys.readouterr().out
+    assert f"using the run's store {Path(store_path).resolve()}" in text and "using the run's split 'default'" in text
+    a, b = json.loads(given.read_text()), json.loads(remembered.read_text())
+    assert a["store"] == b["store"] and a["split"] == b["split"] == "default"
+    assert a["reconstruction"]["e_avd"] == b["reconstruction"]["e_avd"]
+    (run / "config.json").unlink()  # a model without its training record: the store must be given
+    assert main(["eval", str(run)]) == 1
+    assert "does not record its store" in capsys.readouterr().err
 
 
 def test_eval_errors(store_path, linear_run, tmp_path, capsys):

@@ -42,14 +42,14 @@ def store_path(tmp_path_factory, _one_thread) -> Path:
 
 @pytest.fixture(scope="module")
 def run_class(store_path, tmp_path_factory) -> Path:
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     return train_run("sae-cgan", store_path, tmp_path_factory.mktemp("sae_cgan") / "run", config_yaml=TINY)
 
 
 @pytest.fixture(scope="module")
 def run_au(store_path, tmp_path_factory) -> Path:
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     return train_run("sae-cgan", store_path, tmp_path_factory.mktemp("sae_cgan") / "run_au", config_yaml=TINY,
                      overrides=["condition=au", "z_id=gaussian", "gan_epochs=20"])

@@ -282,7 +282,7 @@ def test_applications_on_the_shared_interface(trained, store_path) -> None:
 
 @pytest.mark.parametrize("overrides", [["neutral_gt=false"], ["id_dis=false"], ["neutral_gt=false", "id_dis=false"]])
 def test_switches_train(store_path, tmp_path, overrides) -> None:
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     run = train_run("vae-gan", store_path, tmp_path / "run", config_yaml=TINY,
                     overrides=["epochs=1", "dis_pretrain_epochs=1", *overrides])

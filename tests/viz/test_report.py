@@ -22,7 +22,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 def runs(tmp_path_factory):
     """A tiny procedural store, a linear and a PCA run on it, and a store of another topology."""
     from facefactor.data.synth import SynthConfig, synthesize
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -15,7 +15,7 @@ from facefactor.viz.report import build_report, tsne_scatter_svg
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     from facefactor.data.synth import SynthConfig, synthesize
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

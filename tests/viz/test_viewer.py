@@ -60,7 +60,7 @@ def _grid_faces(nx: int = _NX, ny: int = _NY) -> np.ndarray:
 def runs(tmp_path_factory):
     """A tiny procedural store, a linear and a PCA run on it, and a store of another topology."""
     from facefactor.data.synth import SynthConfig, synthesize
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -145,11 +145,10 @@ def test_info_lists_runs_codes_and_stores(app, runs):
 
 def test_slider_directions_are_the_pca_of_the_training_identity_codes(app, runs):
     from facefactor.data import Store
-    from facefactor.train.run import resolve_split
 
     run = app.runs[0]
     store = Store.open(runs["store"])
-    _, train = resolve_split(store, None, "train")
+    _, train = store.resolve(None, "train")
     train = np.asarray(train)
     s = store.samples
     firsts = {}

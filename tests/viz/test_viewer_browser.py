@@ -50,7 +50,7 @@ def browser_needs():
 def served(browser_needs, tmp_path_factory):
     """A tiny procedural store, a linear run on it, another topology's store, and the viewer serving them."""
     from facefactor.data.synth import SynthConfig, synthesize
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
     from facefactor.viz.viewer import ViewerApp, make_server
 
     threads = torch.get_num_threads()

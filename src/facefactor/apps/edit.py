@@ -244,10 +244,9 @@ def run_code_statistics(model: FaceModel, factor: str, run_dir: str | os.PathLik
         raise FileNotFoundError(f"{cfg_path}: training store {store_path} is not there any more; give "
                                 "--stats STORE_OR_DIR")
     from facefactor.data import Store
-    from facefactor.train.run import resolve_split
 
     store = Store.open(store_path)
-    _, train = resolve_split(store, cfg.get("split"), cfg.get("part") or "train")
+    _, train = store.resolve(cfg.get("split"), cfg.get("part") or "train")
     return source_code_statistics(model, store_path, factor, indices=train)
 
 

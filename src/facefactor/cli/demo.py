@@ -25,7 +25,7 @@ def run_demo(out: Path, ids: int = 30, resolution: int = 32, seed: int = 0) -> d
     from facefactor.data.synth import SynthConfig, synthesize
     from facefactor.metrics.protocol import evaluate, format_eval_table
     from facefactor.models import load_model
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
     from facefactor.viz.render import add_colorbar, render_grid, save_png
 
     out = Path(out)

@@ -1,4 +1,7 @@
-"""``facefactor eval RUN STORE``: the shared evaluation protocol (facefactor.metrics.protocol)."""
+"""``facefactor eval RUN [STORE]``: the shared evaluation protocol (facefactor.metrics.protocol).
+
+Without STORE (or ``--split``) the run's own, from ``RUN/config.json``, are used, and the command
+says so."""
 
 from __future__ import annotations
 
@@ -16,10 +19,14 @@ def _run(args: argparse.Namespace) -> int:
     from facefactor.data import Store
     from facefactor.metrics.protocol import evaluate, format_eval_table
     from facefactor.models import load_model
+    from facefactor.workflow import run_store_split
 
     model = load_model(args.run)
-    store = Store.open(args.store)
-    doc = evaluate(model, store, split=args.split, part=args.part, batch_size=args.batch_size,
+    store_path, split, notes = run_store_split(args.run, args.store, args.split)
+    for note in notes:
+        print(f"using the run's {note}")
+    store = Store.open(store_path)
+    doc = evaluate(model, store, split=split, part=args.part, batch_size=args.batch_size,
                    generation=not args.no_generation, n_pairs=args.n_pairs,
                    n_specificity=args.n_specificity, seed=args.seed)
     doc["run"] = str(args.run)
@@ -37,16 +44,16 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-
-
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate a trained run on a store with the shared protocol",
                        description="Reconstruction (E_avd, E_sed, per region), decomposition (E_id, E_exp, "
                                    "E_dis, AVD_neu), rank-1 identification, generation (DIV, SP) and "
                                    "timings of a trained model on the test samples of a split.")
     p.add_argument("run", type=Path, help="run directory (facefactor train --out RUN)")
-    p.add_argument("store", type=Path, help="dataset store")
-    p.add_argument("--split", default="default", help="split name (default: default)")
+    p.add_argument("store", type=Path, nargs="?", default=None,
+                   help="dataset store (default: the one the run was trained on)")
+    p.add_argument("--split", default=None,
+                   help="split name (default: the run's, else \"default\", else the store's first)")
     p.add_argument("--part", default="test", choices=("train", "test", "val", "all"))
     p.add_argument("--json", type=Path, default=None, help="write the result document here")
     p.add_argument("--batch-size", type=_positive, default=64)

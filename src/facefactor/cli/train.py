@@ -1,7 +1,7 @@
 """``facefactor train METHOD STORE --out RUN [--config YAML] [--split NAME] [key=value ...]``.
 
 Trains any registered method (facefactor.models) on a dataset store into a run directory; the
-work is :func:`facefactor.train.run.train_run`. Config values come from the method's ``Config``
+work is :func:`facefactor.workflow.train_run`. Config values come from the method's ``Config``
 dataclass defaults, then ``--config YAML``, then the ``key=value`` pairs (nested keys with dots).
 """
 
@@ -57,7 +57,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     for item in args.overrides:
         if "=" not in item:

@@ -36,6 +36,7 @@ from facefactor.data._checks import _as_index_array, _check_split_parts, _first_
 __all__ = [
     "FORMAT_VERSION",
     "SampleTable",
+    "SPLIT_PARTS",
     "Split",
     "Store",
     "open_store",
@@ -45,6 +46,9 @@ __all__ = [
 FORMAT_VERSION = 1
 
 SAMPLE_COLUMNS = ("index", "identity", "expression", "intensity", "is_neutral", "source")
+
+#: Which samples of a split :meth:`Store.resolve` gives; "all" ignores the split (every sample).
+SPLIT_PARTS = ("train", "test", "val", "all")
 
 # Bytes of vertex data read at a time by the chunked reductions (mean face, bounding box).
 _CHUNK_BYTES = 32 * 1024 * 1024
@@ -450,6 +454,40 @@ class Store:
         if name not in self._splits:
             raise ValueError(f"store {self.path} has no split {name!r} (it has: {self.splits})")
         return self._splits[name]
+
+    def default_split(self) -> str | None:
+        """The split used where none is named: "default" if the store has it, else its first split
+        (None for a store without splits)."""
+        if "default" in self._splits:
+            return "default"
+        return next(iter(self._splits), None)
+
+    def resolve(self, split: str | None = None, part: str = "train") -> tuple[str | None, np.ndarray]:
+        """The samples of ``part`` of a split: the one rule training, evaluation and the
+        applications use to turn a (split, part) pair into sample indices.
+
+        Args:
+            split: a split name; None: :meth:`default_split`.
+            part: "train", "test", "val" or "all" (every sample of the store; the split is ignored).
+
+        Returns:
+            ``(the split name used, or None for part "all"; (n,) int64 sample indices)``.
+
+        Raises:
+            ValueError: unknown part, no such split, a store without splits, an empty part.
+        """
+        if part not in SPLIT_PARTS:
+            raise ValueError(f"unknown split part {part!r}; expected one of {', '.join(SPLIT_PARTS)}")
+        if part == "all":
+            return None, np.arange(len(self), dtype=np.int64)
+        if split is None:
+            split = self.default_split()
+            if split is None:
+                raise ValueError(f"store {self.path} has no splits; give --part all to use every sample")
+        idx = getattr(self.split(split), part)
+        if idx is None or len(idx) == 0:
+            raise ValueError(f"split {split!r} of store {self.path} has no {part} samples")
+        return split, np.asarray(idx, dtype=np.int64)
 
     # -- torch ----------------------------------------------------------------------------------
 

@@ -1,6 +1,6 @@
 """The one evaluation protocol of facefactor: every model, one metric suite, one JSON schema.
 
-``evaluate(model, store, split="default", part="test")`` runs, on the test samples of a split
+``evaluate(model, store, split=None, part="test")`` runs, on the test samples of a split
 (identities never seen in training, as Jiang et al. §4.3 and Gu §3.2.1 split them):
 
 1. Reconstruction of every test mesh: E_avd and E_sed (Jiang §4.2.1) per mesh, mean and median;
@@ -64,7 +64,7 @@ def _np(t: torch.Tensor) -> np.ndarray:
 
 
 @torch.no_grad()
-def evaluate(model: Any, store: Any, *, split: str = "default", part: str = "test", batch_size: int = 64,
+def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "test", batch_size: int = 64,
              generation: bool = True, n_pairs: int = 10000, n_specificity: int = 1000,
              max_train_for_sp: int = 4000, seed: int = 0) -> dict[str, Any]:
     """Evaluate ``model`` on the ``part`` samples of ``store``'s split ``split``.
@@ -72,7 +72,8 @@ def evaluate(model: Any, store: Any, *, split: str = "default", part: str = "tes
     Args:
         model: a facefactor.models.FaceModel (its topology must be the store's).
         store: a facefactor.data.Store.
-        split, part: which samples ("test" of the "default" split by default; part "all" = every sample).
+        split, part: which samples (``Store.resolve``: the "test" part of the store's default split
+            by default; part "all" = every sample).
         batch_size: meshes per encode/decode call.
         generation: compute DIV/SP for models that can sample.
         n_pairs, n_specificity: sample counts of the generation metrics (the paper: 10000, 1000).
@@ -88,16 +89,9 @@ def evaluate(model: Any, store: Any, *, split: str = "default", part: str = "tes
         raise ValueError(f"the model has {model.num_vertices} vertices, the store {store.path} has {V}")
     if hasattr(model, "faces") and not np.array_equal(model.faces.cpu().numpy(), store.faces):
         raise ValueError(f"the model's faces differ from those of {store.path}: not the same topology")
-    spl = store.split(split) if split in store.splits else None
-    if part == "all":
-        idx = np.arange(len(store))
-    elif spl is None:
-        raise ValueError(f"{store.path}: no split {split!r} (have: {', '.join(store.splits) or 'none'})")
-    else:
-        idx = getattr(spl, part, None)
-        if idx is None or len(idx) == 0:
-            raise ValueError(f"{store.path}: split {split!r} has no {part!r} samples")
-    idx = np.asarray(idx, dtype=np.int64)
+    used, idx = store.resolve(split, part)
+    split = used if used is not None else (split if split is not None else store.default_split())
+    spl = store.split(split) if split in store.splits else None  # its train part: the SP reference
     samples = store.samples
     faces = store.faces
     caps = sorted(getattr(model, "capabilities", ()))

@@ -122,7 +122,7 @@ def _doc_matches(doc: dict[str, Any], store: Any, split: str, test: np.ndarray) 
         return False
 
 
-def load_or_evaluate(run: str | os.PathLike, model: Any, store: Any, split: str = "default",
+def load_or_evaluate(run: str | os.PathLike, model: Any, store: Any, split: str | None = None,
                      seed: int = 0) -> tuple[dict[str, Any], bool]:
     """The evaluation document of ``run`` on the test part of ``store``'s split ``split``.
 
@@ -136,8 +136,8 @@ def load_or_evaluate(run: str | os.PathLike, model: Any, store: Any, split: str 
     from facefactor.metrics.protocol import evaluate
 
     path = Path(run) / "eval.json"
-    test = np.asarray(store.split(split).test) if split in store.splits else None
-    if path.is_file() and test is not None:
+    split, test = store.resolve(split, "test")
+    if path.is_file():
         try:
             doc = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError):
@@ -430,14 +430,14 @@ div.tsne-grid img{margin:0}"""
 
 
 @torch.no_grad()
-def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLike, *, split: str = "default",
+def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLike, *, split: str | None = None,
                  cell: Sequence[int] = (160, 160), n_faces: int = 3, seed: int = 0) -> str:
     """The HTML text of the report of ``runs`` on the store at ``store_path`` (see module doc).
 
     Args:
         runs: run directories (``facefactor train --out RUN``), at least one.
         store_path: the dataset store; its test part of ``split`` is used.
-        split: split name.
+        split: split name (None: the store's default split, ``Store.resolve``).
         cell: (H, W) pixels of one rendered face.
         n_faces: faces per row/column of the decomposition and transfer figures.
         seed: seed of the evaluation protocol.
@@ -453,11 +453,7 @@ def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLik
     if not runs:
         raise ValueError("report: give at least one run")
     store = Store.open(store_path)
-    if split not in store.splits:
-        raise ValueError(f"{store.path}: no split {split!r} (have: {', '.join(store.splits) or 'none'})")
-    test = np.asarray(store.split(split).test, dtype=np.int64)
-    if len(test) == 0:
-        raise ValueError(f"{store.path}: split {split!r} has no test samples")
+    split, test = store.resolve(split, "test")
     store_arg = os.fspath(store_path)
     cell = tuple(int(c) for c in cell)
     reports: list[RunReport] = []

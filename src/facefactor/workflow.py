@@ -1,4 +1,8 @@
-"""Train any registered method on a dataset store into a run directory.
+"""Runs: train any registered method on a dataset store into a run directory, and read back
+what a run remembers of how it was made.
+
+This is the workflow above the models and the training loop (``facefactor.train`` knows nothing of
+stores, registries or run directories).
 
 ``train_run("linear", "stores/fw", "runs/fw-linear", overrides=["latent_id=40"])`` does what
 ``facefactor train linear stores/fw --out runs/fw-linear latent_id=40`` does:
@@ -8,7 +12,7 @@
 2. prepares ``RUN`` (an existing run with a model is replaced only with ``overwrite``);
 3. writes ``RUN/config.json`` (method, store, split, part, seed, the resolved config, facefactor
    version, git revision);
-4. seeds python, numpy and torch, calls ``cls.train_model(store, indices, config, RUN)`` (linear
+4. seeds python, numpy and torch (``facefactor.train.seed_everything``), calls ``cls.train_model(store, indices, config, RUN)`` (linear
    models solve least squares there; neural ones run the shared trainer and may write logs and
    checkpoints into RUN);
 5. saves the model (``RUN/model.safetensors`` + ``RUN/model.json``) and ``RUN/train_summary.json``
@@ -21,61 +25,18 @@ import dataclasses
 import datetime as _dt
 import json
 import os
-import random
 import shutil
 import time
 import warnings
 from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
-import torch
-
 import facefactor
 from facefactor._atomic import atomic_path
 from facefactor.config import config_to_dict, resolve_config, save_config
+from facefactor.train import seed_everything
 
-__all__ = ["train_run", "resolve_split", "prepare_run_dir", "seed_everything", "PARTS"]
-
-#: Which samples of the split to train on; "all" ignores the split and takes every sample.
-PARTS = ("train", "test", "val", "all")
-
-
-def seed_everything(seed: int) -> None:
-    """Seed python's ``random``, numpy's global generator and torch (CPU and CUDA)."""
-    random.seed(seed)
-    np.random.seed(seed % (2 ** 32))
-    torch.manual_seed(seed)
-
-
-def resolve_split(store: Any, split: str | None = None, part: str = "train") -> tuple[str | None, np.ndarray]:
-    """The split name used and the sample indices of its ``part``.
-
-    Args:
-        store: a facefactor.data.Store.
-        split: a split name; None: "default" if the store has it, else its first split.
-        part: "train", "test", "val" or "all" (every sample of the store; the split is ignored).
-
-    Returns:
-        ``(split name or None for part "all", (n,) int64 sorted sample indices)``.
-
-    Raises:
-        ValueError: unknown part, no such split, a store without splits, an empty part.
-    """
-    if part not in PARTS:
-        raise ValueError(f"unknown split part {part!r}; expected one of {', '.join(PARTS)}")
-    if part == "all":
-        return None, np.arange(len(store), dtype=np.int64)
-    names = list(store.splits)
-    if split is None:
-        if not names:
-            raise ValueError(f"store {store.path} has no splits; give --part all to train on every sample")
-        split = "default" if "default" in names else names[0]
-    chosen = store.split(split)
-    idx = getattr(chosen, part)
-    if idx is None or len(idx) == 0:
-        raise ValueError(f"split {split!r} of store {store.path} has no {part} samples")
-    return split, np.asarray(idx, dtype=np.int64)
+__all__ = ["train_run", "prepare_run_dir", "run_config", "run_store_split"]
 
 
 def _is_run_dir(path: Path) -> bool:
@@ -129,7 +90,7 @@ def train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.Path
         out_dir: the run directory to create (RUN).
         config_yaml: optional YAML file of config values.
         overrides: ``key=value`` config overrides (applied after the YAML).
-        split: split name (default: "default", else the store's first split).
+        split: split name (None: ``Store.default_split``, "default" else the store's first split).
         part: which samples of the split to train on ("train" by default; "all": every sample).
         seed: sets the config's ``seed`` (winning over YAML and overrides) where the config has
             one; seeds python, numpy and torch in any case. None: the config's seed (0 without one).
@@ -155,7 +116,7 @@ def train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.Path
     run_seed = int(getattr(config, "seed", seed if seed is not None else 0))
 
     store = Store.open(store_path)
-    split_name, indices = resolve_split(store, split, part)
+    split_name, indices = store.resolve(split, part)
     run_dir = prepare_run_dir(out_dir, overwrite)
 
     from facefactor.bench_results import git_revision
@@ -200,3 +161,55 @@ def train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.Path
     with atomic_path(run_dir / "train_summary.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return run_dir
+
+
+def run_config(run_dir: str | os.PathLike) -> dict[str, Any]:
+    """``RUN/config.json`` as written by :func:`train_run` (method, store, split, part, seed, the
+    resolved config); ``{}`` for a run directory without one (a model saved by other means).
+
+    Raises:
+        ValueError: the file exists but is not a JSON object.
+    """
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        return {}
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: expected a JSON object")
+    return doc
+
+
+def run_store_split(run_dir: str | os.PathLike, store: str | os.PathLike | None = None,
+                    split: str | None = None) -> tuple[Path, str | None, list[str]]:
+    """The store and split a command on ``run_dir`` uses: the ones given, else the ones the run
+    was trained on (``RUN/config.json``).
+
+    Args:
+        run_dir: a run directory.
+        store, split: what the user gave (None: take it from the run).
+
+    Returns:
+        ``(store path, split name or None, notes)``; each note says what was taken from the run,
+        for the command to print.
+
+    Raises:
+        ValueError: no store given and the run does not name one (or names one that is gone).
+    """
+    notes: list[str] = []
+    cfg = run_config(run_dir) if store is None or split is None else {}
+    if store is None:
+        remembered = cfg.get("store")
+        if not remembered:
+            raise ValueError(f"{run_dir}: the run does not record its store (no config.json with a "
+                             "store); give the store")
+        store = Path(remembered)
+        if not store.exists():
+            raise ValueError(f"{run_dir}: the run was trained on {store}, which no longer exists; give the store")
+        notes.append(f"store {store} (from {Path(run_dir) / 'config.json'})")
+    if split is None and cfg.get("split"):
+        split = str(cfg["split"])
+        notes.append(f"split {split!r} (from {Path(run_dir) / 'config.json'})")
+    return Path(store), split, notes
