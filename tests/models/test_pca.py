@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from facefactor.models import CapabilityError, Codes, load_model
+from facefactor.models._checks import gaussian_fit
 from facefactor.models.pca import (
     PCAConfig,
     PCAModel,
     RowSource,
-    gaussian_fit,
     principal_components,
 )
 

@@ -47,18 +47,16 @@ import torch
 from torch import Tensor
 
 from facefactor.models.base import Codes, FaceModel, register_model
-from facefactor.models.pca import (
-    CHUNK_BYTES,
-    RANK_RTOL,
-    _as_faces,
-    _as_vertex_array,
-    _check_code,
-    _fix_signs,
-    _normal,
+from facefactor.models._checks import (
+    as_faces,
     as_index_array,
+    as_vertex_array,
+    check_code,
     check_vertex_batch,
     gaussian_fit,
+    standard_normal,
 )
+from facefactor.models.pca import CHUNK_BYTES, RANK_RTOL, fix_signs
 
 __all__ = ["BilinearConfig", "BilinearModel", "expression_grid", "hosvd_factors"]
 
@@ -183,7 +181,7 @@ def _top_eigvecs(gram: np.ndarray, k: int, what: str) -> np.ndarray:
     if rank < k:
         raise ValueError(f"the training tensor's {what} mode has numerical rank {rank}, fewer than "
                          f"the {k} dimensions asked for; lower latent_{what[:3]}")
-    return _fix_signs(np.ascontiguousarray(evecs[:, :k]))
+    return fix_signs(np.ascontiguousarray(evecs[:, :k]))
 
 
 def _read_samples(vertices: Any, sample_idx: np.ndarray) -> np.ndarray:
@@ -305,9 +303,9 @@ class BilinearModel(FaceModel):
         """
         config = config or BilinearConfig()
         config.validate()
-        vertices = _as_vertex_array(vertices)
+        vertices = as_vertex_array(vertices)
         n_all, nv = int(vertices.shape[0]), int(vertices.shape[1])
-        faces = _as_faces(faces, nv)
+        faces = as_faces(faces, nv)
         identity, expression = np.asarray(identity), np.asarray(expression)
         is_neutral = np.asarray(is_neutral, dtype=bool)
         for name, arr in (("identity", identity), ("expression", expression), ("is_neutral", is_neutral)):
@@ -456,25 +454,25 @@ class BilinearModel(FaceModel):
 
     def decode(self, codes: Codes) -> Tensor:
         """``C_r x_2 w_id x_3 w_exp`` -> (B, V, 3)."""
-        wi = _check_code(codes.identity, "identity", self.latent_id, "bilinear.decode")
-        we = _check_code(codes.expression, "expression", self.latent_exp, "bilinear.decode")
+        wi = check_code(codes.identity, "identity", self.latent_id, "bilinear.decode")
+        we = check_code(codes.expression, "expression", self.latent_exp, "bilinear.decode")
         if wi.shape[0] != we.shape[0]:
             raise ValueError(f"bilinear.decode: {wi.shape[0]} identity codes but {we.shape[0]} expression codes")
         return self._mesh(wi, we, wi.dtype)
 
     def identity_mesh(self, codes: Codes) -> Tensor:
         """``C_r x_2 w_id x_3 w_exp_neutral`` (B, V, 3)."""
-        wi = _check_code(codes.identity, "identity", self.latent_id, "bilinear.identity_mesh")
+        wi = check_code(codes.identity, "identity", self.latent_id, "bilinear.identity_mesh")
         return self._mesh(wi, self.neutral_weights.expand(wi.shape[0], -1), wi.dtype)
 
     def expression_mesh(self, codes: Codes) -> Tensor:
         """``C_r x_2 mean(w_id) x_3 w_exp`` (B, V, 3)."""
-        we = _check_code(codes.expression, "expression", self.latent_exp, "bilinear.expression_mesh")
+        we = check_code(codes.expression, "expression", self.latent_exp, "bilinear.expression_mesh")
         return self._mesh(self.id_prior_mean.expand(we.shape[0], -1), we, we.dtype)
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Codes:
         """``n`` codes from the Gaussians fitted to the training identity and expression weights."""
-        zi = _normal(n, self.latent_id, generator, self.id_prior_mean)
-        ze = _normal(n, self.latent_exp, generator, self.exp_prior_mean)
+        zi = standard_normal(n, self.latent_id, generator, self.id_prior_mean)
+        ze = standard_normal(n, self.latent_exp, generator, self.exp_prior_mean)
         return Codes(identity=self.id_prior_mean + zi @ self.id_prior_factor.T,
                      expression=self.exp_prior_mean + ze @ self.exp_prior_factor.T)

@@ -43,7 +43,7 @@ import torch
 from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
-from facefactor.models.pca import check_vertex_batch
+from facefactor.models._checks import check_vertex_batch
 from facefactor.nn import ChebConv, FixedSparseMatrix
 from facefactor.train.trainer import OptimizerConfig, TrainConfig, Trainer, make_optimizer, make_scheduler
 
@@ -279,7 +279,7 @@ class Coma(FaceModel):
         continues a killed run. With ``val_fraction > 0`` the best model on the held-out samples
         is returned, else the last one.
         """
-        from facefactor.models.pca import as_index_array
+        from facefactor.models._checks import as_index_array
 
         from facefactor.train.trainer import seed_everything
 

@@ -89,7 +89,7 @@ from torch import Tensor, nn
 from facefactor._atomic import atomic_path
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models.dr_vae_losses import PHASES, LossWeights, phase_loss
-from facefactor.models.pca import _check_code, _normal, as_index_array, check_vertex_batch
+from facefactor.models._checks import as_index_array, check_code, check_vertex_batch, standard_normal
 from facefactor.nn import ChebConv
 from facefactor.train.trainer import OptimizerConfig, TrainConfig, Trainer, make_optimizer, make_scheduler
 
@@ -599,9 +599,9 @@ class DRVAE(FaceModel):
     def _codes(self, codes: Codes, who: str, need: Sequence[str]) -> dict[str, Tensor]:
         out = {}
         if "identity" in need:
-            out["identity"] = _check_code(codes.identity, "identity", self.latent_id, who)
+            out["identity"] = check_code(codes.identity, "identity", self.latent_id, who)
         if "expression" in need:
-            out["expression"] = _check_code(codes.expression, "expression", self.latent_exp, who)
+            out["expression"] = check_code(codes.expression, "expression", self.latent_exp, who)
         if len(out) == 2 and out["identity"].shape[0] != out["expression"].shape[0]:
             raise ValueError(f"{who}: {out['identity'].shape[0]} identity codes but "
                              f"{out['expression'].shape[0]} expression codes")
@@ -631,8 +631,8 @@ class DRVAE(FaceModel):
     def sample(self, n: int, generator: torch.Generator | None = None) -> Codes:
         """``n`` codes from the prior (N(0, I), or the fitted Gaussians; identity and expression
         independent)."""
-        zi = _normal(n, self.latent_id, generator, self.id_prior_mean)
-        ze = _normal(n, self.latent_exp, generator, self.exp_prior_mean)
+        zi = standard_normal(n, self.latent_id, generator, self.id_prior_mean)
+        ze = standard_normal(n, self.latent_exp, generator, self.exp_prior_mean)
         return Codes(identity=self.id_prior_mean + zi @ self.id_prior_factor.T,
                      expression=self.exp_prior_mean + ze @ self.exp_prior_factor.T)
 
@@ -685,7 +685,7 @@ class DRVAE(FaceModel):
 
     def fit_prior(self, zi: Tensor, ze: Tensor) -> None:
         """Make ``sample`` draw from full-covariance Gaussians fitted to training codes (n, L)."""
-        from facefactor.models.pca import gaussian_fit
+        from facefactor.models._checks import gaussian_fit
 
         for z, mean, factor in ((zi, self.id_prior_mean, self.id_prior_factor),
                                 (ze, self.exp_prior_mean, self.exp_prior_factor)):

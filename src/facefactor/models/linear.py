@@ -35,18 +35,16 @@ import torch
 from torch import Tensor
 
 from facefactor.models.base import Codes, FaceModel, register_model
-from facefactor.models.pca import (
-    _SOLVERS,
-    RowSource,
-    _as_faces,
-    _as_vertex_array,
-    _check_code,
-    _normal,
+from facefactor.models._checks import (
+    as_faces,
     as_index_array,
+    as_vertex_array,
+    check_code,
     check_vertex_batch,
     gaussian_fit,
-    principal_components,
+    standard_normal,
 )
+from facefactor.models.pca import SOLVERS, RowSource, principal_components
 
 __all__ = ["LinearConfig", "LinearModel", "reference_neutrals"]
 
@@ -75,8 +73,8 @@ class LinearConfig:
         if self.latent_id < 1 or self.latent_exp < 1:
             raise ValueError(f"config latent_id and latent_exp must be >= 1, got "
                              f"{self.latent_id} and {self.latent_exp}")
-        if self.solver not in _SOLVERS:
-            raise ValueError(f"config solver: expected one of {', '.join(_SOLVERS)}, got {self.solver!r}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"config solver: expected one of {', '.join(SOLVERS)}, got {self.solver!r}")
         if self.power_iters < 0 or self.oversample < 0:
             raise ValueError("config power_iters and oversample must be >= 0")
 
@@ -167,9 +165,9 @@ class LinearModel(FaceModel):
         """
         config = config or LinearConfig()
         config.validate()
-        vertices = _as_vertex_array(vertices)
+        vertices = as_vertex_array(vertices)
         n_all, nv = int(vertices.shape[0]), int(vertices.shape[1])
-        faces = _as_faces(faces, nv)
+        faces = as_faces(faces, nv)
         identity, is_neutral = np.asarray(identity), np.asarray(is_neutral, dtype=bool)
         if identity.shape != (n_all,) or is_neutral.shape != (n_all,):
             raise ValueError(f"expected identity and is_neutral of shape ({n_all},), got "
@@ -254,26 +252,26 @@ class LinearModel(FaceModel):
 
     def decode(self, codes: Codes) -> Tensor:
         """``mean + B_id c_id + B_exp c_exp`` -> (B, V, 3)."""
-        ci = _check_code(codes.identity, "identity", self.latent_id, "linear.decode")
-        ce = _check_code(codes.expression, "expression", self.latent_exp, "linear.decode")
+        ci = check_code(codes.identity, "identity", self.latent_id, "linear.decode")
+        ce = check_code(codes.expression, "expression", self.latent_exp, "linear.decode")
         if ci.shape[0] != ce.shape[0]:
             raise ValueError(f"linear.decode: {ci.shape[0]} identity codes but {ce.shape[0]} expression codes")
         return self.mean.to(ci.dtype) + self._offset(ci, self.basis_id) + self._offset(ce, self.basis_exp)
 
     def identity_mesh(self, codes: Codes) -> Tensor:
         """The neutral ``mean + B_id c_id`` (B, V, 3)."""
-        ci = _check_code(codes.identity, "identity", self.latent_id, "linear.identity_mesh")
+        ci = check_code(codes.identity, "identity", self.latent_id, "linear.identity_mesh")
         return self.mean.to(ci.dtype) + self._offset(ci, self.basis_id)
 
     def expression_mesh(self, codes: Codes) -> Tensor:
         """The expression on the mean face ``mean + B_exp c_exp`` (B, V, 3)."""
-        ce = _check_code(codes.expression, "expression", self.latent_exp, "linear.expression_mesh")
+        ce = check_code(codes.expression, "expression", self.latent_exp, "linear.expression_mesh")
         return self.mean.to(ce.dtype) + self._offset(ce, self.basis_exp)
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Codes:
         """``n`` codes from the Gaussian priors (identity and expression drawn independently)."""
-        zi = _normal(n, self.latent_id, generator, self.id_prior_mean)
-        ze = _normal(n, self.latent_exp, generator, self.exp_prior_mean)
+        zi = standard_normal(n, self.latent_id, generator, self.id_prior_mean)
+        ze = standard_normal(n, self.latent_exp, generator, self.exp_prior_mean)
         return Codes(identity=self.id_prior_mean + zi @ self.id_prior_factor.T,
                      expression=self.exp_prior_mean + ze @ self.exp_prior_factor.T)
 

@@ -32,6 +32,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from facefactor.models._checks import (
+    as_faces,
+    as_index_array,
+    as_vertex_array,
+    check_code,
+    check_vertex_batch,
+    standard_normal,
+)
 from facefactor.models.base import Codes, FaceModel, register_model
 
 __all__ = [
@@ -40,73 +48,23 @@ __all__ = [
     "PCAResult",
     "RowSource",
     "principal_components",
-    "gaussian_fit",
-    "check_vertex_batch",
-    "as_index_array",
     "CHUNK_BYTES",
     "EXACT_MAX",
     "RANK_RTOL",
+    "SOLVERS",
 ]
 
 #: Bytes of float64 data read and converted at once.
 CHUNK_BYTES = 64 << 20
 #: ``solver="auto"`` is exact up to this ``min(N, 3V)``.
 EXACT_MAX = 2048
-_SOLVERS = ("auto", "exact", "randomized")
+#: The PCA solvers ``principal_components`` offers.
+SOLVERS = ("auto", "exact", "randomized")
 
 
 # ---------------------------------------------------------------------------------------------
-# Shared helpers: row sources, streamed PCA, Gaussian priors, input checks
+# Row sources and streamed PCA (input checks and Gaussian priors: models/_checks.py)
 # ---------------------------------------------------------------------------------------------
-def as_index_array(indices: Any, n: int, what: str = "indices", unique: bool = True) -> np.ndarray:
-    """``indices`` as an int64 array of sample indices into ``range(n)`` (all of them if None).
-
-    Raises:
-        ValueError: if an index is out of range, repeats (when ``unique``) or the array is not
-            one-dimensional.
-        TypeError: if the indices are not integers.
-    """
-    if indices is None:
-        return np.arange(n, dtype=np.int64)
-    idx = np.asarray(indices)
-    if idx.ndim != 1:
-        raise ValueError(f"expected {what} of shape (N,), got {idx.shape}")
-    if idx.size == 0:
-        return idx.astype(np.int64)
-    if not np.issubdtype(idx.dtype, np.integer):
-        raise TypeError(f"expected integer {what}, got dtype {idx.dtype}")
-    idx = idx.astype(np.int64)
-    bad = idx[(idx < 0) | (idx >= n)]
-    if bad.size:
-        raise ValueError(f"{what}: sample index {int(bad[0])} out of range for {n} samples")
-    if unique:
-        uniq, counts = np.unique(idx, return_counts=True)
-        if (counts > 1).any():
-            raise ValueError(f"{what}: sample index {int(uniq[counts > 1][0])} appears more than once")
-    return idx
-
-
-def _as_vertex_array(vertices: Any) -> Any:
-    """A (N, V, 3) array-like indexable by integer arrays (numpy array or memmap kept as is)."""
-    if isinstance(vertices, Tensor):
-        vertices = vertices.detach().cpu().numpy()
-    if not hasattr(vertices, "shape") or not hasattr(vertices, "__getitem__"):
-        vertices = np.asarray(vertices)
-    if len(vertices.shape) != 3 or vertices.shape[2] != 3:
-        raise ValueError(f"expected vertices of shape (N, V, 3), got {tuple(vertices.shape)}")
-    return vertices
-
-
-def _as_faces(faces: Any, num_vertices: int) -> np.ndarray:
-    faces = np.asarray(faces.detach().cpu() if isinstance(faces, Tensor) else faces)
-    if faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"expected faces of shape (F, 3), got {faces.shape}")
-    if not np.issubdtype(faces.dtype, np.integer):
-        raise TypeError(f"expected integer faces, got dtype {faces.dtype}")
-    if faces.size and (faces.min() < 0 or faces.max() >= num_vertices):
-        raise ValueError(f"faces index vertices outside 0..{num_vertices - 1}")
-    return faces.astype(np.int64)
-
 
 class RowSource:
     """A virtual (n, dim) float64 matrix, read in row blocks.
@@ -190,7 +148,7 @@ class PCAResult:
         return self.sq_singular / max(self.n - 1 if self.centered else self.n, 1)
 
 
-def _fix_signs(basis: np.ndarray) -> np.ndarray:
+def fix_signs(basis: np.ndarray) -> np.ndarray:
     if basis.size == 0:
         return basis
     rows = np.argmax(np.abs(basis), axis=0)
@@ -229,8 +187,8 @@ def principal_components(rows: RowSource, n_components: int, *, center: bool = T
             rank, see RANK_RTOL), or the solver name is unknown.
     """
     n, dim = rows.shape
-    if solver not in _SOLVERS:
-        raise ValueError(f"unknown PCA solver {solver!r}; expected one of {', '.join(_SOLVERS)}")
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown PCA solver {solver!r}; expected one of {', '.join(SOLVERS)}")
     limit = min(n - 1 if center else n, dim)
     if n_components < 1 or n_components > limit:
         raise ValueError(f"cannot fit {n_components} components to {n} samples of dimension {dim}"
@@ -253,7 +211,7 @@ def principal_components(rows: RowSource, n_components: int, *, center: bool = T
     else:
         basis, sq = _randomized(rows, mean, n_components, power_iters, oversample,
                                 rng if rng is not None else np.random.default_rng(0), truncate)
-    return PCAResult(mean=mean, basis=_fix_signs(basis), sq_singular=sq, total=total, n=n,
+    return PCAResult(mean=mean, basis=fix_signs(basis), sq_singular=sq, total=total, n=n,
                      centered=center)
 
 
@@ -340,52 +298,6 @@ def _randomized(rows: RowSource, mean: np.ndarray, n_components: int, power_iter
     return np.ascontiguousarray(w[:, :n_components]), s[:n_components] ** 2
 
 
-def gaussian_fit(codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and a square-root factor of the covariance of ``codes`` (n, L), float64.
-
-    Returns ``(mean (L,), factor (L, L))`` with ``factor @ factor.T`` the sample covariance
-    (``n - 1`` normalisation; zero for n = 1), so ``mean + z @ factor.T`` with z ~ N(0, I) samples
-    the fitted Gaussian. The factor is the symmetric square root (eigendecomposition, negative
-    rounding eigenvalues clipped), so rank-deficient covariances are fine.
-    """
-    codes = np.asarray(codes, dtype=np.float64)
-    mean = codes.mean(axis=0)
-    if codes.shape[0] < 2:
-        return mean, np.zeros((codes.shape[1], codes.shape[1]))
-    cov = np.cov(codes, rowvar=False).reshape(codes.shape[1], codes.shape[1])
-    evals, evecs = np.linalg.eigh(cov)
-    factor = (evecs * np.sqrt(np.clip(evals, 0.0, None))) @ evecs.T
-    return mean, factor
-
-
-def check_vertex_batch(verts: Any, num_vertices: int, who: str) -> Tensor:
-    """``verts`` as a (B, V, 3) floating tensor, or a clear error."""
-    if not isinstance(verts, Tensor):
-        raise TypeError(f"{who}: expected vertices as a torch.Tensor, got {type(verts).__name__}")
-    if verts.ndim != 3 or verts.shape[1:] != (num_vertices, 3):
-        raise ValueError(f"{who}: expected vertices of shape (B, {num_vertices}, 3), "
-                         f"got {tuple(verts.shape)}")
-    if not verts.is_floating_point():
-        raise TypeError(f"{who}: expected floating-point vertices, got {verts.dtype}")
-    return verts
-
-
-def _check_code(value: Tensor | None, name: str, size: int, who: str) -> Tensor:
-    if value is None:
-        raise ValueError(f"{who}: codes have no {name} (expected ({size},) per face)")
-    if value.ndim != 2 or value.shape[1] != size:
-        raise ValueError(f"{who}: expected {name} codes of shape (B, {size}), got {tuple(value.shape)}")
-    return value
-
-
-def _normal(n: int, size: int, generator: torch.Generator | None, like: Tensor) -> Tensor:
-    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
-        raise ValueError(f"sample: expected a count n >= 0, got {n!r}")
-    device = generator.device if generator is not None else like.device
-    z = torch.randn(n, size, generator=generator, device=device, dtype=like.dtype)
-    return z.to(like.device)
-
-
 # ---------------------------------------------------------------------------------------------
 # The PCA model
 # ---------------------------------------------------------------------------------------------
@@ -412,8 +324,8 @@ class PCAConfig:
     def validate(self) -> None:
         if self.latent < 1:
             raise ValueError(f"config latent: expected >= 1, got {self.latent}")
-        if self.solver not in _SOLVERS:
-            raise ValueError(f"config solver: expected one of {', '.join(_SOLVERS)}, got {self.solver!r}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"config solver: expected one of {', '.join(SOLVERS)}, got {self.solver!r}")
         if self.power_iters < 0 or self.oversample < 0:
             raise ValueError("config power_iters and oversample must be >= 0")
 
@@ -454,10 +366,10 @@ class PCAModel(FaceModel):
         """
         config = config or PCAConfig()
         config.validate()
-        vertices = _as_vertex_array(vertices)
+        vertices = as_vertex_array(vertices)
         idx = as_index_array(indices, vertices.shape[0])
         nv = int(vertices.shape[1])
-        faces = _as_faces(faces, nv)
+        faces = as_faces(faces, nv)
         res = principal_components(RowSource(vertices, idx), config.latent, center=True,
                                    solver=config.solver, power_iters=config.power_iters,
                                    oversample=config.oversample,
@@ -483,13 +395,13 @@ class PCAModel(FaceModel):
 
     def decode(self, codes: Codes) -> Tensor:
         """``mean + B c``: Codes.latent (B, L) -> (B, V, 3)."""
-        c = _check_code(codes.latent, "latent", self.latent_size, "pca.decode")
+        c = check_code(codes.latent, "latent", self.latent_size, "pca.decode")
         x = c @ self.basis.to(c.dtype).T
         return self.mean.to(c.dtype) + x.reshape(c.shape[0], self.num_vertices, 3)
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Codes:
         """``n`` codes from ``N(0, diag(variances))``."""
-        z = _normal(n, self.latent_size, generator, self.variances)
+        z = standard_normal(n, self.latent_size, generator, self.variances)
         return Codes(latent=z * self.variances.clamp_min(0).sqrt())
 
     @property

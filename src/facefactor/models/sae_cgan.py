@@ -379,14 +379,14 @@ class SaeCgan(FaceModel):
 
     # -- checks ---------------------------------------------------------------------------------
     def _check_faces(self, verts: Any, who: str) -> Tensor:
-        from facefactor.models.pca import check_vertex_batch
+        from facefactor.models._checks import check_vertex_batch
 
         return check_vertex_batch(verts, self.num_vertices, who)
 
     def _code(self, codes: Codes, name: str, who: str) -> Tensor:
-        from facefactor.models.pca import _check_code
+        from facefactor.models._checks import check_code
 
-        return _check_code(getattr(codes, name), name, self.latent_id if name == "identity" else self.latent_exp, who)
+        return check_code(getattr(codes, name), name, self.latent_id if name == "identity" else self.latent_exp, who)
 
     # -- SAE --------------------------------------------------------------------------------------
     def offsets(self, verts: Tensor) -> Tensor:
@@ -647,7 +647,7 @@ class SaeCgan(FaceModel):
         Raises:
             ValueError: no training samples; ``condition=au`` on a store without an "au" label.
         """
-        from facefactor.models.pca import as_index_array
+        from facefactor.models._checks import as_index_array
 
         config.validate()
         run_dir = Path(run_dir)

@@ -391,7 +391,7 @@ class VaeGan(FaceModel):
 
     # -- the interface (millimetres) -------------------------------------------------------------
     def _check_faces(self, verts: Any, who: str) -> Tensor:
-        from facefactor.models.pca import check_vertex_batch
+        from facefactor.models._checks import check_vertex_batch
 
         return check_vertex_batch(verts, self.num_vertices, who)
 
@@ -501,7 +501,7 @@ class VaeGan(FaceModel):
             ValueError: no training samples; ``neutral_gt`` with an identity that has no neutral
                 scan in the store; ``id_dis`` with fewer than two training identities.
         """
-        from facefactor.models.pca import as_index_array
+        from facefactor.models._checks import as_index_array
         from facefactor.nn.pool import FixedSparseMatrix
 
         config.validate()
