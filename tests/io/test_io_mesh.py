@@ -17,7 +17,7 @@ from facefactor.io import (
     resolve_max_bytes,
     write_mesh,
 )
-from facefactor.io._common import _fan
+from facefactor.io._common import fan_triangulate
 
 TRI_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
 TRI_OFF = "OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"
@@ -178,10 +178,10 @@ def test_fan_matches_naive_loop():
     polygons = [list(rng.integers(0, 100, size=k)) for k in rng.integers(3, 9, size=50)]
     flat = np.concatenate(polygons).astype(np.int64)
     counts = np.array([len(p) for p in polygons])
-    faces, polygon = _fan(flat, counts)
+    faces, polygon = fan_triangulate(flat, counts)
     np.testing.assert_array_equal(faces, _naive_fan(polygons))
     np.testing.assert_array_equal(
         polygon, [k for k, p in enumerate(polygons) for _ in range(len(p) - 2)])
-    tri, which = _fan(np.arange(6), np.array([3, 3]))
+    tri, which = fan_triangulate(np.arange(6), np.array([3, 3]))
     np.testing.assert_array_equal(tri, [[0, 1, 2], [3, 4, 5]])
     np.testing.assert_array_equal(which, [0, 1])

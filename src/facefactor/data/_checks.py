@@ -7,7 +7,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 
-def _as_index_array(values: Any, what: str) -> np.ndarray:
+def index_array(values: Any, what: str) -> np.ndarray:
     """(K,) int64 array of sample or vertex indices; raises TypeError for non-integers."""
     arr = np.asarray(values if values is not None else [])
     if arr.size == 0:
@@ -19,7 +19,7 @@ def _as_index_array(values: Any, what: str) -> np.ndarray:
     return arr.astype(np.int64)
 
 
-def _check_split_parts(name: str, parts: Mapping[str, np.ndarray], num_samples: int | None,
+def check_split_parts(name: str, parts: Mapping[str, np.ndarray], num_samples: int | None,
                        where: str) -> None:
     for part, idx in parts.items():
         if idx.size and num_samples is not None and (idx.min() < 0 or idx.max() >= num_samples):
@@ -37,5 +37,5 @@ def _check_split_parts(name: str, parts: Mapping[str, np.ndarray], num_samples: 
                                  f"{b} (first: {int(common[0])})")
 
 
-def _first_appearance(values: Iterable[str]) -> list[str]:
+def first_appearance(values: Iterable[str]) -> list[str]:
     return list(dict.fromkeys(values))

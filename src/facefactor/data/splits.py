@@ -27,7 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
-from facefactor.data._checks import _as_index_array, _check_split_parts
+from facefactor.data._checks import index_array, check_split_parts
 from facefactor.data.store import Split
 
 __all__ = [
@@ -141,11 +141,11 @@ def explicit_split(num_samples: int, train: Sequence[int] | np.ndarray, test: Se
         ValueError: an index out of range, repeated, or in two parts.
         TypeError: non-integer indices.
     """
-    parts = {"train": _as_index_array(train, f"split {name!r} train"),
-             "test": _as_index_array(test, f"split {name!r} test")}
+    parts = {"train": index_array(train, f"split {name!r} train"),
+             "test": index_array(test, f"split {name!r} test")}
     if val is not None:
-        parts["val"] = _as_index_array(val, f"split {name!r} val")
-    _check_split_parts(name, parts, int(num_samples), "explicit_split")
+        parts["val"] = index_array(val, f"split {name!r} val")
+    check_split_parts(name, parts, int(num_samples), "explicit_split")
     parts = {k: np.sort(v) for k, v in parts.items()}
     return Split(name=name, train=parts["train"], test=parts["test"], val=parts.get("val"))
 

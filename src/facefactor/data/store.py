@@ -31,7 +31,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from facefactor._atomic import PARTIAL_MARKER
-from facefactor.data._checks import _as_index_array, _check_split_parts, _first_appearance
+from facefactor.data._checks import index_array, check_split_parts, first_appearance
 
 __all__ = [
     "FORMAT_VERSION",
@@ -351,7 +351,7 @@ class Store:
         return np.array(out, dtype=np.int64)
 
     def _check_indices(self, indices: Any, what: str = "indices") -> np.ndarray:
-        idx = _as_index_array(indices, what)
+        idx = index_array(indices, what)
         if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
             bad = idx[(idx < -len(self)) | (idx >= len(self))][0]
             raise ValueError(f"{what}: sample index {bad} is out of range for {len(self)} samples")
@@ -562,7 +562,7 @@ def _read_samples(path: Path, n: int) -> SampleTable:
 
 
 def _check_vocab(meta_path: Path, key: str, vocab: list[Any], column: np.ndarray) -> None:
-    order = _first_appearance(column.tolist())
+    order = first_appearance(column.tolist())
     if list(vocab) != order:
         raise ValueError(f"{meta_path}: {key} {vocab[:5]}... disagree with samples.csv, whose first-appearance "
                          f"order is {order[:5]}...")
@@ -584,8 +584,8 @@ def _read_splits(path: Path, n: int) -> dict[str, Split]:
         extra = set(parts) - {"train", "test", "val"}
         if extra:
             raise ValueError(f"{path}: split {name!r} has unknown parts {sorted(extra)}")
-        arrays = {k: _as_index_array(parts[k], f"{path}: split {name!r} {k}") for k in parts}
-        _check_split_parts(name, arrays, n, str(path))
+        arrays = {k: index_array(parts[k], f"{path}: split {name!r} {k}") for k in parts}
+        check_split_parts(name, arrays, n, str(path))
         for a in arrays.values():
             a.setflags(write=False)
         splits[name] = Split(name, arrays["train"], arrays["test"], arrays.get("val"))

@@ -22,7 +22,7 @@ import numpy as np
 
 import facefactor
 from facefactor._atomic import PARTIAL_MARKER, atomic_dir
-from facefactor.data._checks import _as_index_array, _check_split_parts, _first_appearance
+from facefactor.data._checks import index_array, check_split_parts, first_appearance
 from facefactor.data.store import FORMAT_VERSION, SAMPLE_COLUMNS
 
 __all__ = ["StoreWriter"]
@@ -276,7 +276,7 @@ class StoreWriter:
     def set_landmarks(self, indices: Sequence[int] | np.ndarray, names: Sequence[str] | None = None) -> None:
         """Store (L,) landmark vertex indices (and optionally their names)."""
         self._check_open()
-        idx = _as_index_array(indices, "landmarks")
+        idx = index_array(indices, "landmarks")
         if idx.size and (idx.min() < 0 or idx.max() >= self.num_vertices):
             raise ValueError(f"landmark vertex indices must lie in [0, {self.num_vertices}), found "
                              f"[{idx.min()}, {idx.max()}]")
@@ -288,7 +288,7 @@ class StoreWriter:
     def set_regions(self, regions: Sequence[int] | np.ndarray, names: Sequence[str]) -> None:
         """Store a region id per vertex: (V,) integers indexing ``names`` (e.g. rest, nose, eyes, mouth)."""
         self._check_open()
-        reg = _as_index_array(regions, "regions")
+        reg = index_array(regions, "regions")
         names = [str(x) for x in names]
         if reg.shape != (self.num_vertices,):
             raise ValueError(f"expected regions of shape ({self.num_vertices},), got {np.shape(regions)}")
@@ -308,14 +308,14 @@ class StoreWriter:
         self._check_open()
         if not isinstance(name, str) or not name:
             raise ValueError(f"split name must be a non-empty string, got {name!r}")
-        parts = {"train": _as_index_array(train, f"split {name!r} train"),
-                 "test": _as_index_array(test, f"split {name!r} test")}
+        parts = {"train": index_array(train, f"split {name!r} train"),
+                 "test": index_array(test, f"split {name!r} test")}
         if val is not None:
-            parts["val"] = _as_index_array(val, f"split {name!r} val")
+            parts["val"] = index_array(val, f"split {name!r} val")
         for part, idx in parts.items():
             if idx.size and idx.min() < 0:
                 raise ValueError(f"split {name!r} {part} has a negative index {idx.min()}")
-        _check_split_parts(name, parts, self.num_samples, "add_split")
+        check_split_parts(name, parts, self.num_samples, "add_split")
         self._splits[name] = {k: np.sort(x).tolist() for k, x in parts.items()}
 
     # -- finishing ------------------------------------------------------------------------------
@@ -335,7 +335,7 @@ class StoreWriter:
             if self.num_samples is not None and n != self.num_samples:
                 raise ValueError(f"{n} samples were added to {self.path}, num_samples={self.num_samples}")
             for name, parts in self._splits.items():
-                _check_split_parts(name, {k: np.asarray(x, dtype=np.int64) for k, x in parts.items()}, n,
+                check_split_parts(name, {k: np.asarray(x, dtype=np.int64) for k, x in parts.items()}, n,
                                    f"store {self.path}")
             self._vertices.close()
             for _, rows in self._labels.values():
@@ -364,8 +364,8 @@ class StoreWriter:
                 "num_samples": n,
                 "num_vertices": self.num_vertices,
                 "num_faces": int(self.faces.shape[0]),
-                "identities": _first_appearance(self._identity),
-                "expressions": _first_appearance(self._expression),
+                "identities": first_appearance(self._identity),
+                "expressions": first_appearance(self._expression),
                 "labels": {k: cols for k, (cols, _) in self._labels.items()},
                 "region_names": self._region_names,
                 "landmark_names": self._landmark_names,

@@ -12,7 +12,7 @@ import numpy as np
 from .mesh import MAX_BYTES_ENV, Mesh, MeshFormatError, resolve_max_bytes
 
 
-def _read_bytes(path: str | os.PathLike, max_bytes: int | None) -> bytes:
+def read_capped(path: str | os.PathLike, max_bytes: int | None) -> bytes:
     """Read a whole file after checking it against the size cap.
 
     Raises:
@@ -37,7 +37,7 @@ def _read_bytes(path: str | os.PathLike, max_bytes: int | None) -> bytes:
     return data
 
 
-def _check_finite(path, vertices: np.ndarray, line_of: Callable[[int], int | None]) -> None:
+def check_finite(path, vertices: np.ndarray, line_of: Callable[[int], int | None]) -> None:
     """Raise MeshFormatError naming the first non-finite vertex (and its line)."""
     finite = np.isfinite(vertices)
     if not finite.all():
@@ -46,14 +46,14 @@ def _check_finite(path, vertices: np.ndarray, line_of: Callable[[int], int | Non
                                     f"{vertices[bad].tolist()}", line_of(bad))
 
 
-def _check_nonempty(path, n_vertices: int, n_faces: int) -> None:
+def check_nonempty(path, n_vertices: int, n_faces: int) -> None:
     if n_vertices == 0:
         raise MeshFormatError(path, "empty mesh: no vertices")
     if n_faces == 0:
         raise MeshFormatError(path, f"empty mesh: {n_vertices} vertices but no faces")
 
 
-def _check_face_range(path, faces: np.ndarray, n_vertices: int,
+def check_face_range(path, faces: np.ndarray, n_vertices: int,
                       line_of: Callable[[int], int | None], base: int = 0) -> None:
     """Raise MeshFormatError naming the first triangle with an index outside ``[0, V)``.
 
@@ -68,7 +68,7 @@ def _check_face_range(path, faces: np.ndarray, n_vertices: int,
                   f"(valid {base}..{n_vertices - 1 + base})", line_of(bad))
 
 
-def _fan(indices: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def fan_triangulate(indices: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Fan-triangulate polygons given as a flat index array and per-polygon vertex counts.
 
     Args:
@@ -92,7 +92,7 @@ def _fan(indices: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return faces, polygon
 
 
-def _check_write_input(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+def check_write_input(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     """Validate arrays for writing; returns them as (V, 3) float64 and (F, 3) int64.
 
     Raises:
@@ -111,19 +111,19 @@ def _check_write_input(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
 # Vectorised text parsing shared by the text readers.
 
 
-def _ws_mask(arr: np.ndarray) -> np.ndarray:
+def ws_mask(arr: np.ndarray) -> np.ndarray:
     """(N,) bool: bytes that separate tokens (space and all control characters)."""
     return arr <= 32
 
 
-def _token_start_mask(ws: np.ndarray) -> np.ndarray:
+def token_start_mask(ws: np.ndarray) -> np.ndarray:
     """(N,) bool: the first byte of each token, given the separator mask ``ws``."""
     start = ~ws
     start[1:] &= ws[:-1]
     return start
 
 
-def _token_counts(block: bytes, n_lines: int) -> tuple[np.ndarray, np.ndarray]:
+def token_counts(block: bytes, n_lines: int) -> tuple[np.ndarray, np.ndarray]:
     """Tokens per line of ``block`` (lines split by ``\\n``, tokens by whitespace).
 
     Args:
@@ -135,14 +135,14 @@ def _token_counts(block: bytes, n_lines: int) -> tuple[np.ndarray, np.ndarray]:
         token_starts: (T,) int64 byte offset of each token in ``block``.
     """
     arr = np.frombuffer(block, dtype=np.uint8)
-    token_starts = np.flatnonzero(_token_start_mask(_ws_mask(arr)))
+    token_starts = np.flatnonzero(token_start_mask(ws_mask(arr)))
     newlines = np.flatnonzero(arr == 10)
     line_of = np.searchsorted(newlines, token_starts)
     counts = np.bincount(line_of, minlength=n_lines)[:n_lines]
     return counts.astype(np.int64, copy=False), token_starts
 
 
-def _fromstring(block: bytes, dtype, n_tokens: int) -> np.ndarray | None:
+def parse_numbers(block: bytes, dtype, n_tokens: int) -> np.ndarray | None:
     """Parse ``n_tokens`` whitespace-separated numbers; None if any token is not a number."""
     if n_tokens == 0:
         return np.empty(0, dtype=dtype)  # np.fromstring(b"  ") gives [-1.]
@@ -155,15 +155,15 @@ def _fromstring(block: bytes, dtype, n_tokens: int) -> np.ndarray | None:
     return values if values.size == n_tokens else None
 
 
-def _bad_token(tokens: list[bytes], dtype) -> int | None:
+def bad_token(tokens: list[bytes], dtype) -> int | None:
     """Index of the first token that ``np.fromstring`` does not read as one ``dtype`` number."""
     for i, tok in enumerate(tokens):
-        if _fromstring(tok, dtype, 1) is None:
+        if parse_numbers(tok, dtype, 1) is None:
             return i
     return None
 
 
-def _show(token: bytes, limit: int = 40) -> str:
+def show_token(token: bytes, limit: int = 40) -> str:
     """A token for an error message: decoded, quoted, shortened."""
     text = token.decode("utf-8", errors="backslashreplace")
     if len(text) > limit:

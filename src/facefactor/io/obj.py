@@ -24,16 +24,16 @@ import numpy as np
 
 from .._atomic import atomic_path
 from ._common import (
-    _bad_token,
-    _check_finite,
-    _check_write_input,
-    _fan,
-    _fromstring,
-    _read_bytes,
-    _show,
-    _token_counts,
-    _token_start_mask,
-    _ws_mask,
+    bad_token,
+    check_finite,
+    check_write_input,
+    fan_triangulate,
+    parse_numbers,
+    read_capped,
+    show_token,
+    token_counts,
+    token_start_mask,
+    ws_mask,
 )
 from .mesh import DEFAULT_MAX_BYTES, Mesh, MeshFormatError
 
@@ -67,7 +67,7 @@ def read_obj(path: str | os.PathLike, *, max_bytes: int | None = DEFAULT_MAX_BYT
             with fewer than 3 vertices, a bad vertex reference, index 0, an index out of range,
             or a file without vertices or faces; also for a file over the size cap.
     """
-    data = _read_bytes(path, max_bytes)
+    data = read_capped(path, max_bytes)
     vertices, faces = _parse_obj(data, path)
     return Mesh(vertices, faces)
 
@@ -138,7 +138,7 @@ def _parse_obj(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
         keyword = bytes(buf[key[i]:ends[i]]).split(None, 1)[0]
         if keyword not in _IGNORED:
             raise MeshFormatError(
-                path, f"unknown OBJ statement {_show(keyword)} (expected 'v', 'f', 'vt', 'vn', "
+                path, f"unknown OBJ statement {show_token(keyword)} (expected 'v', 'f', 'vt', 'vn', "
                       f"'g', 'o', 's', 'usemtl', 'mtllib', ... or a comment)", int(i) + 1)
 
     v_lines = np.flatnonzero(is_v)
@@ -152,20 +152,20 @@ def _parse_obj(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
         raise MeshFormatError(path, f"empty mesh: {v_lines.size} vertices but no faces "
                                     f"(no 'f' lines)")
     faces = _parse_faces(path, buf, starts, ends, v_lines, f_lines, len(vertices))
-    _check_finite(path, vertices, lambda i: int(v_lines[i]) + 1)
+    check_finite(path, vertices, lambda i: int(v_lines[i]) + 1)
     return vertices, faces
 
 
 def _parse_vertices(path, buf, starts, ends, v_lines) -> np.ndarray:
     block = _gather(buf, starts, ends, v_lines)
-    counts, token_starts = _token_counts(block, len(v_lines))
-    values = _fromstring(block, np.float64, len(token_starts))
+    counts, token_starts = token_counts(block, len(v_lines))
+    values = parse_numbers(block, np.float64, len(token_starts))
     if values is None:
         for i in v_lines:
             tokens = bytes(buf[starts[i]:ends[i]]).split()
-            bad = _bad_token(tokens, np.float64)
+            bad = bad_token(tokens, np.float64)
             if bad is not None:
-                raise MeshFormatError(path, f"non-numeric vertex coordinate {_show(tokens[bad])}",
+                raise MeshFormatError(path, f"non-numeric vertex coordinate {show_token(tokens[bad])}",
                                       int(i) + 1)
         raise MeshFormatError(path, "unreadable vertex coordinates")  # pragma: no cover
     short = counts < 3
@@ -181,27 +181,27 @@ def _parse_vertices(path, buf, starts, ends, v_lines) -> np.ndarray:
 
 def _parse_faces(path, buf, starts, ends, v_lines, f_lines, n_vertices) -> np.ndarray:
     block = _gather(buf, starts, ends, f_lines)
-    counts, token_starts = _token_counts(block, len(f_lines))
+    counts, token_starts = token_counts(block, len(f_lines))
     idx = None
     if b"/" in block:
         # Parse every number with '/' read as a blank, then keep the numbers that begin where a
         # token began: the vertex indices. (A token that begins with '/' has no vertex index.)
         arr = np.frombuffer(block, dtype=np.uint8)
-        ws = _ws_mask(arr)
-        split_starts = np.flatnonzero(_token_start_mask(ws | (arr == 47)))
-        values = _fromstring(block.replace(b"/", b" "), np.int64, len(split_starts))
+        ws = ws_mask(arr)
+        split_starts = np.flatnonzero(token_start_mask(ws | (arr == 47)))
+        values = parse_numbers(block.replace(b"/", b" "), np.int64, len(split_starts))
         if values is not None:
-            is_vertex = _token_start_mask(ws)[split_starts]
+            is_vertex = token_start_mask(ws)[split_starts]
             if np.count_nonzero(is_vertex) == len(token_starts):
                 idx = values[is_vertex]
     else:
-        idx = _fromstring(block, np.int64, len(token_starts))
+        idx = parse_numbers(block, np.int64, len(token_starts))
     if idx is None:
         for i in f_lines:
             for tok in bytes(buf[starts[i]:ends[i]]).split():
                 if _FACE_REF.fullmatch(tok) is None:
                     raise MeshFormatError(
-                        path, f"bad face vertex {_show(tok)} (expected v, v/vt, v/vt/vn or "
+                        path, f"bad face vertex {show_token(tok)} (expected v, v/vt, v/vt/vn or "
                               f"v//vn with integer indices)", int(i) + 1)
         raise MeshFormatError(path, "unreadable face indices")  # pragma: no cover
     short = counts < 3
@@ -235,7 +235,7 @@ def _parse_faces(path, buf, starts, ends, v_lines, f_lines, n_vertices) -> np.nd
         raise MeshFormatError(path, f"face index {idx[t]} out of range: the file has "
                                     f"{n_vertices} vertices (valid 1..{n_vertices})",
                               line_of_token(t))
-    faces, _ = _fan(resolved, counts)
+    faces, _ = fan_triangulate(resolved, counts)
     return faces
 
 
@@ -257,7 +257,7 @@ def write_obj(path: str | os.PathLike, vertices, faces) -> Path:
         ValueError: if the arrays are malformed, not finite, out of range or empty.
         TypeError: if ``faces`` is not integer.
     """
-    vertices, faces = _check_write_input(vertices, faces)
+    vertices, faces = check_write_input(vertices, faces)
     f = OBJ_FLOAT_FORMAT
     text = ((f"v {f} {f} {f}\n" * len(vertices)) % tuple(vertices.ravel().tolist())
             + ("f %d %d %d\n" * len(faces)) % tuple((faces + 1).ravel().tolist()))

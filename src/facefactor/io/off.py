@@ -15,15 +15,15 @@ import re
 import numpy as np
 
 from ._common import (
-    _bad_token,
-    _check_face_range,
-    _check_finite,
-    _check_nonempty,
-    _fan,
-    _fromstring,
-    _read_bytes,
-    _show,
-    _token_counts,
+    bad_token,
+    check_face_range,
+    check_finite,
+    check_nonempty,
+    fan_triangulate,
+    parse_numbers,
+    read_capped,
+    show_token,
+    token_counts,
 )
 from .mesh import DEFAULT_MAX_BYTES, Mesh, MeshFormatError
 
@@ -49,7 +49,7 @@ def read_off(path: str | os.PathLike, *, max_bytes: int | None = DEFAULT_MAX_BYT
             non-finite values, faces with fewer than 3 vertices, indices out of range, an empty
             mesh, or a file over the size cap.
     """
-    data = _read_bytes(path, max_bytes)
+    data = read_capped(path, max_bytes)
     nul = data.find(b"\0")
     if nul >= 0:
         raise MeshFormatError(path, "binary data (a NUL byte) where a text OFF file was expected",
@@ -67,7 +67,7 @@ def read_off(path: str | os.PathLike, *, max_bytes: int | None = DEFAULT_MAX_BYT
     words = lines[i].split()
     if _KEYWORD.fullmatch(words[0]) is None:
         raise MeshFormatError(path, f"not an OFF file: expected 'OFF' first, got "
-                                    f"{_show(words[0])}", i + 1)
+                                    f"{show_token(words[0])}", i + 1)
     if len(words) > 1 and words[1].upper() == b"BINARY":
         raise MeshFormatError(path, "binary OFF is not supported", i + 1)
     counts_words = words[1:]
@@ -82,10 +82,10 @@ def read_off(path: str | os.PathLike, *, max_bytes: int | None = DEFAULT_MAX_BYT
         counts_line = i + 1
     if not 2 <= len(counts_words) <= 3 or not all(w.isdigit() for w in counts_words):
         raise MeshFormatError(path, f"bad counts line: expected 'V F [E]' (non-negative "
-                                    f"integers), got {_show(b' '.join(counts_words))}",
+                                    f"integers), got {show_token(b' '.join(counts_words))}",
                               counts_line)
     nv, nf = int(counts_words[0]), int(counts_words[1])
-    _check_nonempty(path, nv, nf)
+    check_nonempty(path, nv, nf)
     body = counts_line  # index (0-based) of the first line after the counts
 
     # rows: the next nv + nf lines, unless there are blank lines among them
@@ -108,29 +108,29 @@ def read_off(path: str | os.PathLike, *, max_bytes: int | None = DEFAULT_MAX_BYT
     for k in tail:
         if lines[k].strip():
             raise MeshFormatError(path, f"unexpected data after the last face: "
-                                        f"{_show(lines[k].strip())} (are the counts right?)",
+                                        f"{show_token(lines[k].strip())} (are the counts right?)",
                                   k + 1)
     v_rows, f_rows = rows[:nv], rows[nv:nv + nf]
 
     vertices = _vertices(path, chunk[:nv], v_rows)
     indices, k = _faces(path, chunk[nv:], f_rows)
-    faces, polygon = _fan(indices, k)
-    _check_finite(path, vertices, lambda r: int(v_rows[r]) + 1)
-    _check_face_range(path, faces, nv, lambda t: int(f_rows[polygon[t]]) + 1)
+    faces, polygon = fan_triangulate(indices, k)
+    check_finite(path, vertices, lambda r: int(v_rows[r]) + 1)
+    check_face_range(path, faces, nv, lambda t: int(f_rows[polygon[t]]) + 1)
     return Mesh(vertices, faces)
 
 
 def _numbers(path, rows: list[bytes], line_of: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(flat float64 values, tokens per row) of ``rows``; errors name the bad token's line."""
     block = b"\n".join(rows)
-    counts, token_starts = _token_counts(block, len(rows))
-    values = _fromstring(block, np.float64, len(token_starts))
+    counts, token_starts = token_counts(block, len(rows))
+    values = parse_numbers(block, np.float64, len(token_starts))
     if values is None:
         for r, row in enumerate(rows):
             tokens = row.split()
-            bad = _bad_token(tokens, np.float64)
+            bad = bad_token(tokens, np.float64)
             if bad is not None:
-                raise MeshFormatError(path, f"non-numeric value {_show(tokens[bad])}",
+                raise MeshFormatError(path, f"non-numeric value {show_token(tokens[bad])}",
                                       int(line_of[r]) + 1)
         raise MeshFormatError(path, "unreadable values")  # pragma: no cover
     return values, counts

@@ -24,15 +24,15 @@ import numpy as np
 
 from .._atomic import atomic_path
 from ._common import (
-    _bad_token,
-    _check_face_range,
-    _check_finite,
-    _check_write_input,
-    _fan,
-    _fromstring,
-    _read_bytes,
-    _show,
-    _token_counts,
+    bad_token,
+    check_face_range,
+    check_finite,
+    check_write_input,
+    fan_triangulate,
+    parse_numbers,
+    read_capped,
+    show_token,
+    token_counts,
 )
 from .mesh import DEFAULT_MAX_BYTES, Mesh, MeshFormatError
 
@@ -86,7 +86,7 @@ def read_ply(path: str | os.PathLike, *, max_bytes: int | None = DEFAULT_MAX_BYT
             non-numeric or non-finite values, faces with fewer than 3 vertices, indices out of
             range, no vertices or no faces, or a file over the size cap.
     """
-    data = _read_bytes(path, max_bytes)
+    data = read_capped(path, max_bytes)
     fmt, elements, body, body_line = _parse_header(data, path)
     if fmt is None:
         vertices, indices, counts, row_line = _read_ascii(path, data[body:], elements, body_line)
@@ -98,9 +98,9 @@ def read_ply(path: str | os.PathLike, *, max_bytes: int | None = DEFAULT_MAX_BYT
         r = int(np.flatnonzero(short)[0])
         raise MeshFormatError(path, f"face {r} has {counts[r]} vertices; a face needs at least 3",
                               None if row_line is None else row_line("face", r))
-    faces, polygon = _fan(indices, counts)
-    _check_finite(path, vertices, lambda i: None if row_line is None else row_line("vertex", i))
-    _check_face_range(path, faces, len(vertices),
+    faces, polygon = fan_triangulate(indices, counts)
+    check_finite(path, vertices, lambda i: None if row_line is None else row_line("vertex", i))
+    check_face_range(path, faces, len(vertices),
                       lambda t: None if row_line is None
                       else row_line("face", int(polygon[t])))
     return Mesh(vertices, faces)
@@ -115,7 +115,7 @@ def _parse_header(data: bytes, path) -> tuple[str | None, list[_Element], int, i
     """
     if not re.match(rb"ply[ \t]*\r?\n", data):
         raise MeshFormatError(path, f"not a PLY file: expected 'ply' on the first line, got "
-                                    f"{_show(data[:16])}", 1)
+                                    f"{show_token(data[:16])}", 1)
     end = re.search(rb"(?m)^end_header[ \t]*(\r?\n|$)", data[:_MAX_HEADER])
     if end is None:
         raise MeshFormatError(path, "truncated or garbled header: no 'end_header' line")
@@ -341,7 +341,7 @@ def _read_ascii(path, body: bytes, elements: list[_Element], body_line: int):
     for k, extra in enumerate(lines[pos:]):
         if extra.strip():
             raise MeshFormatError(path, f"unexpected data after the last element: "
-                                        f"{_show(extra.strip())} (are the header's counts "
+                                        f"{show_token(extra.strip())} (are the header's counts "
                                         f"right?)", body_line + pos + k)
 
     def row_line(name: str, row: int) -> int:
@@ -354,8 +354,8 @@ def _ascii_table(path, rows: list[bytes], element: _Element, line0: int) -> np.n
     """Parse rows of scalar properties into an (N, P) float64 table."""
     block = b"\n".join(rows)
     nprops = len(element.props)
-    counts, token_starts = _token_counts(block, len(rows))
-    values = _fromstring(block, np.float64, len(token_starts))
+    counts, token_starts = token_counts(block, len(rows))
+    values = parse_numbers(block, np.float64, len(token_starts))
     if values is None:
         _raise_bad_number(path, rows, line0, np.float64)
     wrong = counts != nprops
@@ -369,9 +369,9 @@ def _ascii_table(path, rows: list[bytes], element: _Element, line0: int) -> np.n
 def _raise_bad_number(path, rows, line0, dtype):
     for r, row in enumerate(rows):
         tokens = row.split()
-        bad = _bad_token(tokens, dtype)
+        bad = bad_token(tokens, dtype)
         if bad is not None:
-            raise MeshFormatError(path, f"non-numeric value {_show(tokens[bad])}", line0 + r)
+            raise MeshFormatError(path, f"non-numeric value {show_token(tokens[bad])}", line0 + r)
     raise MeshFormatError(path, "unreadable values")  # pragma: no cover
 
 
@@ -380,8 +380,8 @@ def _ascii_face(path, rows: list[bytes], element: _Element, line0: int):
     target = _face_list(element)
     if len(element.props) == 1:  # fast path: 'k i0 ... ik-1' per row
         block = b"\n".join(rows)
-        tokens, token_starts = _token_counts(block, len(rows))
-        values = _fromstring(block, np.float64, len(token_starts))
+        tokens, token_starts = token_counts(block, len(rows))
+        values = parse_numbers(block, np.float64, len(token_starts))
         if values is None:
             _raise_bad_number(path, rows, line0, np.float64)
         empty = tokens == 0
@@ -404,9 +404,9 @@ def _ascii_face(path, rows: list[bytes], element: _Element, line0: int):
         parts, counts = [], np.empty(len(rows), dtype=np.int64)
         for r, row in enumerate(rows):
             tokens = row.split()
-            bad = _bad_token(tokens, np.float64)
+            bad = bad_token(tokens, np.float64)
             if bad is not None:
-                raise MeshFormatError(path, f"non-numeric value {_show(tokens[bad])}", line0 + r)
+                raise MeshFormatError(path, f"non-numeric value {show_token(tokens[bad])}", line0 + r)
             k = 0
             for p in element.props:
                 if p.count_type is None:
@@ -456,7 +456,7 @@ def write_ply(path: str | os.PathLike, vertices, faces, *, binary: bool = True) 
             2**31 vertices or more.
         TypeError: if ``faces`` is not integer.
     """
-    vertices, faces = _check_write_input(vertices, faces)
+    vertices, faces = check_write_input(vertices, faces)
     if len(vertices) >= 2**31:
         raise ValueError(f"PLY 'int' indices hold fewer than 2**31 vertices, got {len(vertices)}")
     header = (

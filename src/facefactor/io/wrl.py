@@ -22,14 +22,14 @@ import re
 import numpy as np
 
 from ._common import (
-    _bad_token,
-    _check_finite,
-    _check_nonempty,
-    _fan,
-    _fromstring,
-    _read_bytes,
-    _show,
-    _token_counts,
+    bad_token,
+    check_finite,
+    check_nonempty,
+    fan_triangulate,
+    parse_numbers,
+    read_capped,
+    show_token,
+    token_counts,
 )
 from .mesh import DEFAULT_MAX_BYTES, Mesh, MeshFormatError
 
@@ -64,15 +64,15 @@ def read_wrl(path: str | os.PathLike, *, max_bytes: int | None = DEFAULT_MAX_BYT
             non-identity ``Transform``, ``Inline``), no vertices or no faces, or a file over the
             size cap.
     """
-    data = _read_bytes(path, max_bytes)
+    data = read_capped(path, max_bytes)
     if data[:2] == b"\x1f\x8b":
         raise MeshFormatError(path, "gzip-compressed VRML is not supported; decompress it first")
     if not data.startswith(b"#VRML"):
         raise MeshFormatError(path, f"not a VRML file: expected '#VRML V2.0 utf8' first, got "
-                                    f"{_show(data[:16])}", 1)
+                                    f"{show_token(data[:16])}", 1)
     if not data.startswith(b"#VRML V2.0"):
         header = data.split(b"\n", 1)[0].strip()
-        raise MeshFormatError(path, f"only VRML 2.0 is supported, got {_show(header)}", 1)
+        raise MeshFormatError(path, f"only VRML 2.0 is supported, got {show_token(header)}", 1)
     nul = data.find(b"\0")
     if nul >= 0:
         raise MeshFormatError(path, "binary data (a NUL byte) where a text VRML file was expected",
@@ -153,7 +153,7 @@ class _Scanner:
                 numbers = tuple(float(v) for v in values)
             except ValueError:
                 raise self.error(f"Transform {tok.decode()}: expected {n} numbers, got "
-                                 f"{_show(b' '.join(values))}", start) from None
+                                 f"{show_token(b' '.join(values))}", start) from None
             is_identity = numbers[3] == 0.0 if identity is None else numbers == identity
             if not is_identity:
                 raise self.error(f"Transform with {tok.decode()} {' '.join(map(str, numbers))} "
@@ -221,15 +221,15 @@ class _Scanner:
             segment = _COMMENT.sub(lambda m: b" " * len(m.group()), segment)
         segment = segment.replace(b",", b" ")
         n_lines = segment.count(b"\n") + 1
-        _, token_starts = _token_counts(segment, n_lines)
-        values = _fromstring(segment, dtype, len(token_starts))
+        _, token_starts = token_counts(segment, n_lines)
+        values = parse_numbers(segment, dtype, len(token_starts))
         if values is None:
             tokens = segment.split()
-            bad = _bad_token(tokens, dtype)
+            bad = bad_token(tokens, dtype)
             kind = "integer index" if dtype == np.int64 else "coordinate"
             where = pos + int(token_starts[bad]) if bad is not None else pos
             raise self.error(f"non-numeric {kind} "
-                             f"{_show(tokens[bad]) if bad is not None else ''}".rstrip(), where)
+                             f"{show_token(tokens[bad]) if bad is not None else ''}".rstrip(), where)
         return values, token_starts + pos
 
     def end_face_set(self, start: int) -> None:
@@ -262,7 +262,7 @@ class _Scanner:
             raise self.error(f"a face needs at least 3 vertices, got {counts[p]}",
                              int(index_offsets[at]))
         keep = index >= 0
-        faces, polygon = _fan(index[keep], counts)
+        faces, polygon = fan_triangulate(index[keep], counts)
         first_token = (ends - counts)[polygon]
         self.shapes.append((points, faces, point_offsets, index_offsets[first_token]))
 
@@ -271,10 +271,10 @@ class _Scanner:
         n_faces = sum(len(s[1]) for s in self.shapes)
         if n_vertices == 0:
             raise MeshFormatError(self.path, "empty mesh: no IndexedFaceSet with coord points")
-        _check_nonempty(self.path, n_vertices, n_faces)
+        check_nonempty(self.path, n_vertices, n_faces)
         vertices = np.concatenate([s[0] for s in self.shapes])
         base = np.cumsum([0] + [len(s[0]) for s in self.shapes[:-1]])
         faces = np.concatenate([s[1] + b for s, b in zip(self.shapes, base)])
         point_offsets = np.concatenate([s[2] for s in self.shapes])
-        _check_finite(self.path, vertices, lambda i: _line(self.data, int(point_offsets[i])))
+        check_finite(self.path, vertices, lambda i: _line(self.data, int(point_offsets[i])))
         return Mesh(vertices, faces)
