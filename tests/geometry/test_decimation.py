@@ -7,7 +7,7 @@ import pytest
 
 from facefactor.geometry.decimation import decimate, mesh_hierarchy, sampling_matrices
 from facefactor.geometry.sampling import closest_points_on_mesh
-from facefactor.geometry.topology import check_faces
+from facefactor.geometry import check_faces
 
 
 def flat_grid(n=21):

@@ -4,11 +4,11 @@ Functions take numpy arrays (torch where stated), batched over B meshes sharing 
 ``faces (F, 3)``. Geometry is float64: float32 input is accepted and float64 returned.
 """
 
+from ._checks import check_faces
 from .topology import (
     boundary_edges,
     boundary_loops,
     boundary_vertices,
-    check_faces,
     edges,
     isolated_vertices,
     vertex_degrees,

@@ -22,7 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from .sampling import MeshProjector, _check_points, _is_torch
+from ._checks import check_points, is_torch
+from .sampling import MeshProjector
 
 __all__ = [
     "rigid_fit",
@@ -44,8 +45,8 @@ __all__ = [
 def _fit_inputs(src: Any, dst: Any, weights: Any
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
     """Validate, return src, dst as (B, P, 3), normalised weights (B, P), batched flag."""
-    s = _check_points(src, "src", batched=None)
-    d = _check_points(dst, "dst", batched=None)
+    s = check_points(src, "src", batched=None)
+    d = check_points(dst, "dst", batched=None)
     if s.shape != d.shape:
         raise ValueError(f"src and dst: expected the same shape, got {s.shape} and {d.shape}")
     batched = s.ndim == 3
@@ -55,7 +56,7 @@ def _fit_inputs(src: Any, dst: Any, weights: Any
     if weights is None:
         w = np.ones((b, p))
     else:
-        w = np.asarray(weights.detach().cpu().numpy() if _is_torch(weights) else weights,
+        w = np.asarray(weights.detach().cpu().numpy() if is_torch(weights) else weights,
                        dtype=np.float64)
         if w.shape == (p,):
             w = np.broadcast_to(w, (b, p))
@@ -211,7 +212,7 @@ def apply_transform(points: Any, R: Any, t: Any, s: Any = None) -> Any:
         raise ValueError(f"R: expected shape (..., 3, 3), got {tuple(R.shape)}")
     if tuple(t.shape[-1:]) != (3,):
         raise ValueError(f"t: expected shape (..., 3), got {tuple(t.shape)}")
-    if _is_torch(points):
+    if is_torch(points):
         import torch
 
         R = torch.as_tensor(R, dtype=points.dtype, device=points.device)
@@ -283,7 +284,7 @@ def procrustes_align(verts: Any, reference: Any = None, *, scale: bool = False,
     Raises:
         ValueError: bad shapes, NaN, bad weights, reference of another vertex count.
     """
-    x = _check_points(verts, "verts", batched=True)
+    x = check_points(verts, "verts", batched=True)
     b, v = x.shape[:2]
     fit = similarity_fit if scale else rigid_fit
 
@@ -297,7 +298,7 @@ def procrustes_align(verts: Any, reference: Any = None, *, scale: bool = False,
         return np.asarray(s), r, t
 
     if reference is not None:
-        ref = _check_points(reference, "reference")
+        ref = check_points(reference, "reference")
         if ref.shape[0] != v:
             raise ValueError(f"reference: expected shape ({v}, 3), got {ref.shape}")
         s, r, t = fit_all(ref)
@@ -448,7 +449,7 @@ def icp(points: Any, verts: Any, faces: Any, *, init: Any = None, max_iters: int
         ValueError: bad shapes, NaN, unknown loss, non-positive delta, scale with
             point-to-plane, or all robust weights zero.
     """
-    p = _check_points(points, "points")
+    p = check_points(points, "points")
     if loss not in _LOSSES:
         raise ValueError(f"loss: expected one of {_LOSSES}, got {loss!r}")
     if delta is not None and not (np.isfinite(delta) and delta > 0):

@@ -26,7 +26,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .sampling import MeshProjector, _check_faces, _check_points
+from ._checks import check_points, check_triangles
+from .sampling import MeshProjector
 
 __all__ = [
     "decimate",
@@ -107,8 +108,8 @@ def decimate(verts: Any, faces: Any, target_vertices: int, *, preserve_border: b
         ValueError: bad shapes, NaN, out-of-range indices, or a target outside [3, V).
         ImportError: fast-simplification missing.
     """
-    v = _check_points(verts, "verts")
-    f = _check_faces(faces, v.shape[0])
+    v = check_points(verts, "verts")
+    f = check_triangles(faces, v.shape[0])
     nv = v.shape[0]
     if (not isinstance(target_vertices, (int, np.integer)) or isinstance(target_vertices, bool)
             or not 3 <= target_vertices < nv):
@@ -166,10 +167,10 @@ def sampling_matrices(verts_fine: Any, faces_fine: Any, verts_coarse: Any, faces
     Raises:
         ValueError: bad shapes, NaN, out-of-range indices, unknown ``down``.
     """
-    vf = _check_points(verts_fine, "verts_fine")
-    ff = _check_faces(faces_fine, vf.shape[0], "faces_fine")
-    vc = _check_points(verts_coarse, "verts_coarse")
-    fc = _check_faces(faces_coarse, vc.shape[0], "faces_coarse")
+    vf = check_points(verts_fine, "verts_fine")
+    ff = check_triangles(faces_fine, vf.shape[0], "faces_fine")
+    vc = check_points(verts_coarse, "verts_coarse")
+    fc = check_triangles(faces_coarse, vc.shape[0], "faces_coarse")
     nf_, nc = vf.shape[0], vc.shape[0]
     if down == "nearest":
         # smallest distance, then smallest index: query enough neighbours to see ties
@@ -270,8 +271,8 @@ def mesh_hierarchy(verts: Any, faces: Any, factors: Sequence[int] = (4, 4, 4, 4)
     Raises:
         ValueError: bad input, a factor < 1, or a level that would have fewer than 3 vertices.
     """
-    v = _check_points(verts, "verts")
-    f = _check_faces(faces, v.shape[0])
+    v = check_points(verts, "verts")
+    f = check_triangles(faces, v.shape[0])
     fac = list(factors)
     for k, q in enumerate(fac):
         if not isinstance(q, (int, np.integer)) or isinstance(q, bool) or q < 1:

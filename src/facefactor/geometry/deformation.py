@@ -32,9 +32,10 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from ._checks import check_faces, check_vertices
 from . import _kernels
-from .laplacian import check_vertices, cotangent_weights
-from .topology import check_faces, edges, isolated_vertices
+from .laplacian import cotangent_weights
+from .topology import edges, isolated_vertices
 
 __all__ = [
     "WEIGHT_KINDS",

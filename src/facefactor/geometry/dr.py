@@ -53,6 +53,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
+from ._checks import check_faces, check_vertices
 from . import _kernels
 from .deformation import (
     DeformationGradients,
@@ -66,8 +67,6 @@ from .deformation import (
     rotation_exp_torch,
     rotation_log_torch,
 )
-from .laplacian import check_vertices
-from .topology import check_faces
 
 __all__ = [
     "FEATURE_NAMES",

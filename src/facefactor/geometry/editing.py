@@ -30,8 +30,8 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
+from ._checks import check_points, check_triangles, is_torch
 from .laplacian import cotangent_laplacian, uniform_laplacian
-from .sampling import _check_faces, _check_points, _is_torch
 
 __all__ = ["LaplacianEditor", "laplacian_edit"]
 
@@ -42,7 +42,7 @@ _CONSTRAINTS = ("hard", "soft")
 def _check_index(idx: Any, num_vertices: int, name: str) -> np.ndarray:
     if idx is None:
         return np.zeros(0, dtype=np.int64)
-    if _is_torch(idx):
+    if is_torch(idx):
         idx = idx.detach().cpu().numpy()
     arr = np.asarray(idx)
     if arr.ndim != 1:
@@ -98,9 +98,9 @@ class LaplacianEditor:
     def __init__(self, verts: Any, faces: Any, handle_idx: Any, *, fixed_idx: Any = None,
                  laplacian: str = "uniform", constraints: str = "hard", weight: float = 1e3,
                  normalize: bool = True):
-        v = _check_points(verts, "verts")
+        v = check_points(verts, "verts")
         nv = v.shape[0]
-        f = _check_faces(faces, nv)
+        f = check_triangles(faces, nv)
         if laplacian not in _LAPLACIANS:
             raise ValueError(f"laplacian: expected one of {_LAPLACIANS}, got {laplacian!r}")
         if constraints not in _CONSTRAINTS:
@@ -200,12 +200,12 @@ class LaplacianEditor:
             ValueError: bad shapes, NaN, or batch sizes that differ.
         """
         h = self.handle_idx.size
-        hp = _check_points(handle_pos, "handle_pos", batched=None, allow_empty=True)
+        hp = check_points(handle_pos, "handle_pos", batched=None, allow_empty=True)
         if hp.shape[-2] != h:
             raise ValueError(
                 f"handle_pos: expected {h} positions (one per handle), got shape {hp.shape}"
             )
-        src = self.verts if source is None else _check_points(source, "source", batched=None)
+        src = self.verts if source is None else check_points(source, "source", batched=None)
         if src.shape[-2] != self.num_vertices:
             raise ValueError(
                 f"source: expected {self.num_vertices} vertices, got shape {src.shape}"

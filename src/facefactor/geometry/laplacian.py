@@ -15,7 +15,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .topology import _num_vertices, check_faces, edges
+from ._checks import check_faces, check_vertices, num_vertices_of
+from .topology import edges
 
 __all__ = [
     "adjacency_matrix",
@@ -35,35 +36,6 @@ __all__ = [
 DEFAULT_COT_MAX = 1e3
 
 
-def check_vertices(verts, *, name: str = "verts", batched: bool | None = False) -> np.ndarray:
-    """Validate vertex positions and return them as float64.
-
-    Args:
-        verts: (V, 3) float (or (B, V, 3) when ``batched`` is True; either when None).
-        name: what to call the array in error messages.
-        batched: expected rank: False -> (V, 3), True -> (B, V, 3), None -> either.
-
-    Returns:
-        float64 array of the same shape (a copy only where the dtype changes).
-
-    Raises:
-        TypeError: for a non-numeric dtype.
-        ValueError: for a wrong shape or non-finite values.
-    """
-    arr = np.asarray(verts)
-    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
-        raise TypeError(f"expected numeric {name}, got dtype {arr.dtype}")
-    ranks = {False: (2,), True: (3,), None: (2, 3)}[batched]
-    if arr.ndim not in ranks or arr.shape[-1] != 3:
-        want = {False: "(V, 3)", True: "(B, V, 3)", None: "(V, 3) or (B, V, 3)"}[batched]
-        raise ValueError(f"expected {name} of shape {want}, got {arr.shape}")
-    arr = np.asarray(arr, dtype=np.float64)
-    if not np.isfinite(arr).all():
-        bad = np.argwhere(~np.isfinite(arr))[0].tolist()
-        raise ValueError(f"{name} has a non-finite value at index {bad}")
-    return arr
-
-
 def adjacency_matrix(faces, num_vertices: int | None = None) -> sp.csr_matrix:
     """Symmetric 0/1 vertex adjacency matrix.
 
@@ -75,7 +47,7 @@ def adjacency_matrix(faces, num_vertices: int | None = None) -> sp.csr_matrix:
         (V, V) float64 csr with ``A_ij = 1`` for every edge (i, j), zero diagonal.
     """
     f = check_faces(faces, num_vertices)
-    n = _num_vertices(f, num_vertices)
+    n = num_vertices_of(f, num_vertices)
     e = edges(f)
     rows = np.concatenate([e[0], e[1]])
     cols = np.concatenate([e[1], e[0]])
@@ -106,7 +78,7 @@ def uniform_laplacian(faces, num_vertices: int | None = None) -> sp.csr_matrix:
         (V, V) float64 csr, symmetric PSD: ``L_ii = degree(i)``, ``L_ij = -1`` for edges.
     """
     f = check_faces(faces, num_vertices)
-    n = _num_vertices(f, num_vertices)
+    n = num_vertices_of(f, num_vertices)
     e = edges(f)
     return _laplacian_from_weights(e, np.ones(e.shape[1]), n)
 

@@ -29,6 +29,8 @@ from typing import Any, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ._checks import check_points, check_triangles, is_torch
+
 __all__ = [
     "sample_surface",
     "barycentric_interpolate",
@@ -46,61 +48,8 @@ __all__ = [
 
 
 # --------------------------------------------------------------------------------------------
-# Input checks (private; shared with the other geometry modules of this package)
+# Seeds
 # --------------------------------------------------------------------------------------------
-
-
-def _is_torch(x: Any) -> bool:
-    return type(x).__module__.startswith("torch")
-
-
-def _check_points(x: Any, name: str, *, batched: bool | None = False, channels: int | None = 3,
-                  allow_empty: bool = False) -> np.ndarray:
-    """Return ``x`` as a finite float64 array of shape (P, C) or (B, P, C).
-
-    ``batched``: False -> (P, C) only; True -> (B, P, C) only; None -> either.
-    """
-    if _is_torch(x):
-        x = x.detach().cpu().numpy()
-    try:
-        arr = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name}: expected a numeric array, got {type(x).__name__}") from exc
-    allowed = {False: (2,), True: (3,), None: (2, 3)}[batched]
-    c = "3" if channels == 3 else ("C" if channels is None else str(channels))
-    want = {False: f"(P, {c})", True: f"(B, P, {c})", None: f"(P, {c}) or (B, P, {c})"}[batched]
-    if arr.ndim not in allowed or (channels is not None and arr.shape[-1] != channels):
-        raise ValueError(f"{name}: expected shape {want}, got {tuple(arr.shape)}")
-    if not allow_empty and arr.shape[-2] == 0:
-        raise ValueError(f"{name}: expected at least one point, got shape {tuple(arr.shape)}")
-    if not np.all(np.isfinite(arr)):
-        bad = np.argwhere(~np.isfinite(arr))[0]
-        where = tuple(int(i) for i in bad)
-        raise ValueError(f"{name}: contains NaN or inf (first at index {where})")
-    return arr
-
-
-def _check_faces(faces: Any, num_vertices: int, name: str = "faces") -> np.ndarray:
-    """Return ``faces`` as an int64 (F, 3) array with indices in [0, num_vertices)."""
-    if _is_torch(faces):
-        faces = faces.detach().cpu().numpy()
-    arr = np.asarray(faces)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name}: expected shape (F, 3), got {tuple(arr.shape)}")
-    if arr.size and not np.issubdtype(arr.dtype, np.integer):
-        if not np.all(np.isfinite(arr)) or not np.all(arr == np.round(arr)):
-            raise TypeError(f"{name}: expected integer vertex indices, got dtype {arr.dtype}")
-    arr = arr.astype(np.int64, copy=False)
-    if arr.shape[0] == 0:
-        raise ValueError(f"{name}: expected at least one triangle, got shape (0, 3)")
-    lo, hi = int(arr.min()), int(arr.max())
-    if lo < 0 or hi >= num_vertices:
-        bad = lo if lo < 0 else hi
-        row = int(np.argwhere((arr < 0) | (arr >= num_vertices))[0, 0])
-        raise ValueError(
-            f"{name}: vertex index {bad} out of range [0, {num_vertices}) in face {row}"
-        )
-    return arr
 
 
 def _rng(seed: Any) -> np.random.Generator:
@@ -126,8 +75,8 @@ def face_areas(verts: Any, faces: Any) -> np.ndarray:
     Returns:
         (F,) float64 areas.
     """
-    v = _check_points(verts, "verts")
-    f = _check_faces(faces, v.shape[0])
+    v = check_points(verts, "verts")
+    f = check_triangles(faces, v.shape[0])
     return _face_areas(v, f)
 
 
@@ -158,8 +107,8 @@ def sample_surface(verts: Any, faces: Any, n: int, *, seed: Any = None
         ValueError: bad shapes, non-finite vertices, indices out of range, ``n < 0``, or a
             surface of zero total area.
     """
-    v = _check_points(verts, "verts")
-    f = _check_faces(faces, v.shape[0])
+    v = check_points(verts, "verts")
+    f = check_triangles(faces, v.shape[0])
     if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 0:
         raise ValueError(f"n: expected a non-negative integer, got {n!r}")
     rng = _rng(seed)
@@ -199,13 +148,13 @@ def barycentric_interpolate(verts: Any, faces: Any, face_index: Any, bary: Any) 
     Raises:
         ValueError: bad shapes or indices out of range.
     """
-    torch_in = _is_torch(verts)
+    torch_in = is_torch(verts)
     shape = tuple(verts.shape)
     if len(shape) not in (2, 3):
         raise ValueError(f"verts: expected shape (V, C) or (B, V, C), got {shape}")
     nv = shape[-2]
-    f = _check_faces(faces, nv)
-    fi = face_index.detach().cpu().numpy() if _is_torch(face_index) else np.asarray(face_index)
+    f = check_triangles(faces, nv)
+    fi = face_index.detach().cpu().numpy() if is_torch(face_index) else np.asarray(face_index)
     if fi.ndim != 1:
         raise ValueError(f"face_index: expected shape (n,), got {tuple(fi.shape)}")
     if fi.size and not np.issubdtype(fi.dtype, np.integer):
@@ -223,7 +172,7 @@ def barycentric_interpolate(verts: Any, faces: Any, face_index: Any, bary: Any) 
         import torch
 
         idx = torch.as_tensor(corners, device=verts.device)
-        w = bary if _is_torch(bary) else torch.as_tensor(np.asarray(bary))
+        w = bary if is_torch(bary) else torch.as_tensor(np.asarray(bary))
         w = w.to(device=verts.device, dtype=verts.dtype)
         gathered = verts[..., idx, :]  # (..., n, 3, C)
         return (gathered * w[..., None]).sum(dim=-2)
@@ -247,7 +196,7 @@ def sample_points(verts: Any, faces: Any, n: int, seed: Any = None) -> np.ndarra
     Returns:
         (n, 3) float64 points.
     """
-    v = _check_points(verts, "verts")
+    v = check_points(verts, "verts")
     fi, bary = sample_surface(v, faces, n, seed=seed)
     return barycentric_interpolate(v, faces, fi, bary)
 
@@ -345,8 +294,8 @@ class MeshProjector:
     """
 
     def __init__(self, verts: Any, faces: Any):
-        self.verts = _check_points(verts, "verts")
-        self.faces = _check_faces(faces, self.verts.shape[0])
+        self.verts = check_points(verts, "verts")
+        self.faces = check_triangles(faces, self.verts.shape[0])
         tri = self.verts[self.faces]  # (F, 3, 3)
         self._centroids = tri.mean(axis=1)
         self._radius = np.linalg.norm(tri - self._centroids[:, None], axis=-1).max(axis=1)
@@ -386,7 +335,7 @@ class MeshProjector:
         Returns:
             MeshProjection; ties go to the lowest triangle index.
         """
-        p = _check_points(points, "points", allow_empty=True)
+        p = check_points(points, "points", allow_empty=True)
         n = p.shape[0]
         nf = self.faces.shape[0]
         if n == 0:
@@ -465,8 +414,8 @@ def _nn_dist(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 def _pair(a: Any, b: Any) -> tuple[np.ndarray, np.ndarray, bool]:
-    a = _check_points(a, "a", batched=None)
-    b = _check_points(b, "b", batched=None)
+    a = check_points(a, "a", batched=None)
+    b = check_points(b, "b", batched=None)
     if a.ndim != b.ndim:
         raise ValueError(
             f"a and b: expected both (P, 3) or both (B, P, 3), got {a.shape} and {b.shape}"

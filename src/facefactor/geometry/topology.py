@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._checks import check_faces, num_vertices_of
+
 __all__ = [
     "check_faces",
     "edges",
@@ -20,54 +22,6 @@ __all__ = [
     "boundary_loops",
     "isolated_vertices",
 ]
-
-
-def check_faces(faces, num_vertices: int | None = None, *, name: str = "faces") -> np.ndarray:
-    """Validate a triangle list and return it as a C-contiguous (F, 3) int64 array.
-
-    Args:
-        faces: (F, 3) integer array (numpy or anything ``np.asarray`` accepts).
-        num_vertices: if given, every index must lie in ``[0, num_vertices)``.
-        name: what to call the array in error messages.
-
-    Returns:
-        (F, 3) int64 array.
-
-    Raises:
-        TypeError: if ``faces`` is not of an integer dtype.
-        ValueError: if the shape is not (F, 3), an index is negative or ``>= num_vertices``, or a
-            triangle repeats a vertex.
-    """
-    arr = np.asarray(faces)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"expected {name} of shape (F, 3), got {arr.shape}")
-    if arr.size and not np.issubdtype(arr.dtype, np.integer):
-        raise TypeError(f"expected integer {name}, got dtype {arr.dtype}")
-    arr = np.ascontiguousarray(arr, dtype=np.int64)
-    if arr.size:
-        lo = int(arr.min())
-        if lo < 0:
-            bad = int(np.argwhere(arr < 0)[0, 0])
-            raise ValueError(f"{name} has a negative vertex index {lo} (face {bad})")
-        if num_vertices is not None:
-            hi = int(arr.max())
-            if hi >= num_vertices:
-                bad = int(np.argwhere(arr >= num_vertices)[0, 0])
-                raise ValueError(
-                    f"{name} index {hi} out of range for {num_vertices} vertices (face {bad})")
-        rep = (arr[:, 0] == arr[:, 1]) | (arr[:, 1] == arr[:, 2]) | (arr[:, 0] == arr[:, 2])
-        if rep.any():
-            bad = int(np.flatnonzero(rep)[0])
-            raise ValueError(f"{name} {bad} repeats a vertex: {arr[bad].tolist()}")
-    return arr
-
-
-def _num_vertices(faces: np.ndarray, num_vertices: int | None) -> int:
-    if num_vertices is None:
-        return int(faces.max()) + 1 if faces.size else 0
-    if int(num_vertices) < 0:
-        raise ValueError(f"expected num_vertices >= 0, got {num_vertices}")
-    return int(num_vertices)
 
 
 def _directed_half_edges(faces: np.ndarray) -> np.ndarray:
@@ -102,7 +56,7 @@ def vertex_neighbors(faces, num_vertices: int | None = None) -> list[np.ndarray]
         List of V sorted int64 arrays; entry i holds the vertices sharing an edge with i.
     """
     f = check_faces(faces, num_vertices)
-    n = _num_vertices(f, num_vertices)
+    n = num_vertices_of(f, num_vertices)
     e = edges(f)
     src = np.concatenate([e[0], e[1]])
     dst = np.concatenate([e[1], e[0]])
@@ -123,7 +77,7 @@ def vertex_degrees(faces, num_vertices: int | None = None) -> np.ndarray:
         (V,) int64.
     """
     f = check_faces(faces, num_vertices)
-    n = _num_vertices(f, num_vertices)
+    n = num_vertices_of(f, num_vertices)
     e = edges(f)
     return np.bincount(e.ravel(), minlength=n).astype(np.int64)
 
@@ -139,7 +93,7 @@ def vertex_faces(faces, num_vertices: int | None = None) -> list[np.ndarray]:
         List of V sorted int64 arrays of face indices.
     """
     f = check_faces(faces, num_vertices)
-    n = _num_vertices(f, num_vertices)
+    n = num_vertices_of(f, num_vertices)
     v = f.ravel()
     fid = np.repeat(np.arange(len(f), dtype=np.int64), 3)
     order = np.lexsort((fid, v))
@@ -196,7 +150,7 @@ def boundary_vertices(faces, num_vertices: int | None = None) -> np.ndarray:
         (V,) bool.
     """
     f = check_faces(faces, num_vertices)
-    n = _num_vertices(f, num_vertices)
+    n = num_vertices_of(f, num_vertices)
     mask = np.zeros(n, dtype=bool)
     mask[boundary_edges(f).ravel()] = True
     return mask

@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._checks import check_vertices
 from .deformation import DeformationGradients
 from .dr import PoissonSolver
-from .laplacian import check_vertices
 
 __all__ = ["DeformationTransfer", "deformation_transfer"]
 
