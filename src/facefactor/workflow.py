@@ -33,6 +33,7 @@ from typing import Any, Sequence
 
 import facefactor
 from facefactor._atomic import atomic_path
+from facefactor._jsonfile import read_json
 from facefactor.config import config_to_dict, resolve_config, save_config
 from facefactor.train import seed_everything
 
@@ -173,10 +174,7 @@ def run_config(run_dir: str | os.PathLike) -> dict[str, Any]:
     path = Path(run_dir) / "config.json"
     if not path.is_file():
         return {}
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from None
+    doc = read_json(path)
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: expected a JSON object")
     return doc

@@ -25,7 +25,6 @@ variance.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from facefactor._jsonfile import read_json
 from facefactor.apps.factors import ALL, get_factor, require_factor, with_factor
 from facefactor.apps.inputs import encode_faces, face_set, to_model
 from facefactor.models.base import Codes, FaceModel
@@ -233,10 +233,7 @@ def run_code_statistics(model: FaceModel, factor: str, run_dir: str | os.PathLik
     if not cfg_path.is_file():
         raise FileNotFoundError(f"{cfg_path}: no training record, so the training codes are unknown; give "
                                 "the faces to take the code statistics from (--stats STORE_OR_DIR)")
-    try:
-        cfg = json.loads(cfg_path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{cfg_path}: not valid JSON ({err})") from None
+    cfg = read_json(cfg_path)
     store_path = cfg.get("store") if isinstance(cfg, dict) else None
     if not store_path:
         raise ValueError(f"{cfg_path}: names no training store; give --stats STORE_OR_DIR")

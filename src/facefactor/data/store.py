@@ -22,7 +22,6 @@ table, index look-ups, the mean face (in bounded chunks), splits and a torch Dat
 from __future__ import annotations
 
 import csv
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from facefactor._atomic import PARTIAL_MARKER
+from facefactor._jsonfile import read_json
 from facefactor.data._checks import index_array, check_split_parts, first_appearance
 
 __all__ = [
@@ -188,11 +188,7 @@ class Store:
         if not meta_path.exists():
             raise ValueError(f"{path} is not a dataset store: it has no meta.json (an unfinished or "
                              "damaged write?)")
-        try:
-            meta = json.loads(meta_path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise ValueError(f"{meta_path}: not valid JSON ({err}); the store is damaged or was not "
-                             "written completely") from None
+        meta = read_json(meta_path, "; the store is damaged or was not written completely")
         if not isinstance(meta, dict):
             raise ValueError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
         version = meta.get("format_version")
@@ -571,10 +567,7 @@ def _check_vocab(meta_path: Path, key: str, vocab: list[Any], column: np.ndarray
 def _read_splits(path: Path, n: int) -> dict[str, Split]:
     if not path.exists():
         return {}
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from None
+    doc = read_json(path)
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: expected an object {{name: {{train, test, val?}}}}")
     splits = {}

@@ -23,17 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from .._atomic import atomic_path
-from ._common import (
-    bad_token,
-    check_face_range,
-    check_finite,
-    check_write_input,
-    fan_triangulate,
-    parse_numbers,
-    read_capped,
-    show_token,
-    token_counts,
-)
+from ._common import (bad_token, check_face_range, check_finite, check_write_input, fan_triangulate,
+                      parse_numbers, read_capped, show_token, token_counts)
 from .mesh import DEFAULT_MAX_BYTES, Mesh, MeshFormatError
 
 __all__ = ["read_ply", "write_ply"]

@@ -21,16 +21,8 @@ import re
 
 import numpy as np
 
-from ._common import (
-    bad_token,
-    check_finite,
-    check_nonempty,
-    fan_triangulate,
-    parse_numbers,
-    read_capped,
-    show_token,
-    token_counts,
-)
+from ._common import (bad_token, check_finite, check_nonempty, fan_triangulate, parse_numbers, read_capped,
+                      show_token, token_counts)
 from .mesh import DEFAULT_MAX_BYTES, Mesh, MeshFormatError
 
 __all__ = ["read_wrl"]

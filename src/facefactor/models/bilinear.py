@@ -47,15 +47,8 @@ import torch
 from torch import Tensor
 
 from facefactor.models.base import Codes, FaceModel, register_model
-from facefactor.models._checks import (
-    as_faces,
-    as_index_array,
-    as_vertex_array,
-    check_code,
-    check_vertex_batch,
-    gaussian_fit,
-    standard_normal,
-)
+from facefactor.models._checks import (as_faces, as_index_array, as_vertex_array, check_code,
+                                       check_vertex_batch, gaussian_fit, standard_normal)
 from facefactor.models.pca import CHUNK_BYTES, RANK_RTOL, fix_signs
 
 __all__ = ["BilinearConfig", "BilinearModel", "expression_grid", "hosvd_factors"]

@@ -67,6 +67,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
+from facefactor.nn import MLP
 from facefactor.train.trainer import OptimizerConfig, StepContext, TrainConfig, Trainer, make_optimizer, make_scheduler
 
 __all__ = [
@@ -162,27 +163,6 @@ class SaeCganConfig(TrainConfig):
                 raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
         for opt in (self.optimizer, self.gen_optimizer, self.dis_optimizer):
             opt.validate()
-
-
-class MLP(nn.Module):
-    """``Linear -> act -> ... -> Linear``: a fully connected net, no activation at the end.
-
-    Shapes:
-        - input: (B, in_features)
-        - output: (B, out_features)
-    """
-
-    def __init__(self, in_features: int, hidden: Sequence[int], out_features: int, activation: str = "leaky_relu"):
-        super().__init__()
-        widths = [int(in_features), *[int(h) for h in hidden]]
-        layers: list[nn.Module] = []
-        for a, b in zip(widths[:-1], widths[1:]):
-            layers += [nn.Linear(a, b), _ACTIVATIONS[activation]()]
-        self.hidden = nn.Sequential(*layers)
-        self.out = nn.Linear(widths[-1], int(out_features))
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.out(self.hidden(x))
 
 
 # -- losses --------------------------------------------------------------------------------------

@@ -64,6 +64,7 @@ from facefactor.models.vae_gan_losses import (
     reconstruction_loss,
     smoothness_laplacian,
 )
+from facefactor.nn import MLP
 from facefactor.nn.pointnet import ACTIVATIONS, NORMS, PointNet
 from facefactor.train.trainer import OptimizerConfig, StepContext, TrainConfig, Trainer, make_optimizer, make_scheduler
 
@@ -228,7 +229,7 @@ class GeneratorOutput(NamedTuple):
     face: Tensor
 
 
-class MLPDecoder(nn.Module):
+class MLPDecoder(MLP):
     """A code to all vertex coordinates: ``Linear -> act -> ... -> Linear(V * 3)`` (Gu, Fig. B.1).
 
     Shapes:
@@ -243,17 +244,11 @@ class MLPDecoder(nn.Module):
     """
 
     def __init__(self, latent: int, num_vertices: int, hidden: list[int], activation: str = "relu"):
-        super().__init__()
-        widths = [int(latent), *[int(h) for h in hidden]]
-        layers: list[nn.Module] = []
-        for a, b in zip(widths[:-1], widths[1:]):
-            layers += [nn.Linear(a, b), ACTIVATIONS[activation]()]
-        self.hidden = nn.Sequential(*layers)
-        self.out = nn.Linear(widths[-1], int(num_vertices) * 3)
+        super().__init__(latent, hidden, int(num_vertices) * 3, activation)
         self.num_vertices = int(num_vertices)
 
     def forward(self, z: Tensor) -> Tensor:
-        return self.out(self.hidden(z)).view(z.shape[0], self.num_vertices, 3)
+        return super().forward(z).view(z.shape[0], self.num_vertices, 3)
 
 
 @register_model("vae-gan")

@@ -6,27 +6,10 @@ import math
 
 import numpy as np
 
-from facefactor.data.procedural._common import (
-    _as_generator,
-    _CHUNK,
-    _CORNEA_H,
-    _CORNEA_SIGMA,
-    _EXP,
-    EXPRESSION_NAMES,
-    _Eye,
-    _EYE_AX,
-    _EYE_AYZ,
-    _Feats,
-    _GAZE_PITCH,
-    _GAZE_YAW,
-    _LID_CLEAR,
-    _LID_SOFT,
-    _MAX_WEIGHT,
-    NAMED_IDENTITY_PARAMETERS,
-    REGION_NAMES,
-    _SECTION,
-    _softclamp,
-)
+from facefactor.data.procedural._common import (_as_generator, _CHUNK, _CORNEA_H, _CORNEA_SIGMA, _EXP,
+                                                EXPRESSION_NAMES, _Eye, _EYE_AX, _EYE_AYZ, _Feats,
+                                                _GAZE_PITCH, _GAZE_YAW, _LID_CLEAR, _LID_SOFT, _MAX_WEIGHT,
+                                                NAMED_IDENTITY_PARAMETERS, REGION_NAMES, _SECTION, _softclamp)
 from facefactor.data.procedural.landmarks import _Landmarks
 from facefactor.data.procedural.rig import _Rig
 from facefactor.data.procedural.topology import _Topology

@@ -5,11 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from facefactor.data.procedural._common import (
-    _BROW_LANDMARKS,
-    _V_EYE,
-    _V_MOUTH,
-)
+from facefactor.data.procedural._common import (_BROW_LANDMARKS, _V_EYE, _V_MOUTH)
 
 
 class _Landmarks:

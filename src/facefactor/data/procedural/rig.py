@@ -7,18 +7,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from facefactor.data.procedural._common import (
-    _dot3,
-    _EXP,
-    _Eye,
-    _FALLOFF_CUT,
-    _JAW_ANGLE,
-    _JAW_SIDE_ANGLE,
-    _rotate_about,
-    _smoothstep,
-    _V_EYE,
-    _V_MOUTH,
-)
+from facefactor.data.procedural._common import (_dot3, _EXP, _Eye, _FALLOFF_CUT, _JAW_ANGLE, _JAW_SIDE_ANGLE,
+                                                _rotate_about, _smoothstep, _V_EYE, _V_MOUTH)
 
 
 class _Rig:

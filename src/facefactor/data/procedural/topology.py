@@ -9,30 +9,11 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.interpolate import PchipInterpolator
 
-from facefactor.data.procedural._common import (
-    _CHIN_LIFT,
-    _CHIN_LIFT_RANGE,
-    _COL_DENSITY,
-    _EYE_INNER,
-    _EYE_OPEN_DOWN,
-    _EYE_OPEN_UP,
-    _EYE_OUTER,
-    _LIP_GAP,
-    _MOUTH_CORNER,
-    NAMED_IDENTITY_PARAMETERS,
-    _NOSE_D,
-    _NOSE_V,
-    _NOSE_W,
-    _OUTLINE,
-    _RADIUS_CHIN,
-    _RADIUS_TOP,
-    _RANDOM_SD,
-    _smoothstep,
-    _V_BOTTOM,
-    _V_EYE,
-    _V_MOUTH,
-    _V_TOP,
-)
+from facefactor.data.procedural._common import (_CHIN_LIFT, _CHIN_LIFT_RANGE, _COL_DENSITY, _EYE_INNER,
+                                                _EYE_OPEN_DOWN, _EYE_OPEN_UP, _EYE_OUTER, _LIP_GAP,
+                                                _MOUTH_CORNER, NAMED_IDENTITY_PARAMETERS, _NOSE_D, _NOSE_V,
+                                                _NOSE_W, _OUTLINE, _RADIUS_CHIN, _RADIUS_TOP, _RANDOM_SD,
+                                                _smoothstep, _V_BOTTOM, _V_EYE, _V_MOUTH, _V_TOP)
 
 
 class _Topology:
