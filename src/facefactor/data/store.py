@@ -405,6 +405,11 @@ class Store:
         self._check_label(name)
         return list(self.meta["labels"][name])
 
+    def label_aliases(self, name: str) -> dict[str, list[str]]:
+        """Named groups of the columns of label ``name`` (``meta["label_aliases"]``; {} without)."""
+        self._check_label(name)
+        return {str(k): [str(c) for c in v] for k, v in self.meta.get("label_aliases", {}).get(name, {}).items()}
+
     def _check_label(self, name: str) -> None:
         if name not in self.meta.get("labels", {}):
             raise ValueError(f"store {self.path} has no label {name!r} (it has: {self.label_names})")

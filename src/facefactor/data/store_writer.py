@@ -153,6 +153,7 @@ class StoreWriter:
         try:
             self._vertices = _RowFile(self._tmp / "vertices.npy", (self.num_vertices, 3), np.float32)
             self._labels: dict[str, tuple[list[str], _RowFile]] = {}
+            self._label_aliases: dict[str, dict[str, list[str]]] = {}
             for label, columns in (labels or {}).items():
                 self.declare_label(label, columns)
         except BaseException as err:
@@ -184,8 +185,14 @@ class StoreWriter:
 
     # -- content --------------------------------------------------------------------------------
 
-    def declare_label(self, name: str, columns: Sequence[str]) -> None:
-        """Declare a per-sample label array ``name`` with K named columns (before any :meth:`add`)."""
+    def declare_label(self, name: str, columns: Sequence[str],
+                      aliases: Mapping[str, Sequence[str]] | None = None) -> None:
+        """Declare a per-sample label array ``name`` with K named columns (before any :meth:`add`).
+
+        ``aliases`` names groups of columns (e.g. a FACS action unit "AU12" for the two smile
+        columns of an ICT-named "au" label); they go to ``meta["label_aliases"][name]``, so a model
+        trained on the store learns the names from the data, not from a data source's table.
+        """
         self._check_open()
         if len(self):
             raise ValueError(f"declare label {name!r} before adding samples")
@@ -196,7 +203,13 @@ class StoreWriter:
         cols = [str(c) for c in columns]
         if not cols:
             raise ValueError(f"label {name!r} needs at least one column")
+        groups = {str(k): [str(c) for c in v] for k, v in (aliases or {}).items()}
+        for alias, members in groups.items():
+            if not members or any(c not in cols for c in members):
+                raise ValueError(f"label {name!r} alias {alias!r}: expected columns of the label, got {members}")
         self._labels[name] = (cols, _RowFile(self._tmp / "labels" / f"{name}.npy", (len(cols),), np.float32))
+        if groups:
+            self._label_aliases[name] = groups
 
     def add(self, vertices: np.ndarray, identity: str | Sequence[str], expression: str | Sequence[str], *,
             intensity: float | Sequence[float] | None = None, is_neutral: bool | Sequence[bool] = False,
@@ -367,6 +380,7 @@ class StoreWriter:
                 "identities": first_appearance(self._identity),
                 "expressions": first_appearance(self._expression),
                 "labels": {k: cols for k, (cols, _) in self._labels.items()},
+                **({"label_aliases": self._label_aliases} if self._label_aliases else {}),
                 "region_names": self._region_names,
                 "landmark_names": self._landmark_names,
             }

@@ -51,6 +51,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from facefactor.data.ict import FACS_TO_ICT
 from facefactor.data.presets import Preset, get_preset
 
 __all__ = ["SynthConfig", "ICTSource", "ProceduralSource", "synthesize", "build_source", "jaw_rig", "JawRig"]
@@ -455,7 +456,8 @@ def synthesize(config: SynthConfig, out: str | Path, *, ict_path: Any = None, ov
     try:
         with StoreWriter(out, name=f"{config.preset}-{config.source}", faces=faces,
                          num_vertices=template.shape[0], num_samples=total, overwrite=overwrite) as writer:
-            writer.declare_label("au", list(names))
+            writer.declare_label("au", list(names), aliases={
+                au: cols for au, cols in FACS_TO_ICT.items() if all(c in names for c in cols)})
             writer.declare_label("identity_coeffs", [f"c{k}" for k in range(source.num_identity_params)])
             writer.set_landmarks(landmarks)
             writer.set_regions(regions, list(source.region_names))

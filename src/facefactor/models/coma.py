@@ -45,11 +45,13 @@ from torch import Tensor, nn
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models._checks import check_vertex_batch
 from facefactor.nn import ChebConv, FixedSparseMatrix
-from facefactor.train.trainer import OptimizerConfig, TrainConfig, Trainer, make_optimizer, make_scheduler
+from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
 __all__ = ["ComaConfig", "Coma", "coma_loss", "normalization_stats"]
 
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU}
+#: CoMA's random stream of the validation hold-out (facefactor.train.holdout).
+_HOLDOUT_STREAM = 0xC0FA
 _LOSSES = ("l1", "l2")
 
 
@@ -280,38 +282,26 @@ class Coma(FaceModel):
         is returned, else the last one.
         """
         from facefactor.models._checks import as_index_array
-
-        from facefactor.train.trainer import seed_everything
+        from facefactor.train import Stage, holdout, restore_best, run_stages, seed_everything
 
         config.validate()
         seed_everything(config.seed)  # the initial weights are a function of the seed alone
         idx = as_index_array(train_indices, len(store), "train_indices")
         if idx.size < 1:
             raise ValueError("coma: no training samples")
-        rng = np.random.default_rng(np.random.SeedSequence([config.seed, 0xC0FA]))
-        n_val = int(round(config.val_fraction * idx.size))
-        if n_val >= idx.size:
-            raise ValueError(f"coma: val_fraction {config.val_fraction} leaves no training samples of {idx.size}")
-        perm = rng.permutation(idx.size)
-        val_idx, fit_idx = np.sort(idx[perm[:n_val]]), np.sort(idx[perm[n_val:]])
+        fit_idx, val_idx = holdout(idx, config.val_fraction, config.seed, _HOLDOUT_STREAM, "coma")
         mean, std = normalization_stats(store.vertices, fit_idx)
         model = cls.build(mean, store.faces, config, mean=mean, std=std)
-
-        opt = make_optimizer(model.parameters(), config.optimizer)
-        sched = make_scheduler(opt, config.optimizer, config.epochs)
         loss_kind = config.loss
 
         def loss_fn(m: "Coma", batch: dict[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
             return coma_loss(m, batch["vertices"], loss_kind)
 
-        trainer = Trainer(model, store.torch_dataset(fit_idx), config, run_dir, loss_fn=loss_fn,
-                          optimizers=opt, schedulers=sched,
-                          val_data=store.torch_dataset(val_idx) if n_val else None)
-        result = trainer.fit()
-        if n_val and config.keep_best and result.best_epoch is not None:
-            from facefactor.train.checkpoint import load_checkpoint
-
-            model.load_state_dict(load_checkpoint(Path(run_dir) / "checkpoints" / "best").model_state)
+        has_val = val_idx.size > 0
+        stage = Stage("", store.torch_dataset(fit_idx), (model.parameters, config.optimizer), loss_fn=loss_fn,
+                      trainer_kwargs={"val_data": store.torch_dataset(val_idx) if has_val else None})
+        result = run_stages(model, config, run_dir, [stage])[""]
+        restore_best(model, run_dir, result, has_val and config.keep_best)
         return model.cpu().eval()
 
 

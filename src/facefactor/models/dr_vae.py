@@ -75,7 +75,6 @@ and ``faces_buf`` on first use after loading, never pickled.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -91,7 +90,8 @@ from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models.dr_vae_losses import PHASES, LossWeights, phase_loss
 from facefactor.models._checks import as_index_array, check_code, check_vertex_batch, standard_normal
 from facefactor.nn import ChebConv
-from facefactor.train.trainer import OptimizerConfig, TrainConfig, Trainer, make_optimizer, make_scheduler
+from facefactor.train import Stage, run_stages
+from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
 __all__ = [
     "DRVAEConfig",
@@ -713,21 +713,16 @@ class DRVAE(FaceModel):
         model = cls.build(data.ref_verts, store.faces, config, center=data.center, scale=data.scale,
                           exp_target=data.exp_target)
         weights = config.loss_weights()
-        shared = {f.name: getattr(config, f.name) for f in dataclasses.fields(TrainConfig)}
         phase_rows = {"id": np.arange(data.num_real + data.num_augmented), "exp": np.arange(data.num_real),
                       "fusion": np.arange(data.num_real), "joint": np.arange(data.num_real)}
         phase_params = {"id": lambda: model.id_branch.parameters(), "exp": lambda: model.exp_branch.parameters(),
                         "fusion": lambda: model.fusion_net.parameters(), "joint": lambda: model.parameters()}
-        timings: dict[str, float] = {}
-        for k, (phase, epochs) in enumerate(config.phase_epochs().items()):
-            if epochs <= 0:
-                continue
-            opt = make_optimizer(phase_params[phase](), config.optimizer)
-            sched = make_scheduler(opt, config.optimizer, epochs)
-            trainer = Trainer(model, data.dataset(phase_rows[phase]), TrainConfig(**{**shared, "epochs": epochs}),
-                              run_dir / "phases" / f"{k + 1}-{phase}", loss_fn=phase_loss(phase, weights),
-                              optimizers=opt, schedulers=sched)
-            timings[phase] = trainer.fit().wall_time_s
+        stages = [Stage(f"phases/{k + 1}-{phase}", data.dataset(phase_rows[phase]),
+                        (phase_params[phase], config.optimizer), loss_fn=phase_loss(phase, weights),
+                        config={"epochs": epochs})
+                  for k, (phase, epochs) in enumerate(config.phase_epochs().items())]
+        results = run_stages(model, config, run_dir, stages)
+        timings = {s.name.split("-", 1)[1]: results[s.name].wall_time_s for s in stages if s.name in results}
         model = model.cpu().eval()
         regress = config.representation == "dr" and config.centroid == "regress"
         if regress or config.prior == "fitted":

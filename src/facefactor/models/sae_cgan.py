@@ -56,7 +56,6 @@ stage is the plain autoencoder of the paper's Fig. 3 comparison.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -68,7 +67,8 @@ from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.nn import MLP
-from facefactor.train.trainer import OptimizerConfig, StepContext, TrainConfig, Trainer, make_optimizer, make_scheduler
+from facefactor.train import Stage, run_stages
+from facefactor.train.trainer import OptimizerConfig, StepContext, TrainConfig
 
 __all__ = [
     "SaeCganConfig",
@@ -307,7 +307,7 @@ class SaeCgan(FaceModel):
     @classmethod
     def build(cls, mean_face: Any, faces: Any, offset_scale: float, identity_names: Sequence[str],
               expression_names: Sequence[str], config: SaeCganConfig | None = None,
-              au_columns: Sequence[str] = ()) -> "SaeCgan":
+              au_columns: Sequence[str] = (), au_aliases: Mapping[str, Sequence[str]] | None = None) -> "SaeCgan":
         """A fresh model; the decoder's output layer starts at zero (an untrained model gives the
         mean face). With ``z_id=gaussian`` the identity conditions are drawn from N(0, I) with a
         generator seeded by ``config.seed``.
@@ -319,6 +319,8 @@ class SaeCgan(FaceModel):
             identity_names, expression_names: the class vocabularies (>= 1 each).
             config: architecture (defaults if None).
             au_columns: the store's "au" columns (needed for ``condition=au``).
+            au_aliases: the store's names of groups of "au" columns (``Store.label_aliases``,
+                e.g. FACS "AU12" for both smile shapes), kept for :meth:`au_vector`.
         """
         config = config or SaeCganConfig()
         config.validate()
@@ -345,6 +347,7 @@ class SaeCgan(FaceModel):
             "identity_names": [str(s) for s in identity_names],
             "expression_names": [str(s) for s in expression_names],
             "au_columns": [str(s) for s in au_columns], "neutral_from": "neutral",
+            "au_aliases": {str(k): [str(c) for c in v] for k, v in (au_aliases or {}).items()},
         })
         model.faces_buf.copy_(torch.from_numpy(np.array(faces)))
         model.mean_face.copy_(torch.from_numpy(mean_face))
@@ -489,16 +492,16 @@ class SaeCgan(FaceModel):
     def au_vector(self, aus: Mapping[str, float]) -> Tensor:
         """The "au" label vector (K,) of action-unit intensities, e.g. ``{"AU6": 1, "AU12": 1}``.
 
-        Keys are FACS names (mapped by :data:`facefactor.data.ict.FACS_TO_ICT` to every ICT
-        shape they name) or the store's column names; unnamed columns are 0.
+        Keys are the store's column names or the names the store gave groups of them (its "au"
+        label aliases, e.g. FACS action units for ICT shapes: ``AU12`` sets both smile columns);
+        unnamed columns are 0.
         """
-        from facefactor.data.ict import FACS_TO_ICT
-
+        aliases = self.config.get("au_aliases", {})
         if not self.au_columns:
             raise ValueError("sae-cgan.au_vector: this model has no AU columns (trained on a store without 'au')")
         out = torch.zeros(len(self.au_columns), dtype=self.mean_face.dtype)
         for name, value in aus.items():
-            cols = FACS_TO_ICT.get(str(name).upper(), (name,)) if str(name) not in self.au_columns else (name,)
+            cols = aliases.get(str(name).upper(), (name,)) if str(name) not in self.au_columns else (name,)
             missing = [c for c in cols if c not in self.au_columns]
             if missing:
                 raise ValueError(f"sae-cgan.au_vector: action unit {name!r} maps to {missing} not in the "
@@ -640,9 +643,11 @@ class SaeCgan(FaceModel):
         id_names, id_class = np.unique(identity, return_inverse=True)
         exp_names, exp_class = np.unique(expression, return_inverse=True)
         au_columns: list[str] = []
+        au_aliases: dict[str, list[str]] = {}
         au = np.zeros((idx.size, 0), dtype=np.float32)
         if "au" in store.label_names:
             au_columns = store.label_columns("au")
+            au_aliases = store.label_aliases("au")
             au = np.asarray(store.labels("au")[idx], dtype=np.float32)
         if config.condition == "au" and not au_columns:
             raise ValueError(f"sae-cgan: condition=au but store {store.path} has no 'au' label "
@@ -652,7 +657,7 @@ class SaeCgan(FaceModel):
                  for s in range(0, idx.size, 256))
         rms = float(np.sqrt(sq / (idx.size * mean_face.size)))
         model = cls.build(mean_face, store.faces, rms if rms > 0 else 1.0, id_names.tolist(), exp_names.tolist(),
-                          config, au_columns)
+                          config, au_columns, au_aliases)
         if au_columns:
             table = np.zeros((len(exp_names), len(au_columns)), dtype=np.float64)
             np.add.at(table, exp_class, au)
@@ -665,7 +670,6 @@ class SaeCgan(FaceModel):
 
         use_au = config.condition == "au"
         data = _SaeDataset(store.torch_dataset(idx), id_class, exp_class, au if use_au else None)
-        base = {f.name: getattr(config, f.name) for f in dataclasses.fields(TrainConfig)}
         weights = (config.recon_weight, config.id_weight, config.exp_weight)
 
         def sae_step(m: SaeCgan, batch: dict[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
@@ -678,46 +682,49 @@ class SaeCgan(FaceModel):
                 logs["id_acc"] = (m.id_head(zi).argmax(1) == batch["id_class"]).float().mean()
             return loss, logs
 
-        opt = make_optimizer(model.sae_parameters(), config.optimizer)
-        sched = make_scheduler(opt, config.optimizer, config.epochs)
-        Trainer(model, data, TrainConfig(**base), run_dir / "sae", loss_fn=sae_step, optimizers=opt,
-                schedulers=sched).fit()
+        def gan_data() -> _CodeDataset:
+            # the codes of the training set, the neutral code and the GAN's standardisation
+            z_std = _fit_code_statistics(model, store, idx)
+            exp_target = torch.from_numpy(au) if use_au else torch.from_numpy(exp_class.astype(np.int64))
+            return _CodeDataset(z_std, torch.from_numpy(id_class.astype(np.int64)), exp_target,
+                                torch.from_numpy(exp_class.astype(np.int64)))
 
-        # the codes of the training set, the neutral code and the GAN's standardisation
-        model.eval()
-        device = next(model.parameters()).device
-        with torch.no_grad():
-            zi, ze = [], []
-            for s in range(0, idx.size, 256):
-                v = torch.as_tensor(np.asarray(store.vertices[idx[s:s + 256]]), dtype=torch.float32, device=device)
-                c = model.encode(v)
-                zi.append(c.identity)
-                ze.append(c.expression)
-            zi, ze = torch.cat(zi), torch.cat(ze)
-            neutral = torch.as_tensor(np.asarray(samples.is_neutral)[idx], dtype=torch.bool, device=device)
-            if bool(neutral.any()):
-                model.neutral_code.copy_(ze[neutral].mean(0))
-            else:
-                model.neutral_code.copy_(ze.mean(0))
-                model.config["neutral_from"] = "all"
-            model.mean_identity_code.copy_(zi.mean(0))
-            z = torch.cat([zi, ze], dim=1)
-            model.code_mean.copy_(z.mean(0))
-            model.code_std.copy_(z.std(0, unbiased=False).clamp_min(1e-6))
-            z_std = model.standardize(zi, ze).cpu()
-        exp_target = torch.from_numpy(au) if use_au else torch.from_numpy(exp_class.astype(np.int64))
-        codes = _CodeDataset(z_std, torch.from_numpy(id_class.astype(np.int64)), exp_target,
-                             torch.from_numpy(exp_class.astype(np.int64)))
-        gan_cfg = TrainConfig(**{**base, "epochs": config.gan_epochs, "batch_size": config.gan_batch_size,
-                                 "val_every": 0, "keep_best": False})
-        g_opt = make_optimizer(model.generator_parameters(), config.gen_optimizer)
-        d_opt = make_optimizer(model.discriminator_parameters(), config.dis_optimizer)
-        scheds = {k: s for k, s in (("gen", make_scheduler(g_opt, config.gen_optimizer, config.gan_epochs)),
-                                    ("dis", make_scheduler(d_opt, config.dis_optimizer, config.gan_epochs)))
-                  if s is not None}
-        Trainer(model, codes, gan_cfg, run_dir / "gan", step=_GanStep(config.gan_class_weight, config.au_weight),
-                optimizers={"dis": d_opt, "gen": g_opt}, schedulers=scheds or None).fit()
+        run_stages(model, config, run_dir, [
+            Stage("sae", data, (model.sae_parameters, config.optimizer), loss_fn=sae_step),
+            Stage("gan", gan_data, {"dis": (model.discriminator_parameters, config.dis_optimizer),
+                                    "gen": (model.generator_parameters, config.gen_optimizer)},
+                  step=_GanStep(config.gan_class_weight, config.au_weight),
+                  config={"epochs": config.gan_epochs, "batch_size": config.gan_batch_size, "val_every": 0,
+                          "keep_best": False}),
+        ])
         return model.cpu().eval()
+
+
+def _fit_code_statistics(model: SaeCgan, store: Any, idx: np.ndarray) -> Tensor:
+    """Set the model's neutral code, mean identity code and code standardisation from the codes of
+    the training samples ``idx``; returns their standardised codes (n, L_id + L_exp) on the CPU."""
+    samples = store.samples
+    model.eval()
+    device = next(model.parameters()).device
+    with torch.no_grad():
+        zi, ze = [], []
+        for s in range(0, idx.size, 256):
+            v = torch.as_tensor(np.asarray(store.vertices[idx[s:s + 256]]), dtype=torch.float32, device=device)
+            c = model.encode(v)
+            zi.append(c.identity)
+            ze.append(c.expression)
+        zi, ze = torch.cat(zi), torch.cat(ze)
+        neutral = torch.as_tensor(np.asarray(samples.is_neutral)[idx], dtype=torch.bool, device=device)
+        if bool(neutral.any()):
+            model.neutral_code.copy_(ze[neutral].mean(0))
+        else:
+            model.neutral_code.copy_(ze.mean(0))
+            model.config["neutral_from"] = "all"
+        model.mean_identity_code.copy_(zi.mean(0))
+        z = torch.cat([zi, ze], dim=1)
+        model.code_mean.copy_(z.mean(0))
+        model.code_std.copy_(z.std(0, unbiased=False).clamp_min(1e-6))
+        return model.standardize(zi, ze).cpu()
 
 
 class _SaeDataset(torch.utils.data.Dataset):

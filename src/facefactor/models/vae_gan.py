@@ -41,7 +41,6 @@ without correspondence (the encoder is permutation invariant and pools over any 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, NamedTuple
@@ -66,7 +65,8 @@ from facefactor.models.vae_gan_losses import (
 )
 from facefactor.nn import MLP
 from facefactor.nn.pointnet import ACTIVATIONS, NORMS, PointNet
-from facefactor.train.trainer import OptimizerConfig, StepContext, TrainConfig, Trainer, make_optimizer, make_scheduler
+from facefactor.train import Stage, holdout, restore_best, run_stages
+from facefactor.train.trainer import OptimizerConfig, StepContext, TrainConfig
 
 __all__ = [
     "VaeGanConfig",
@@ -83,6 +83,10 @@ __all__ = [
 
 #: How samples are grouped for the mean-face expression targets without neutral ground truth.
 EXP_TARGET_KEYS = ("expression", "expression_intensity")
+
+
+#: VAE-GAN's random stream of the validation hold-out (facefactor.train.holdout).
+_HOLDOUT_STREAM = 0x6A9
 
 
 def _gu_optimizer() -> OptimizerConfig:
@@ -504,12 +508,8 @@ class VaeGan(FaceModel):
         idx = as_index_array(train_indices, len(store), "train_indices")
         if idx.size < 1:
             raise ValueError("vae-gan: no training samples")
-        rng = np.random.default_rng(np.random.SeedSequence([config.seed, 0x6A9]))
-        n_val = int(round(config.val_fraction * idx.size))
-        if n_val >= idx.size:
-            raise ValueError(f"vae-gan: val_fraction {config.val_fraction} leaves no training samples of {idx.size}")
-        perm = rng.permutation(idx.size)
-        val_idx, fit_idx = np.sort(idx[perm[:n_val]]), np.sort(idx[perm[n_val:]])
+        fit_idx, val_idx = holdout(idx, config.val_fraction, config.seed, _HOLDOUT_STREAM, "vae-gan")
+        n_val = val_idx.size
 
         samples = store.samples
         identity = np.asarray(samples.identity)
@@ -524,37 +524,25 @@ class VaeGan(FaceModel):
         def dataset(indices: np.ndarray, tg: dict[str, Any], same: bool, other: bool) -> PairDataset:
             return PairDataset(store.path, indices, identity, tg, same=same, other=other)
 
-        base = {f.name: getattr(config, f.name) for f in dataclasses.fields(TrainConfig)}
-        if config.id_dis and config.dis_pretrain_epochs > 0:
-            pre_cfg = TrainConfig(**{**base, "epochs": config.dis_pretrain_epochs,
-                                     "batch_size": config.dis_pretrain_batch_size, "val_every": 0,
-                                     "keep_best": False})
-            pre_opt = make_optimizer(model.discriminator.parameters(), config.dis_optimizer)
-            pre_sched = make_scheduler(pre_opt, config.dis_optimizer, config.dis_pretrain_epochs)
-            Trainer(model, dataset(fit_idx, targets, True, True), pre_cfg, run_dir / "pretrain_dis",
-                    step=DiscriminatorPretrainStep(), optimizers={"dis": pre_opt},
-                    schedulers={"dis": pre_sched} if pre_sched is not None else None).fit()
-
-        gen_opt = make_optimizer(model.generator_parameters(), config.optimizer)
-        optimizers = {"gen": gen_opt}
-        schedulers = {"gen": make_scheduler(gen_opt, config.optimizer, config.epochs)}
+        stages = []
+        if config.id_dis:  # Gu §3.2: D_ID is pre-trained on real pairs before the joint training
+            stages.append(Stage("pretrain_dis", dataset(fit_idx, targets, True, True),
+                                {"dis": (model.discriminator.parameters, config.dis_optimizer)},
+                                step=DiscriminatorPretrainStep(),
+                                config={"epochs": config.dis_pretrain_epochs,
+                                        "batch_size": config.dis_pretrain_batch_size, "val_every": 0,
+                                        "keep_best": False}))
+        optimizers = {"gen": (model.generator_parameters, config.optimizer)}
         if config.id_dis:
-            dis_opt = make_optimizer(model.discriminator.parameters(), config.dis_optimizer)
-            optimizers["dis"] = dis_opt
-            schedulers["dis"] = make_scheduler(dis_opt, config.dis_optimizer, config.epochs)
-        schedulers = {k: v for k, v in schedulers.items() if v is not None}
+            optimizers["dis"] = (model.discriminator.parameters, config.dis_optimizer)
         lap = FixedSparseMatrix(smoothness_laplacian(store.faces, store.num_vertices), dtype=torch.float32)
         step = VaeGanStep(config.loss_weights(), lap, id_dis=config.id_dis)
-        trainer = Trainer(model, dataset(fit_idx, targets, config.id_dis, False), TrainConfig(**base), run_dir,
-                          step=step, optimizers=optimizers, schedulers=schedulers or None,
-                          val_data=dataset(val_idx, val_targets, False, False) if n_val else None,
-                          val_fn=step.validate if n_val else None,
-                          best_metric="val/v2v_mm" if n_val else "train/gen/v2v_mm")
-        result = trainer.fit()
-        if n_val and config.keep_best and result.best_epoch is not None:
-            from facefactor.train.checkpoint import load_checkpoint
-
-            model.load_state_dict(load_checkpoint(run_dir / "checkpoints" / "best").model_state)
+        stages.append(Stage("", dataset(fit_idx, targets, config.id_dis, False), optimizers, step=step,
+                            trainer_kwargs={"val_data": dataset(val_idx, val_targets, False, False) if n_val else None,
+                                            "val_fn": step.validate if n_val else None,
+                                            "best_metric": "val/v2v_mm" if n_val else "train/gen/v2v_mm"}))
+        result = run_stages(model, config, run_dir, stages)[""]
+        restore_best(model, run_dir, result, bool(n_val) and config.keep_best)
         return model.cpu().eval()
 
 

@@ -13,6 +13,7 @@ from facefactor.train.checkpoint import (
 )
 from facefactor.train.distributed import DistInfo, ShardedBatchSampler
 from facefactor.train.logging import CsvLog, Progress, TensorBoardLog
+from facefactor.train.stages import Stage, holdout, restore_best, run_stages, train_config_of
 from facefactor.train.trainer import (
     LossFn,
     OptimizerConfig,
@@ -39,6 +40,7 @@ __all__ = [
     "PhasedStep",
     "Progress",
     "ShardedBatchSampler",
+    "Stage",
     "StepContext",
     "StepInfo",
     "TensorBoardLog",
@@ -47,11 +49,15 @@ __all__ = [
     "TrainStep",
     "Trainer",
     "checkpoint_exists",
+    "holdout",
     "load_checkpoint",
     "make_optimizer",
     "make_scheduler",
+    "restore_best",
     "rng_state",
+    "run_stages",
     "save_checkpoint",
     "seed_everything",
     "set_rng_state",
+    "train_config_of",
 ]
