@@ -13,8 +13,6 @@ from torch import nn
 
 from facefactor.train import (
     OptimizerConfig,
-    Phase,
-    PhasedStep,
     TrainConfig,
     Trainer,
     load_checkpoint,
@@ -156,7 +154,7 @@ def test_validation_best_checkpoint_and_val_every(tmp_path: Path) -> None:
     assert load_checkpoint(tmp_path / "r" / "checkpoints" / "best").state["epoch"] == result.best_epoch
 
 
-def test_phases_step_their_own_optimizers(tmp_path: Path) -> None:
+def test_optimizers_step_only_their_parameters(tmp_path: Path) -> None:
     """Two optimizers, the second every other step: each updates only its parameters."""
     a, b = nn.Linear(DIM, 1), nn.Linear(DIM, 1)
     model = nn.ModuleDict({"a": a, "b": b})
@@ -173,7 +171,16 @@ def test_phases_step_their_own_optimizers(tmp_path: Path) -> None:
     b_before = [p.detach().clone() for p in b.parameters()]
     opt_a = torch.optim.SGD(a.parameters(), lr=0.1)
     opt_b = torch.optim.SGD(b.parameters(), lr=0.0)  # b never moves, though loss_a reaches it
-    step = PhasedStep([Phase(loss_a, "a"), Phase(loss_b, "b", every=2)])
+    def step(ctx, batch):  # a custom step: "a" every step, then "b" every other step
+        loss, _ = loss_a(ctx.model, batch, ctx.info)
+        ctx.optimize("a", loss)
+        logs = {"a/loss": loss.detach()}
+        if ctx.info.step % 2 == 0:
+            loss, extra = loss_b(ctx.model, batch, ctx.info)
+            ctx.optimize("b", loss)
+            logs.update({"b/loss": loss.detach(), **{f"b/{k}": v for k, v in extra.items()}})
+        return logs
+
     cfg = TrainConfig(epochs=2, batch_size=8, progress=False, tensorboard=False)
     result = Trainer(model, DictDataset(24), cfg, tmp_path / "r", step=step,
                      optimizers={"a": opt_a, "b": opt_b}).fit()

@@ -17,8 +17,6 @@ from facefactor.train.stages import Stage, holdout, restore_best, run_stages, tr
 from facefactor.train.trainer import (
     LossFn,
     OptimizerConfig,
-    Phase,
-    PhasedStep,
     StepContext,
     StepInfo,
     TrainConfig,
@@ -36,8 +34,6 @@ __all__ = [
     "DistInfo",
     "LossFn",
     "OptimizerConfig",
-    "Phase",
-    "PhasedStep",
     "Progress",
     "ShardedBatchSampler",
     "Stage",

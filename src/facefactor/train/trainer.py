@@ -14,14 +14,12 @@ A method plugs in with a model, one or more optimizers and a loss::
                       schedulers=torch.optim.lr_scheduler.ExponentialLR(opt, 0.99), val_data=val)
     result = trainer.fit()                                  # model is trained in place
 
-Several optimizers (GANs) are phases, each a loss and the optimizer it steps, run in order on
-every batch (or every ``every``-th)::
+Several optimizers (GANs) take a custom ``step(ctx, batch) -> logs`` that calls
+``ctx.optimize(name, loss)`` for each::
 
-    Trainer(model, data, cfg, run_dir, optimizers={"disc": opt_d, "gen": opt_g},
-            step=PhasedStep([Phase(disc_loss, "disc"), Phase(gen_loss, "gen")]))
+    Trainer(model, data, cfg, run_dir, optimizers={"disc": opt_d, "gen": opt_g}, step=gan_step)
 
-and anything else is a custom ``step(ctx, batch) -> logs`` that calls ``ctx.optimize(name,
-loss)`` itself.
+Schedules of several stages (pre-training, phases) are :func:`facefactor.train.run_stages`.
 
 What the run directory gets: ``log.csv`` (a row per epoch: mean train logs ``train/*``,
 validation ``val/*``, learning rates ``lr/*``, throughput), ``steps.csv`` (a row every
@@ -45,7 +43,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Protocol, Sequence
+from typing import Any, Callable, Mapping, Protocol
 
 import numpy as np
 import torch
@@ -69,8 +67,6 @@ __all__ = [
     "make_scheduler",
     "StepInfo",
     "StepContext",
-    "Phase",
-    "PhasedStep",
     "TrainStep",
     "LossFn",
     "TrainResult",
@@ -293,47 +289,16 @@ class TrainStep(Protocol):
     def __call__(self, ctx: StepContext, batch: Batch) -> Mapping[str, Any]: ...
 
 
-@dataclass
-class Phase:
-    """One loss minimised by one optimizer.
+class _LossStep:
+    """The step of a ``loss_fn``: its loss minimised by the "main" optimizer, its logs as given."""
 
-    Attributes:
-        loss_fn: ``loss_fn(model, batch, info) -> (loss, logs)``.
-        optimizer: name of the optimizer it steps.
-        every: run on steps where ``step % every == 0`` (e.g. 5 for a critic trained 5x less).
-        name: prefix of its logs (``"<name>/loss"``); default none for a single phase, the
-            optimizer name otherwise.
-    """
-
-    loss_fn: LossFn
-    optimizer: str = "main"
-    every: int = 1
-    name: str | None = None
-
-
-class PhasedStep:
-    """Run phases in order on each batch, each computing its loss after the previous update."""
-
-    def __init__(self, phases: Sequence[Phase]):
-        if not phases:
-            raise ValueError("PhasedStep needs at least one Phase")
-        self.phases = list(phases)
-
-    def prefix(self, phase: Phase) -> str:
-        name = phase.name if phase.name is not None else (phase.optimizer if len(self.phases) > 1 else "")
-        return f"{name}/" if name else ""
+    def __init__(self, loss_fn: LossFn):
+        self.loss_fn = loss_fn
 
     def __call__(self, ctx: StepContext, batch: Batch) -> dict[str, Any]:
-        logs: dict[str, Any] = {}
-        for phase in self.phases:
-            if ctx.info.step % phase.every:
-                continue
-            loss, extra = phase.loss_fn(ctx.model, batch, ctx.info)
-            ctx.optimize(phase.optimizer, loss)
-            prefix = self.prefix(phase)
-            logs[f"{prefix}loss"] = loss.detach()
-            logs.update({f"{prefix}{k}": v for k, v in extra.items()})
-        return logs
+        loss, extra = self.loss_fn(ctx.model, batch, ctx.info)
+        ctx.optimize("main", loss)
+        return {"loss": loss.detach(), **extra}
 
 
 @dataclass
@@ -432,7 +397,7 @@ class Trainer:
         run_dir: the run directory (created if needed).
         loss_fn: ``loss_fn(model, batch, info) -> (loss, logs)``, minimised by the optimizer
             ``"main"``. Give exactly one of ``loss_fn`` and ``step``.
-        step: a :class:`TrainStep` (e.g. a :class:`PhasedStep`) for several optimizers.
+        step: a :class:`TrainStep` for several optimizers.
         optimizers: one optimizer (named ``"main"``) or a dict name -> optimizer.
         schedulers: None, one LR scheduler, or a dict name -> scheduler; stepped after every
             epoch (``ReduceLROnPlateau`` with the best metric's value).
@@ -463,7 +428,7 @@ class Trainer:
         self.train_data = train_data
         self.config = config
         self.run_dir = Path(run_dir)
-        self.step_fn: TrainStep = PhasedStep([Phase(loss_fn)]) if loss_fn is not None else step  # type: ignore[assignment]
+        self.step_fn: TrainStep = _LossStep(loss_fn) if loss_fn is not None else step  # type: ignore[assignment]
         self.optimizers = {"main": optimizers} if isinstance(optimizers, torch.optim.Optimizer) else dict(optimizers)
         if not self.optimizers:
             raise ValueError("the Trainer needs at least one optimizer")
@@ -476,14 +441,13 @@ class Trainer:
         self.val_data = val_data
         self.val_fn = val_fn
         if val_fn is None and val_data is not None:
-            if not isinstance(self.step_fn, PhasedStep):
+            if not isinstance(self.step_fn, _LossStep):
                 raise ValueError("a custom step needs a val_fn to validate")
-            first = self.step_fn.phases[0]
-            prefix = self.step_fn.prefix(first)
+            loss_of = self.step_fn.loss_fn
 
             def default_val(model: nn.Module, batch: Batch, info: StepInfo) -> dict[str, Any]:
-                loss, logs = first.loss_fn(model, batch, info)
-                return {f"{prefix}loss": loss, **{f"{prefix}{k}": v for k, v in logs.items()}}
+                loss, logs = loss_of(model, batch, info)
+                return {"loss": loss, **logs}
 
             self.val_fn = default_val
         self.best_metric = best_metric or ("val/loss" if val_data is not None else "train/loss")
