@@ -17,7 +17,8 @@ import facefactor.models.sae_cgan  # noqa: F401  (registers "sae-cgan")
 from facefactor.data import Store
 from facefactor.models import load_model
 from facefactor.models.base import Codes
-from facefactor.models.sae_cgan import SaeCgan, SaeCganConfig, discriminator_loss, generator_loss, sae_loss
+from facefactor.models.sae_cgan import SaeCgan, SaeCganConfig
+from facefactor.models.sae_cgan_losses import discriminator_loss, generator_loss, sae_loss
 
 TINY = Path(__file__).resolve().parents[2] / "configs" / "sae-cgan-tiny.yaml"
 

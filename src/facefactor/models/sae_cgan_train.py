@@ -1,0 +1,188 @@
+"""SAE-cGAN's training (Taherkhani et al., WACV 2023, §3.1, §4.2): the SAE, then the cGAN on its
+codes, each a stage of :func:`facefactor.train.run_stages`; the datasets and the GAN step."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from facefactor.models.sae_cgan_losses import discriminator_loss, generator_loss, sae_loss
+from facefactor.train import Stage, run_stages
+from facefactor.train.trainer import StepContext
+
+if TYPE_CHECKING:
+    from facefactor.models.sae_cgan import SaeCgan, SaeCganConfig
+
+__all__ = ["train_sae_cgan"]
+
+
+def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConfig, run_dir: Path) -> "SaeCgan":
+    """Train the SAE (``run_dir/sae``), then the cGAN on its codes of the training samples
+    (``run_dir/gan``), each with the shared Trainer; ``resume=true`` continues either stage.
+
+    Raises:
+        ValueError: no training samples; ``condition=au`` on a store without an "au" label.
+    """
+    from facefactor.models._checks import as_index_array
+
+    config.validate()
+    run_dir = Path(run_dir)
+    idx = np.sort(as_index_array(train_indices, len(store), "train_indices"))
+    if idx.size < 1:
+        raise ValueError("sae-cgan: no training samples")
+    samples = store.samples
+    identity = np.asarray(samples.identity).astype(str)[idx]
+    expression = np.asarray(samples.expression).astype(str)[idx]
+    id_names, id_class = np.unique(identity, return_inverse=True)
+    exp_names, exp_class = np.unique(expression, return_inverse=True)
+    au_columns: list[str] = []
+    au_aliases: dict[str, list[str]] = {}
+    au = np.zeros((idx.size, 0), dtype=np.float32)
+    if "au" in store.label_names:
+        au_columns = store.label_columns("au")
+        au_aliases = store.label_aliases("au")
+        au = np.asarray(store.labels("au")[idx], dtype=np.float32)
+    if config.condition == "au" and not au_columns:
+        raise ValueError(f"sae-cgan: condition=au but store {store.path} has no 'au' label "
+                         f"(it has: {store.label_names})")
+    mean_face = store.mean_face(idx)
+    sq = sum(float(((np.asarray(store.vertices[idx[s:s + 256]], dtype=np.float64) - mean_face) ** 2).sum())
+             for s in range(0, idx.size, 256))
+    rms = float(np.sqrt(sq / (idx.size * mean_face.size)))
+    model = cls.build(mean_face, store.faces, rms if rms > 0 else 1.0, id_names.tolist(), exp_names.tolist(),
+                      config, au_columns, au_aliases)
+    if au_columns:
+        table = np.zeros((len(exp_names), len(au_columns)), dtype=np.float64)
+        np.add.at(table, exp_class, au)
+        table /= np.bincount(exp_class, minlength=len(exp_names))[:, None]
+        model.au_class_mean.copy_(torch.from_numpy(table))
+        au64 = au.astype(np.float64)
+        sd = au64.std(0)
+        model.au_mean.copy_(torch.from_numpy(au64.mean(0)))
+        model.au_std.copy_(torch.from_numpy(np.where(sd > 1e-6, sd, 1.0)))
+
+    use_au = config.condition == "au"
+    data = _SaeDataset(store.torch_dataset(idx), id_class, exp_class, au if use_au else None)
+    weights = (config.recon_weight, config.id_weight, config.exp_weight)
+
+    def sae_step(m: SaeCgan, batch: dict[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
+        x = m.offsets(batch["vertices"])
+        zi, ze = m.id_encoder(x), m.exp_encoder(x)
+        target = m.standardize_au(batch["au"]) if use_au else batch["exp_class"]
+        loss, logs = sae_loss(m.decode_offsets(zi, ze), x, m.id_head(zi), batch["id_class"], m.exp_head(ze),
+                              target, weights)
+        with torch.no_grad():
+            logs["id_acc"] = (m.id_head(zi).argmax(1) == batch["id_class"]).float().mean()
+        return loss, logs
+
+    def gan_data() -> _CodeDataset:
+        # the codes of the training set, the neutral code and the GAN's standardisation
+        z_std = _fit_code_statistics(model, store, idx)
+        exp_target = torch.from_numpy(au) if use_au else torch.from_numpy(exp_class.astype(np.int64))
+        return _CodeDataset(z_std, torch.from_numpy(id_class.astype(np.int64)), exp_target,
+                            torch.from_numpy(exp_class.astype(np.int64)))
+
+    run_stages(model, config, run_dir, [
+        Stage("sae", data, (model.sae_parameters, config.optimizer), loss_fn=sae_step),
+        Stage("gan", gan_data, {"dis": (model.discriminator_parameters, config.dis_optimizer),
+                                "gen": (model.generator_parameters, config.gen_optimizer)},
+              step=_GanStep(config.gan_class_weight, config.au_weight),
+              config={"epochs": config.gan_epochs, "batch_size": config.gan_batch_size, "val_every": 0,
+                      "keep_best": False}),
+    ])
+    return model.cpu().eval()
+
+
+def _fit_code_statistics(model: SaeCgan, store: Any, idx: np.ndarray) -> Tensor:
+    """Set the model's neutral code, mean identity code and code standardisation from the codes of
+    the training samples ``idx``; returns their standardised codes (n, L_id + L_exp) on the CPU."""
+    samples = store.samples
+    model.eval()
+    device = next(model.parameters()).device
+    with torch.no_grad():
+        zi, ze = [], []
+        for s in range(0, idx.size, 256):
+            v = torch.as_tensor(np.asarray(store.vertices[idx[s:s + 256]]), dtype=torch.float32, device=device)
+            c = model.encode(v)
+            zi.append(c.identity)
+            ze.append(c.expression)
+        zi, ze = torch.cat(zi), torch.cat(ze)
+        neutral = torch.as_tensor(np.asarray(samples.is_neutral)[idx], dtype=torch.bool, device=device)
+        if bool(neutral.any()):
+            model.neutral_code.copy_(ze[neutral].mean(0))
+        else:
+            model.neutral_code.copy_(ze.mean(0))
+            model.config["neutral_from"] = "all"
+        model.mean_identity_code.copy_(zi.mean(0))
+        z = torch.cat([zi, ze], dim=1)
+        model.code_mean.copy_(z.mean(0))
+        model.code_std.copy_(z.std(0, unbiased=False).clamp_min(1e-6))
+        return model.standardize(zi, ze).cpu()
+
+
+class _SaeDataset(torch.utils.data.Dataset):
+    """Store items plus the training class of each sample ("id_class", "exp_class") and, for
+    ``condition=au``, its AU vector ("au")."""
+
+    def __init__(self, base: Any, id_class: np.ndarray, exp_class: np.ndarray, au: np.ndarray | None):
+        self.base, self.id_class, self.exp_class, self.au = base, id_class, exp_class, au
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, k: int) -> dict[str, Any]:
+        item = dict(self.base[k])
+        item["id_class"] = int(self.id_class[k])
+        item["exp_class"] = int(self.exp_class[k])
+        if self.au is not None:
+            item["au"] = torch.from_numpy(np.array(self.au[k], dtype=np.float32))
+        return item
+
+
+class _CodeDataset(torch.utils.data.Dataset):
+    """Standardised SAE codes with their identity class, expression target and expression class."""
+
+    def __init__(self, codes: Tensor, id_class: Tensor, exp_target: Tensor, exp_class: Tensor):
+        self.codes, self.id_class, self.exp_target, self.exp_class = codes, id_class, exp_target, exp_class
+
+    def __len__(self) -> int:
+        return int(self.codes.shape[0])
+
+    def __getitem__(self, k: int) -> dict[str, Tensor]:
+        return {"codes": self.codes[k], "id_class": self.id_class[k], "exp_target": self.exp_target[k],
+                "exp_class": self.exp_class[k]}
+
+
+class _GanStep:
+    """One cGAN step: the discriminator on the batch's real codes and fakes generated for the
+    same conditions, then the generators. AU targets arrive in the store's units; the losses get
+    them standardised, the generator standardises its c_exp input itself."""
+
+    def __init__(self, class_weight: float = 1.0, au_weight: float = 1.0):
+        self.class_weight, self.au_weight = float(class_weight), float(au_weight)
+
+    def __call__(self, ctx: StepContext, batch: dict[str, Tensor]) -> dict[str, Any]:
+        model: SaeCgan = ctx.model
+        real = batch["codes"]
+        idc, target = batch["id_class"], batch["exp_target"]
+        c_id = model.id_table[idc]
+        if model.condition == "au":
+            c_exp = target.to(real.dtype)
+            target = model.standardize_au(c_exp)
+        else:
+            c_exp = model.exp_condition(batch["exp_class"])
+        noise = torch.randn(real.shape[0], model.noise_dim, device=real.device, dtype=real.dtype)
+        fake = model.generate_std(noise, c_id, c_exp)
+        d_real, d_fake = model.discriminate(real), model.discriminate(fake.detach())
+        d_loss = discriminator_loss(d_real, d_fake, idc, target, self.class_weight, self.au_weight)
+        ctx.optimize("dis", d_loss)
+        g_loss = generator_loss(model.discriminate(fake), idc, target, self.class_weight, self.au_weight)
+        ctx.optimize("gen", g_loss)
+        with torch.no_grad():
+            acc = 0.5 * ((d_real[0] > 0).float().mean() + (d_fake[0] < 0).float().mean())
+            fake_id_acc = (d_fake[1].argmax(1) == idc).float().mean()
+        return {"loss": g_loss.detach(), "dis/loss": d_loss.detach(), "dis/acc": acc, "gen/fake_id_acc": fake_id_acc}
