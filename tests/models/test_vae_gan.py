@@ -15,14 +15,8 @@ import torch
 from facefactor.config import resolve_config
 from facefactor.data import Store, StoreWriter
 from facefactor.models import load_model
-from facefactor.models.vae_gan import (
-    PairDataset,
-    VaeGan,
-    VaeGanConfig,
-    VaeGanStep,
-    _expression_targets,
-    point_cloud_errors,
-)
+from facefactor.models.vae_gan import VaeGan, VaeGanConfig, point_cloud_errors
+from facefactor.models.vae_gan_train import PairDataset, VaeGanStep, _expression_targets
 from facefactor.models.vae_gan_losses import (
     discriminator_accuracy,
     discriminator_loss,

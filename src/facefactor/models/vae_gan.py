@@ -40,42 +40,25 @@ without correspondence (the encoder is permutation invariant and pools over any 
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
-from facefactor.models.vae_gan_losses import (
-    LOGVAR_RANGE,
-    LossWeights,
-    discriminator_accuracy,
-    discriminator_loss,
-    generator_adversarial_loss,
-    kl_divergence,
-    laplacian_loss,
-    mean_face_expression_targets,
-    neutral_code_loss,
-    reconstruction_loss,
-    smoothness_laplacian,
-)
+from facefactor.models.vae_gan_losses import LOGVAR_RANGE, LossWeights
 from facefactor.nn import MLP
 from facefactor.nn.pointnet import ACTIVATIONS, NORMS, PointNet
-from facefactor.train import Stage, holdout, restore_best, run_stages
-from facefactor.train.trainer import OptimizerConfig, StepContext, TrainConfig
+from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
 __all__ = [
     "VaeGanConfig",
     "VaeGan",
     "Posterior",
     "GeneratorOutput",
-    "VaeGanStep",
-    "DiscriminatorPretrainStep",
-    "PairDataset",
     "MLPDecoder",
     "point_cloud_errors",
     "EXP_TARGET_KEYS",
@@ -83,10 +66,6 @@ __all__ = [
 
 #: How samples are grouped for the mean-face expression targets without neutral ground truth.
 EXP_TARGET_KEYS = ("expression", "expression_intensity")
-
-
-#: VAE-GAN's random stream of the validation hold-out (facefactor.train.holdout).
-_HOLDOUT_STREAM = 0x6A9
 
 
 def _gu_optimizer() -> OptimizerConfig:
@@ -500,279 +479,13 @@ class VaeGan(FaceModel):
             ValueError: no training samples; ``neutral_gt`` with an identity that has no neutral
                 scan in the store; ``id_dis`` with fewer than two training identities.
         """
-        from facefactor.models._checks import as_index_array
-        from facefactor.nn.pool import FixedSparseMatrix
+        from facefactor.models.vae_gan_train import train_vae_gan
 
-        config.validate()
-        run_dir = Path(run_dir)
-        idx = as_index_array(train_indices, len(store), "train_indices")
-        if idx.size < 1:
-            raise ValueError("vae-gan: no training samples")
-        fit_idx, val_idx = holdout(idx, config.val_fraction, config.seed, _HOLDOUT_STREAM, "vae-gan")
-        n_val = val_idx.size
-
-        samples = store.samples
-        identity = np.asarray(samples.identity)
-        if config.id_dis and np.unique(identity[fit_idx]).size < 2:
-            raise ValueError("vae-gan: the identity discriminator (id_dis=true) needs at least two training "
-                             f"identities, got {np.unique(identity[fit_idx]).size}")
-        mean_face = store.mean_face(fit_idx)
-        model = cls.build(mean_face, store.faces, config)
-        targets = _expression_targets(store, fit_idx, config)
-        val_targets = _expression_targets(store, val_idx, config, like=(fit_idx, targets)) if n_val else None
-
-        def dataset(indices: np.ndarray, tg: dict[str, Any], same: bool, other: bool) -> PairDataset:
-            return PairDataset(store.path, indices, identity, tg, same=same, other=other)
-
-        stages = []
-        if config.id_dis:  # Gu §3.2: D_ID is pre-trained on real pairs before the joint training
-            stages.append(Stage("pretrain_dis", dataset(fit_idx, targets, True, True),
-                                {"dis": (model.discriminator.parameters, config.dis_optimizer)},
-                                step=DiscriminatorPretrainStep(),
-                                config={"epochs": config.dis_pretrain_epochs,
-                                        "batch_size": config.dis_pretrain_batch_size, "val_every": 0,
-                                        "keep_best": False}))
-        optimizers = {"gen": (model.generator_parameters, config.optimizer)}
-        if config.id_dis:
-            optimizers["dis"] = (model.discriminator.parameters, config.dis_optimizer)
-        lap = FixedSparseMatrix(smoothness_laplacian(store.faces, store.num_vertices), dtype=torch.float32)
-        step = VaeGanStep(config.loss_weights(), lap, id_dis=config.id_dis)
-        stages.append(Stage("", dataset(fit_idx, targets, config.id_dis, False), optimizers, step=step,
-                            trainer_kwargs={"val_data": dataset(val_idx, val_targets, False, False) if n_val else None,
-                                            "val_fn": step.validate if n_val else None,
-                                            "best_metric": "val/v2v_mm" if n_val else "train/gen/v2v_mm"}))
-        result = run_stages(model, config, run_dir, stages)[""]
-        restore_best(model, run_dir, result, bool(n_val) and config.keep_best)
-        return model.cpu().eval()
+        return train_vae_gan(cls, store, train_indices, config, run_dir)
 
 
 # -- expression targets and the pair dataset ------------------------------------------------------
-def _expression_targets(store: Any, indices: np.ndarray, config: VaeGanConfig,
-                        like: tuple[np.ndarray, dict[str, Any]] | None = None) -> dict[str, Any]:
-    """What :class:`PairDataset` needs to build each sample's expression target.
-
-    With ``neutral_gt``: ``{"neutral": (N,) store row of each sample's identity's neutral}``.
-    Without: ``{"table": (G, V, 3) mean-face expressions, "group": (N,) group of each sample
-    (-1 for samples outside ``indices``)}``; ``like`` = (training indices, their targets) makes
-    validation samples reuse the training table (a group unseen in training raises).
-    """
-    samples = store.samples
-    n = len(store)
-    if config.neutral_gt:
-        identity = np.asarray(samples.identity)
-        neutral = np.full(n, -1, dtype=np.int64)
-        for name in np.unique(identity[indices]):
-            row = store.neutral_index(str(name))
-            if row is None:
-                raise ValueError(f"vae-gan: neutral_gt=true but identity {str(name)!r} has no neutral scan in "
-                                 f"store {store.path} (train with neutral_gt=false)")
-            neutral[identity == name] = row
-        return {"neutral": neutral}
-    keys = _target_keys(samples, config.exp_target_key)
-    group = np.full(n, -1, dtype=np.int64)
-    if like is None:
-        table, g = mean_face_expression_targets(store.vertices, indices, keys[indices])
-        group[indices] = g
-        return {"table": table, "group": group, "keys": np.unique(keys[indices])}
-    fit_idx, fit = like
-    known = {k: i for i, k in enumerate(fit["keys"].tolist())}
-    for i in indices:
-        key = keys[i].item() if hasattr(keys[i], "item") else keys[i]
-        if key not in known:
-            raise ValueError(f"vae-gan: validation sample {int(i)} has expression group {key!r} not seen in training")
-        group[i] = known[key]
-    return {"table": fit["table"], "group": group, "keys": fit["keys"]}
-
-
-def _target_keys(samples: Any, key: str) -> np.ndarray:
-    expr = np.asarray(samples.expression).astype(str)
-    if key == "expression":
-        return expr
-    inten = np.asarray(samples.intensity, dtype=np.float64)
-    return np.array([f"{e}@{i:.6g}" for e, i in zip(expr, inten)])
-
-
-class PairDataset(torch.utils.data.Dataset):
-    """Training samples of the VAE-GAN with their expression targets and discriminator partners.
-
-    Item ``k`` (store row ``i = indices[k]``) is a dict of float32 tensors in mm:
-    ``"vertices"`` (V, 3), ``"exp_target"`` (V, 3) (``X - X_neutral`` or the mean-face
-    expression), and, when asked, ``"same"`` (V, 3) a uniformly drawn sample of the same identity
-    among ``indices`` (possibly ``i`` itself: Gu allows j1 = j2) and ``"other"`` (V, 3) one of
-    another identity; plus ``"index"`` and ``"identity"`` (int). Partners are drawn with torch's
-    global generator (seeded and checkpointed by the Trainer; per worker by its init function).
-
-    Args:
-        store_path: the store directory (its ``vertices.npy`` is memory-mapped on first use, in
-            each process).
-        indices: (n,) store rows of the samples.
-        identity: (N,) identity of every store row.
-        targets: from :func:`_expression_targets`.
-        same, other: include the partners.
-    """
-
-    def __init__(self, store_path: Any, indices: np.ndarray, identity: np.ndarray, targets: dict[str, Any],
-                 same: bool = True, other: bool = True):
-        self.path = Path(store_path)
-        self.indices = np.asarray(indices, dtype=np.int64)
-        names, ids = np.unique(np.asarray(identity)[self.indices], return_inverse=True)
-        self.ids = ids.astype(np.int64).ravel()
-        self.order = np.argsort(self.ids, kind="stable")  # positions grouped by identity
-        counts = np.bincount(self.ids, minlength=len(names))
-        self.starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-        self.counts = counts.astype(np.int64)
-        self.targets = targets
-        self.same, self.other = bool(same), bool(other)
-        if self.other and len(names) < 2 and len(self.indices):
-            raise ValueError("PairDataset: pairs of different identities need at least two identities")
-        self._vertices: np.ndarray | None = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_vertices"] = None
-        return state
-
-    def _memmap(self) -> np.ndarray:
-        if self._vertices is None:
-            self._vertices = np.load(self.path / "vertices.npy", mmap_mode="r")
-        return self._vertices
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def _row(self, i: int) -> np.ndarray:
-        return np.array(self._memmap()[i], dtype=np.float32)
-
-    def __getitem__(self, k: int) -> dict[str, Any]:
-        i = int(self.indices[k])
-        x = self._row(i)
-        if "neutral" in self.targets:
-            target = x - self._row(int(self.targets["neutral"][i]))
-        else:
-            target = self.targets["table"][int(self.targets["group"][i])]
-        item: dict[str, Any] = {"vertices": torch.from_numpy(x), "exp_target": torch.from_numpy(np.array(target)),
-                                "index": i, "identity": int(self.ids[k])}
-        g = int(self.ids[k])
-        if self.same:
-            pos = self.order[self.starts[g] + int(torch.randint(int(self.counts[g]), ()))]
-            item["same"] = torch.from_numpy(self._row(int(self.indices[pos])))
-        if self.other:
-            r = int(torch.randint(len(self.indices) - int(self.counts[g]), ()))
-            r = r + int(self.counts[g]) if r >= self.starts[g] else r
-            item["other"] = torch.from_numpy(self._row(int(self.indices[self.order[r]])))
-        return item
-
-
 # -- training steps --------------------------------------------------------------------------------
-@contextlib.contextmanager
-def _eval_mode(module: nn.Module) -> Iterator[None]:
-    """Run ``module`` in eval mode (batch norm on running statistics, none updated), then restore."""
-    was = module.training
-    module.eval()
-    try:
-        yield
-    finally:
-        module.train(was)
-
-
-class DiscriminatorPretrainStep:
-    """D_ID pretraining (§3.2.2): real (same identity, input) vs fake (other identity, input), 1:1."""
-
-    def __call__(self, ctx: StepContext, batch: dict[str, Any]) -> dict[str, Any]:
-        model: VaeGan = ctx.model
-        x = model.normalize(batch["vertices"])
-        b = x.shape[0]
-        pairs = torch.cat([model.normalize(batch["same"]), model.normalize(batch["other"])])
-        logits = model.discriminate_normalized(pairs, torch.cat([x, x]))  # one batch: shared norm statistics
-        real, fake = logits[:b], logits[b:]
-        loss = discriminator_loss(real, fake)
-        ctx.optimize("dis", loss)
-        return {"loss": loss.detach(), **{f"dis/{k}": v for k, v in discriminator_accuracy(real, fake).items()}}
-
-
-class VaeGanStep:
-    """One joint step: update D_ID on (real, fake) pairs, then the generator on eq. 3.5.
-
-    One generator forward per batch serves both updates: D_ID sees the predicted identities
-    detached; the generator's adversarial term is computed with D_ID after its update. With
-    batch norm, D_ID's update sees real and fake pairs in one batch (so one set of statistics
-    serves both), while the generator's adversarial term and the re-encoding of X_hat_id for
-    L_neu run the discriminator and the encoder in eval mode (running statistics, not updated),
-    so neither a batch of only fakes nor of only predicted shapes sets the normalisation.
-
-    Args:
-        weights: the loss weights.
-        laplacian: the (V, V) smoothing operator as a FixedSparseMatrix (moved with the batch).
-        id_dis: train with D_ID (``weights.lambda3`` is then the adversarial weight).
-    """
-
-    def __init__(self, weights: LossWeights, laplacian: Any, id_dis: bool = True):
-        self.weights = weights
-        self.laplacian = laplacian
-        self.id_dis = bool(id_dis)
-
-    def generator_terms(self, model: VaeGan, x: Tensor, target: Tensor, sample: bool = True
-                        ) -> tuple[GeneratorOutput, dict[str, Tensor]]:
-        """The generator's pass on normalised faces and its non-adversarial loss terms."""
-        w = self.weights
-        out = model.generate(x, sample=sample)
-        recon, full, exp = reconstruction_loss(out.face, x, out.deformation, target, w.alpha1, w.alpha2)
-        kl = kl_divergence(out.posterior.mu_id, out.posterior.logvar_id) + \
-            kl_divergence(out.posterior.mu_exp, out.posterior.logvar_exp)
-        terms = {"recon": recon, "full": full, "exp": exp, "kl": kl}
-        if w.lambda4 > 0:
-            with _eval_mode(model.encoder):  # batch norm: running statistics, not the predicted shapes'
-                mu_hat = model.encode_normalized(out.identity).mu_id
-            terms["neu"] = neutral_code_loss(out.posterior.mu_id, mu_hat)
-        if w.lambda5 > 0:
-            self.laplacian.to(x.device)
-            terms["lap"] = laplacian_loss(self.laplacian, out.identity)
-        return out, terms
-
-    def total(self, terms: dict[str, Tensor]) -> Tensor:
-        w = self.weights
-        total = w.lambda1 * terms["recon"] + w.lambda2 * terms["kl"]
-        for name, weight in (("adv", w.lambda3), ("neu", w.lambda4), ("lap", w.lambda5)):
-            if name in terms:
-                total = total + weight * terms[name]
-        return total
-
-    def __call__(self, ctx: StepContext, batch: dict[str, Any]) -> dict[str, Any]:
-        model: VaeGan = ctx.model
-        x = model.normalize(batch["vertices"])
-        target = batch["exp_target"] / model.scale.to(x.dtype)
-        out, terms = self.generator_terms(model, x, target)
-        logs: dict[str, Any] = {}
-        if self.id_dis:
-            b = x.shape[0]
-            pairs = torch.cat([model.normalize(batch["same"]), out.identity.detach()])
-            logits = model.discriminate_normalized(pairs, torch.cat([x, x]))  # real and fake in one batch
-            real, fake = logits[:b], logits[b:]
-            d_loss = discriminator_loss(real, fake)
-            ctx.optimize("dis", d_loss)
-            logs["dis/loss"] = d_loss.detach()
-            logs.update({f"dis/{k}": v for k, v in discriminator_accuracy(real, fake).items()})
-            with _eval_mode(model.discriminator):
-                terms["adv"] = generator_adversarial_loss(model.discriminate_normalized(out.identity, x))
-        loss = self.total(terms)
-        ctx.optimize("gen", loss)
-        with torch.no_grad():
-            v2v = ((out.face - x) * model.scale.to(x.dtype)).norm(dim=-1).mean()
-        logs["loss"] = loss.detach()
-        logs.update({f"gen/{k}": v.detach() for k, v in terms.items()})
-        logs["gen/v2v_mm"] = v2v
-        return logs
-
-    @torch.no_grad()
-    def validate(self, model: VaeGan, batch: dict[str, Any], info: Any) -> dict[str, Any]:
-        """Validation logs (posterior means, no adversarial term): loss, v2v_mm, terms."""
-        x = model.normalize(batch["vertices"])
-        target = batch["exp_target"] / model.scale.to(x.dtype)
-        out, terms = self.generator_terms(model, x, target, sample=False)
-        v2v = ((out.face - x) * model.scale.to(x.dtype)).norm(dim=-1).mean()
-        return {"loss": self.total(terms), "v2v_mm": v2v, **terms}
-
-
 # -- raw point clouds -------------------------------------------------------------------------------
 @torch.no_grad()
 def point_cloud_errors(model: VaeGan, verts: Any, num_points: int, seed: Any = 0, batch_size: int = 32
