@@ -19,7 +19,8 @@ from facefactor.models.dr_augment import (
     polar_to_cartesian,
     polar_weights,
 )
-from facefactor.models.dr_vae import DRVAE, DRVAEConfig, feature_normalization, prepare_training_data
+from facefactor.models.dr_vae import DRVAE, DRVAEConfig
+from facefactor.models.dr_vae_train import feature_normalization, prepare_training_data
 from facefactor.models.dr_vae_losses import (
     LossWeights,
     disentangling_loss,
