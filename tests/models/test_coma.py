@@ -20,7 +20,9 @@ import facefactor.models.coma  # noqa: F401  (registers "coma" if the package do
 from facefactor.cli.main import main
 from facefactor.config import resolve_config
 from facefactor.models import CapabilityError, Codes, load_model
-from facefactor.models.coma import Coma, ComaConfig, coma_loss, normalization_stats
+from facefactor.models.coma import Coma, ComaConfig
+from facefactor.models.coma_losses import coma_loss
+from facefactor.models.coma_train import normalization_stats
 
 REPO = Path(__file__).resolve().parents[2]
 TINY = REPO / "configs" / "coma-tiny.yaml"

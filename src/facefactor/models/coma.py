@@ -44,14 +44,12 @@ from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models._checks import check_vertex_batch
-from facefactor.nn import ChebConv, FixedSparseMatrix
+from facefactor.nn import ChebConv, FixedSparseMatrix, denormalize, normalize
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
-__all__ = ["ComaConfig", "Coma", "coma_loss", "normalization_stats"]
+__all__ = ["ComaConfig", "Coma"]
 
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU}
-#: CoMA's random stream of the validation hold-out (facefactor.train.holdout).
-_HOLDOUT_STREAM = 0xC0FA
 _LOSSES = ("l1", "l2")
 
 
@@ -105,31 +103,6 @@ class ComaConfig(TrainConfig):
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"config val_fraction: expected a value in [0, 1), got {self.val_fraction}")
         self.optimizer.validate()
-
-
-def normalization_stats(vertices: Any, indices: Any, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
-    """Per-vertex mean and standard deviation over samples, read in chunks (memmap friendly).
-
-    Args:
-        vertices: (N, V, 3) float array (e.g. a store's memory-mapped vertices).
-        indices: (n,) sample indices, n >= 1.
-        chunk: samples read at once.
-
-    Returns:
-        ``(mean, std)``: (V, 3) float64 each; ``std`` is the population standard deviation.
-    """
-    idx = np.asarray(indices, dtype=np.int64)
-    if idx.size == 0:
-        raise ValueError("normalization_stats: no samples")
-    total = np.zeros(vertices.shape[1:], dtype=np.float64)
-    for start in range(0, idx.size, chunk):
-        total += np.asarray(vertices[np.sort(idx[start:start + chunk])], dtype=np.float64).sum(0)
-    mean = total / idx.size
-    sq = np.zeros_like(total)
-    for start in range(0, idx.size, chunk):
-        block = np.asarray(vertices[np.sort(idx[start:start + chunk])], dtype=np.float64) - mean
-        sq += (block * block).sum(0)
-    return mean, np.sqrt(sq / idx.size)
 
 
 @register_model("coma")
@@ -233,11 +206,11 @@ class Coma(FaceModel):
     # -- the autoencoder ------------------------------------------------------------------------
     def normalize(self, verts: Tensor) -> Tensor:
         """``(verts - mean) / std``. verts: (B, V, 3) -> (B, V, 3)."""
-        return (verts - self.mean.to(verts.dtype)) / self.std.to(verts.dtype)
+        return normalize(verts, self.mean, self.std)
 
     def denormalize(self, x: Tensor) -> Tensor:
         """Inverse of :meth:`normalize`."""
-        return x * self.std.to(x.dtype) + self.mean.to(x.dtype)
+        return denormalize(x, self.mean, self.std)
 
     def encode_normalized(self, x: Tensor) -> Tensor:
         """Latent (B, L) of normalised vertices x (B, V, 3)."""
@@ -281,46 +254,6 @@ class Coma(FaceModel):
         continues a killed run. With ``val_fraction > 0`` the best model on the held-out samples
         is returned, else the last one.
         """
-        from facefactor.models._checks import as_index_array
-        from facefactor.train import Stage, holdout, restore_best, run_stages, seed_everything
+        from facefactor.models.coma_train import train_coma
 
-        config.validate()
-        seed_everything(config.seed)  # the initial weights are a function of the seed alone
-        idx = as_index_array(train_indices, len(store), "train_indices")
-        if idx.size < 1:
-            raise ValueError("coma: no training samples")
-        fit_idx, val_idx = holdout(idx, config.val_fraction, config.seed, _HOLDOUT_STREAM, "coma")
-        mean, std = normalization_stats(store.vertices, fit_idx)
-        model = cls.build(mean, store.faces, config, mean=mean, std=std)
-        loss_kind = config.loss
-
-        def loss_fn(m: "Coma", batch: dict[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
-            return coma_loss(m, batch["vertices"], loss_kind)
-
-        has_val = val_idx.size > 0
-        stage = Stage("", store.torch_dataset(fit_idx), (model.parameters, config.optimizer), loss_fn=loss_fn,
-                      trainer_kwargs={"val_data": store.torch_dataset(val_idx) if has_val else None})
-        result = run_stages(model, config, run_dir, [stage])[""]
-        restore_best(model, run_dir, result, has_val and config.keep_best)
-        return model.cpu().eval()
-
-
-def coma_loss(model: Coma, verts: Tensor, kind: str = "l1") -> tuple[Tensor, dict[str, Tensor]]:
-    """CoMA's training loss on a batch and the mean vertex distance in mm.
-
-    Args:
-        model: the autoencoder.
-        verts: (B, V, 3) float faces, mm.
-        kind: ``"l1"`` (mean absolute error) or ``"l2"`` (mean squared error) of the normalised
-            coordinates.
-
-    Returns:
-        ``(loss, {"v2v_mm": mean Euclidean vertex error in mm})``; both means over the batch.
-    """
-    x = model.normalize(verts)
-    pred = model.decode_normalized(model.encode_normalized(x))
-    diff = pred - x
-    loss = diff.abs().mean() if kind == "l1" else diff.square().mean()
-    with torch.no_grad():
-        v2v = (diff * model.std.to(diff.dtype)).norm(dim=-1).mean()
-    return loss, {"v2v_mm": v2v}
+        return train_coma(cls, store, train_indices, config, run_dir)

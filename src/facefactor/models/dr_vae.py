@@ -86,7 +86,7 @@ from torch import Tensor, nn
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models.dr_vae_losses import PHASES, LossWeights
 from facefactor.models._checks import check_code, check_vertex_batch, standard_normal
-from facefactor.nn import ChebConv
+from facefactor.nn import ChebConv, denormalize, normalize
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
 if TYPE_CHECKING:
@@ -495,11 +495,11 @@ class DRVAE(FaceModel):
 
     def normalize(self, raw: Tensor) -> Tensor:
         """``(raw - feat_center) / feat_scale``: (B, V, C) -> (B, V, C), dtype of ``raw``."""
-        return (raw - self.feat_center.to(raw.dtype)) / self.feat_scale.to(raw.dtype)
+        return normalize(raw, self.feat_center, self.feat_scale)
 
     def denormalize(self, x: Tensor) -> Tensor:
         """Inverse of :meth:`normalize`."""
-        return x * self.feat_scale.to(x.dtype) + self.feat_center.to(x.dtype)
+        return denormalize(x, self.feat_center, self.feat_scale)
 
     def features(self, verts: Tensor) -> Tensor:
         """Normalised network input (B, V, C) of faces (B, V, 3), in the parameters' dtype.

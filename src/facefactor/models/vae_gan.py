@@ -50,7 +50,7 @@ from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models.vae_gan_losses import LOGVAR_RANGE, LossWeights
-from facefactor.nn import MLP
+from facefactor.nn import MLP, denormalize, normalize
 from facefactor.nn.pointnet import ACTIVATIONS, NORMS, PointNet
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
@@ -321,11 +321,11 @@ class VaeGan(FaceModel):
     # -- normalised maths -------------------------------------------------------------------------
     def normalize(self, x: Tensor) -> Tensor:
         """``(x - center) / scale`` for points or vertices (..., 3) in mm."""
-        return (x - self.center.to(x.dtype)) / self.scale.to(x.dtype)
+        return normalize(x, self.center, self.scale)
 
     def denormalize(self, x: Tensor) -> Tensor:
         """Inverse of :meth:`normalize`."""
-        return x * self.scale.to(x.dtype) + self.center.to(x.dtype)
+        return denormalize(x, self.center, self.scale)
 
     def encode_normalized(self, points: Tensor) -> Posterior:
         """Posteriors of normalised point sets (B, P, 3), P any (V for registered faces)."""

@@ -2,7 +2,9 @@
 
 from facefactor.nn.cheb_conv import ChebConv, chebyshev_basis
 from facefactor.nn.mlp import MLP
+from facefactor.nn.normalize import denormalize, normalize
 from facefactor.nn.pointnet import PointNet
 from facefactor.nn.pool import FixedSparseMatrix, as_coo_arrays, sparse_mm
 
-__all__ = ["ChebConv", "FixedSparseMatrix", "MLP", "PointNet", "as_coo_arrays", "chebyshev_basis", "sparse_mm"]
+__all__ = ["ChebConv", "FixedSparseMatrix", "MLP", "PointNet", "as_coo_arrays", "chebyshev_basis", "denormalize", "normalize",
+           "sparse_mm"]

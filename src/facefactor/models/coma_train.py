@@ -1,0 +1,75 @@
+"""CoMA training (Ranjan et al. 2018, §4): the per-vertex normalisation statistics of the training
+meshes, an optional validation hold-out and one :class:`facefactor.train.Trainer` stage."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from torch import Tensor
+
+from facefactor.models.coma_losses import coma_loss
+
+if TYPE_CHECKING:
+    from facefactor.models.coma import Coma, ComaConfig
+
+__all__ = ["normalization_stats", "train_coma"]
+
+#: CoMA's random stream of the validation hold-out (facefactor.train.holdout).
+_HOLDOUT_STREAM = 0xC0FA
+
+def train_coma(cls: Any, store: Any, train_indices: Any, config: ComaConfig, run_dir: Path) -> "Coma":
+    """Train on the store's samples ``train_indices`` with the shared :class:`Trainer`.
+
+    ``run_dir`` receives ``log.csv``, ``steps.csv`` and ``checkpoints/``; ``resume=true``
+    continues a killed run. With ``val_fraction > 0`` the best model on the held-out samples
+    is returned, else the last one.
+    """
+    from facefactor.models._checks import as_index_array
+    from facefactor.train import Stage, holdout, restore_best, run_stages, seed_everything
+
+    config.validate()
+    seed_everything(config.seed)  # the initial weights are a function of the seed alone
+    idx = as_index_array(train_indices, len(store), "train_indices")
+    if idx.size < 1:
+        raise ValueError("coma: no training samples")
+    fit_idx, val_idx = holdout(idx, config.val_fraction, config.seed, _HOLDOUT_STREAM, "coma")
+    mean, std = normalization_stats(store.vertices, fit_idx)
+    model = cls.build(mean, store.faces, config, mean=mean, std=std)
+    loss_kind = config.loss
+
+    def loss_fn(m: "Coma", batch: dict[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
+        return coma_loss(m, batch["vertices"], loss_kind)
+
+    has_val = val_idx.size > 0
+    stage = Stage("", store.torch_dataset(fit_idx), (model.parameters, config.optimizer), loss_fn=loss_fn,
+                  trainer_kwargs={"val_data": store.torch_dataset(val_idx) if has_val else None})
+    result = run_stages(model, config, run_dir, [stage])[""]
+    restore_best(model, run_dir, result, has_val and config.keep_best)
+    return model.cpu().eval()
+
+
+def normalization_stats(vertices: Any, indices: Any, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """Per-vertex mean and standard deviation over samples, read in chunks (memmap friendly).
+
+    Args:
+        vertices: (N, V, 3) float array (e.g. a store's memory-mapped vertices).
+        indices: (n,) sample indices, n >= 1.
+        chunk: samples read at once.
+
+    Returns:
+        ``(mean, std)``: (V, 3) float64 each; ``std`` is the population standard deviation.
+    """
+    idx = np.asarray(indices, dtype=np.int64)
+    if idx.size == 0:
+        raise ValueError("normalization_stats: no samples")
+    total = np.zeros(vertices.shape[1:], dtype=np.float64)
+    for start in range(0, idx.size, chunk):
+        total += np.asarray(vertices[np.sort(idx[start:start + chunk])], dtype=np.float64).sum(0)
+    mean = total / idx.size
+    sq = np.zeros_like(total)
+    for start in range(0, idx.size, chunk):
+        block = np.asarray(vertices[np.sort(idx[start:start + chunk])], dtype=np.float64) - mean
+        sq += (block * block).sum(0)
+    return mean, np.sqrt(sq / idx.size)
