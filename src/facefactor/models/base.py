@@ -24,6 +24,8 @@ import torch
 from torch import Tensor, nn
 
 from facefactor._atomic import atomic_path
+from facefactor._jsonfile import read_json
+from facefactor.nn.normalize import denormalize, normalize
 
 __all__ = [
     "Codes",
@@ -171,10 +173,25 @@ class FaceModel(nn.Module):
     name: ClassVar[str] = "base"
     ALL_CAPABILITIES: ClassVar[frozenset[str]] = frozenset({"reconstruct", "disentangle", "sample", "parts"})
     capabilities: ClassVar[frozenset[str]] = frozenset({"reconstruct"})
+    #: Names of the (center, scale) buffers of a model that works on normalised inputs
+    #: (``normalize`` / ``denormalize``); None for one that does not.
+    normalization: ClassVar[tuple[str, str] | None] = None
 
     def __init__(self, config: dict[str, Any]):
         super().__init__()
         self.config = dict(config)
+
+    def normalize(self, x: Tensor) -> Tensor:
+        """``(x - center) / scale`` with the buffers named by ``normalization`` (dtype of ``x``)."""
+        if self.normalization is None:
+            raise CapabilityError(f"model {self.name!r} has no input normalisation")
+        return normalize(x, getattr(self, self.normalization[0]), getattr(self, self.normalization[1]))
+
+    def denormalize(self, x: Tensor) -> Tensor:
+        """Inverse of :meth:`normalize`."""
+        if self.normalization is None:
+            raise CapabilityError(f"model {self.name!r} has no input normalisation")
+        return denormalize(x, getattr(self, self.normalization[0]), getattr(self, self.normalization[1]))
 
     # -- the interface -------------------------------------------------------------------------
     def encode(self, verts: Tensor) -> Codes:
@@ -265,10 +282,7 @@ def load_model(directory: str | os.PathLike, map_location: str = "cpu") -> FaceM
     meta_path = directory / "model.json"
     if not meta_path.is_file():
         raise FileNotFoundError(f"{directory}: no model.json (not a saved facefactor model)")
-    try:
-        doc = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{meta_path}: not valid JSON ({err})") from None
+    doc = read_json(meta_path)
     if doc.get("format_version") != MODEL_FORMAT_VERSION:
         raise ValueError(f"{meta_path}: format_version {doc.get('format_version')!r}, "
                          f"expected {MODEL_FORMAT_VERSION}")

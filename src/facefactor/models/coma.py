@@ -44,7 +44,7 @@ from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models._checks import check_vertex_batch
-from facefactor.nn import ChebConv, FixedSparseMatrix, denormalize, normalize
+from facefactor.nn import ChebConv, FixedSparseMatrix
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
 __all__ = ["ComaConfig", "Coma"]
@@ -119,6 +119,7 @@ class Coma(FaceModel):
 
     capabilities = frozenset({"reconstruct"})
     Config = ComaConfig
+    normalization = ("mean", "std")  # per vertex coordinate: (B, V, 3) -> (B, V, 3)
 
     def __init__(self, config: dict[str, Any], matrices: dict[str, list[Any]] | None = None):
         super().__init__(config)
@@ -204,14 +205,6 @@ class Coma(FaceModel):
         return model
 
     # -- the autoencoder ------------------------------------------------------------------------
-    def normalize(self, verts: Tensor) -> Tensor:
-        """``(verts - mean) / std``. verts: (B, V, 3) -> (B, V, 3)."""
-        return normalize(verts, self.mean, self.std)
-
-    def denormalize(self, x: Tensor) -> Tensor:
-        """Inverse of :meth:`normalize`."""
-        return denormalize(x, self.mean, self.std)
-
     def encode_normalized(self, x: Tensor) -> Tensor:
         """Latent (B, L) of normalised vertices x (B, V, 3)."""
         for conv, down in zip(self.enc_convs, self.downs):

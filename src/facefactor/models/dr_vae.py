@@ -86,7 +86,7 @@ from torch import Tensor, nn
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models.dr_vae_losses import PHASES, LossWeights
 from facefactor.models._checks import check_code, check_vertex_batch, standard_normal
-from facefactor.nn import ChebConv, denormalize, normalize
+from facefactor.nn import ChebConv
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
 if TYPE_CHECKING:
@@ -372,6 +372,7 @@ class DRVAE(FaceModel):
 
     capabilities = frozenset({"reconstruct", "disentangle", "sample"})
     Config = DRVAEConfig
+    normalization = ("feat_center", "feat_scale")  # features (B, V, C) -> (B, V, C)
 
     def __init__(self, config: dict[str, Any], laplacian: Any = None):
         super().__init__(config)
@@ -492,14 +493,6 @@ class DRVAE(FaceModel):
     @property
     def is_dr(self) -> bool:
         return self.config["representation"] == "dr"
-
-    def normalize(self, raw: Tensor) -> Tensor:
-        """``(raw - feat_center) / feat_scale``: (B, V, C) -> (B, V, C), dtype of ``raw``."""
-        return normalize(raw, self.feat_center, self.feat_scale)
-
-    def denormalize(self, x: Tensor) -> Tensor:
-        """Inverse of :meth:`normalize`."""
-        return denormalize(x, self.feat_center, self.feat_scale)
 
     def features(self, verts: Tensor) -> Tensor:
         """Normalised network input (B, V, C) of faces (B, V, 3), in the parameters' dtype.

@@ -50,7 +50,7 @@ from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models.vae_gan_losses import LOGVAR_RANGE, LossWeights
-from facefactor.nn import MLP, denormalize, normalize
+from facefactor.nn import MLP
 from facefactor.nn.pointnet import ACTIVATIONS, NORMS, PointNet
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
@@ -250,6 +250,7 @@ class VaeGan(FaceModel):
 
     capabilities = frozenset({"reconstruct", "disentangle", "sample"})
     Config = VaeGanConfig
+    normalization = ("center", "scale")  # points or vertices (..., 3) in mm
 
     def __init__(self, config: dict[str, Any]):
         super().__init__(config)
@@ -319,14 +320,6 @@ class VaeGan(FaceModel):
         return model
 
     # -- normalised maths -------------------------------------------------------------------------
-    def normalize(self, x: Tensor) -> Tensor:
-        """``(x - center) / scale`` for points or vertices (..., 3) in mm."""
-        return normalize(x, self.center, self.scale)
-
-    def denormalize(self, x: Tensor) -> Tensor:
-        """Inverse of :meth:`normalize`."""
-        return denormalize(x, self.center, self.scale)
-
     def encode_normalized(self, points: Tensor) -> Posterior:
         """Posteriors of normalised point sets (B, P, 3), P any (V for registered faces)."""
         out = self.encoder(points)

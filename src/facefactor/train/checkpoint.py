@@ -36,6 +36,7 @@ import torch
 from torch import Tensor, nn
 
 from facefactor._atomic import atomic_path
+from facefactor._jsonfile import read_json
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -220,10 +221,7 @@ def load_checkpoint(stem: str | os.PathLike, map_location: str | torch.device = 
     for path in (weights, meta):
         if not path.is_file():
             raise FileNotFoundError(f"checkpoint file {path} not found")
-    try:
-        doc = json.loads(meta.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{meta}: not valid JSON ({err})") from None
+    doc = read_json(meta)
     if not isinstance(doc, dict) or doc.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{meta}: not a {CHECKPOINT_FORMAT} checkpoint")
     with safe_open(str(weights), framework="pt") as fh:
