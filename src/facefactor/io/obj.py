@@ -43,15 +43,11 @@ _FACE_REF = re.compile(rb"[+-]?\d+(/([+-]?\d+)?(/([+-]?\d+)?)?)?")
 def read_obj(path: str | os.PathLike, *, max_bytes: int | None = DEFAULT_MAX_BYTES) -> Mesh:
     """Read an OBJ file's vertices (in file order) and faces (fan-triangulated).
 
-    Args:
-        path: the .obj file.
-        max_bytes: size cap in bytes (None: none); see ``facefactor.io.read_mesh``.
-
-    Returns:
-        Mesh with vertices (V, 3) float64 and faces (F, 3) int64, 0-based.
+    ``path`` is the .obj file, ``max_bytes`` the size cap of :func:`facefactor.io.read_mesh`; returns a
+    mesh with vertices (V, 3) float64 and faces (F, 3) int64, 0-based.
 
     Raises:
-        FileNotFoundError: if ``path`` does not exist.
+        FileNotFoundError: ``path`` does not exist.
         MeshFormatError: naming the file and line, for binary data, an unknown statement, a
             non-numeric or non-finite coordinate, a ``v`` line with fewer than 3 values, a face
             with fewer than 3 vertices, a bad vertex reference, index 0, an index out of range,

@@ -26,15 +26,11 @@ _KEYWORD = re.compile(rb"(ST)?C?N?OFF")
 def read_off(path: str | os.PathLike, *, max_bytes: int | None = DEFAULT_MAX_BYTES) -> Mesh:
     """Read an ASCII OFF file: vertices in file order, polygons fan-triangulated.
 
-    Args:
-        path: the .off file.
-        max_bytes: size cap in bytes (None: none); see ``facefactor.io.read_mesh``.
-
-    Returns:
-        Mesh with vertices (V, 3) float64 and faces (F, 3) int64.
+    ``path`` is the .off file, ``max_bytes`` the size cap of :func:`facefactor.io.read_mesh`; returns a
+    mesh with vertices (V, 3) float64 and faces (F, 3) int64.
 
     Raises:
-        FileNotFoundError: if ``path`` does not exist.
+        FileNotFoundError: ``path`` does not exist.
         MeshFormatError: naming the file and line, for a missing keyword or counts line, binary
             data, fewer lines than the counts say (truncated) or more, non-numeric or
             non-finite values, faces with fewer than 3 vertices, indices out of range, an empty

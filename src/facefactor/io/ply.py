@@ -63,15 +63,11 @@ class _Element:
 def read_ply(path: str | os.PathLike, *, max_bytes: int | None = DEFAULT_MAX_BYTES) -> Mesh:
     """Read a PLY file (ASCII or binary, either byte order): vertices in file order, triangles.
 
-    Args:
-        path: the .ply file.
-        max_bytes: size cap in bytes (None: none); see ``facefactor.io.read_mesh``.
-
-    Returns:
-        Mesh with vertices (V, 3) float64 and faces (F, 3) int64.
+    ``path`` is the .ply file, ``max_bytes`` the size cap of :func:`facefactor.io.read_mesh`; returns a
+    mesh with vertices (V, 3) float64 and faces (F, 3) int64.
 
     Raises:
-        FileNotFoundError: if ``path`` does not exist.
+        FileNotFoundError: ``path`` does not exist.
         MeshFormatError: naming the file (and the line, for the header and ASCII bodies) for a
             missing or malformed header, a body shorter or longer than the header's counts say,
             non-numeric or non-finite values, faces with fewer than 3 vertices, indices out of

@@ -39,16 +39,11 @@ _TRANSFORM_IDENTITY = {b"translation": (3, (0.0, 0.0, 0.0)), b"scale": (3, (1.0,
 def read_wrl(path: str | os.PathLike, *, max_bytes: int | None = DEFAULT_MAX_BYTES) -> Mesh:
     """Read the IndexedFaceSets of a VRML 2.0 file into one mesh (vertices in file order).
 
-    Args:
-        path: the .wrl file.
-        max_bytes: size cap in bytes (None: none); see ``facefactor.io.read_mesh``.
-
-    Returns:
-        Mesh with vertices (V, 3) float64 (all IndexedFaceSets' points, concatenated) and faces
-        (F, 3) int64.
+    ``path`` is the .wrl file, ``max_bytes`` the size cap of :func:`facefactor.io.read_mesh`; returns a
+    mesh with vertices (V, 3) float64 (all IndexedFaceSets' points, concatenated) and faces (F, 3) int64.
 
     Raises:
-        FileNotFoundError: if ``path`` does not exist.
+        FileNotFoundError: ``path`` does not exist.
         MeshFormatError: naming the file and line, for a file that is not VRML 2.0 (VRML 1.0,
             gzip-compressed, binary), unbalanced or truncated structure, non-numeric or
             non-finite values, a point count not a multiple of 3, polygons with fewer than 3

@@ -59,33 +59,32 @@ def vertex_pair(pred: Any, gt: Any, pred_name: str = "pred", gt_name: str = "gt"
     return p, g, pb
 
 
-def as_faces(faces: Any, num_vertices: int, name: str = "faces") -> np.ndarray:
-    """(F, 3) int64 triangles with indices in [0, num_vertices)."""
-    arr = to_numpy(faces, name, dtype=None)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name}: expected shape (F, 3), got {tuple(arr.shape)}")
+def _vertex_indices(x: Any, num_vertices: int, name: str, shape: str, axis: int, what: str) -> np.ndarray:
+    """An int64 index array of ``shape`` ("(F, 3)": axis 1 of size 3; "(2, E)": axis 0 of size 2)
+    with every index in [0, num_vertices); ``what`` names an item (a row for faces, a column for
+    edges) in the out-of-range message."""
+    arr = to_numpy(x, name, dtype=None)
+    size = 3 if axis == 1 else 2
+    if arr.ndim != 2 or arr.shape[axis] != size:
+        raise ValueError(f"{name}: expected shape {shape}, got {tuple(arr.shape)}")
     if arr.size and not np.issubdtype(arr.dtype, np.integer):
         raise TypeError(f"{name}: expected integer vertex indices, got dtype {arr.dtype}")
     arr = arr.astype(np.int64, copy=False)
     if arr.size and (arr.min() < 0 or arr.max() >= num_vertices):
-        row = int(np.argwhere((arr < 0) | (arr >= num_vertices))[0, 0])
-        raise ValueError(f"{name}: vertex index out of range [0, {num_vertices}) in face {row}: "
-                         f"{arr[row].tolist()}")
+        k = int(np.argwhere((arr < 0) | (arr >= num_vertices))[0, 1 - axis])
+        item = arr[k] if axis == 1 else arr[:, k]
+        raise ValueError(f"{name}: vertex index out of range [0, {num_vertices}) in {what} {k}: {item.tolist()}")
     return arr
+
+
+def as_faces(faces: Any, num_vertices: int, name: str = "faces") -> np.ndarray:
+    """(F, 3) int64 triangles with indices in [0, num_vertices)."""
+    return _vertex_indices(faces, num_vertices, name, "(F, 3)", 1, "face")
 
 
 def as_edges(edges: Any, num_vertices: int, name: str = "edges") -> np.ndarray:
     """(2, E) int64 edges with indices in [0, num_vertices) and no self-loops."""
-    arr = to_numpy(edges, name, dtype=None)
-    if arr.ndim != 2 or arr.shape[0] != 2:
-        raise ValueError(f"{name}: expected shape (2, E), got {tuple(arr.shape)}")
-    if arr.size and not np.issubdtype(arr.dtype, np.integer):
-        raise TypeError(f"{name}: expected integer vertex indices, got dtype {arr.dtype}")
-    arr = arr.astype(np.int64, copy=False)
-    if arr.size and (arr.min() < 0 or arr.max() >= num_vertices):
-        col = int(np.argwhere((arr < 0) | (arr >= num_vertices))[0, 1])
-        raise ValueError(f"{name}: vertex index out of range [0, {num_vertices}) in edge {col}: "
-                         f"{arr[:, col].tolist()}")
+    arr = _vertex_indices(edges, num_vertices, name, "(2, E)", 0, "edge")
     loops = np.flatnonzero(arr[0] == arr[1])
     if loops.size:
         raise ValueError(f"{name}: edge {int(loops[0])} joins vertex {int(arr[0, loops[0]])} to itself")

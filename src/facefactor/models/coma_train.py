@@ -20,12 +20,7 @@ __all__ = ["normalization_stats", "train_coma"]
 _HOLDOUT_STREAM = 0xC0FA
 
 def train_coma(cls: Any, store: Any, train_indices: Any, config: ComaConfig, run_dir: Path) -> "Coma":
-    """Train on the store's samples ``train_indices`` with the shared :class:`Trainer`.
-
-    ``run_dir`` receives ``log.csv``, ``steps.csv`` and ``checkpoints/``; ``resume=true``
-    continues a killed run. With ``val_fraction > 0`` the best model on the held-out samples
-    is returned, else the last one.
-    """
+    """The training of :meth:`facefactor.models.coma.Coma.train_model` (``cls`` the model class)."""
     from facefactor.models._checks import as_index_array
     from facefactor.train import Stage, holdout, restore_best, run_stages, seed_everything
 

@@ -29,16 +29,7 @@ _NORMALIZATIONS = ("minmax", "standard")  # the choices of DRVAEConfig.normalize
 
 
 def train_dr_vae(cls: Any, store: Any, train_indices: Any, config: DRVAEConfig, run_dir: Path) -> "DRVAE":
-    """Train on the store's samples ``train_indices``, phase by phase, with the shared Trainer.
-
-    Phases (§3.4) run in order, each a :class:`Trainer` run in ``RUN/phases/<k>-<phase>/``
-    (``log.csv``, ``steps.csv``, ``checkpoints/``) with a fresh optimizer over the phase's
-    parameters; ``train.resume=true`` resumes a killed run (finished phases are restored from
-    their last checkpoint and skipped). ``RUN/dr_vae_data.json`` records the data preparation.
-
-    Raises:
-        ValueError: for a training identity without a neutral sample, or no samples.
-    """
+    """The training of :meth:`facefactor.models.dr_vae.DRVAE.train_model` (``cls`` the model class)."""
     config.validate()
     run_dir = Path(run_dir)
     t0 = time.perf_counter()

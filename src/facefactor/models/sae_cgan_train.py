@@ -21,12 +21,7 @@ __all__ = ["train_sae_cgan"]
 
 
 def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConfig, run_dir: Path) -> "SaeCgan":
-    """Train the SAE (``run_dir/sae``), then the cGAN on its codes of the training samples
-    (``run_dir/gan``), each with the shared Trainer; ``resume=true`` continues either stage.
-
-    Raises:
-        ValueError: no training samples; ``condition=au`` on a store without an "au" label.
-    """
+    """The training of :meth:`facefactor.models.sae_cgan.SaeCgan.train_model` (``cls`` the model class)."""
     from facefactor.models._checks import as_index_array
 
     config.validate()

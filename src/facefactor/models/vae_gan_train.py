@@ -29,17 +29,7 @@ _HOLDOUT_STREAM = 0x6A9
 
 
 def train_vae_gan(cls: Any, store: Any, train_indices: Any, config: VaeGanConfig, run_dir: Path) -> "VaeGan":
-    """Pretrain D_ID (if ``id_dis``), then train the VAE-GAN jointly, with the shared Trainer.
-
-    ``run_dir/pretrain_dis`` receives the pretraining's ``log.csv`` and checkpoints,
-    ``run_dir`` the joint training's; ``train.resume=true`` continues a killed run at either
-    stage. The discriminator accuracy is logged as ``train/dis/acc`` (and ``acc_real``,
-    ``acc_fake``) in both ``log.csv`` files.
-
-    Raises:
-        ValueError: no training samples; ``neutral_gt`` with an identity that has no neutral
-            scan in the store; ``id_dis`` with fewer than two training identities.
-    """
+    """The training of :meth:`facefactor.models.vae_gan.VaeGan.train_model` (``cls`` the model class)."""
     from facefactor.models._checks import as_index_array
     from facefactor.nn.pool import FixedSparseMatrix
 
