@@ -160,6 +160,26 @@ def _raise_empty(entries: list[ImportEntry], src: Path, layout: str, expected: s
     return entries
 
 
+def _numbered_files(folder: Path, pattern: str, group: int, what: str, bad: list[Path]) -> dict[int, Path]:
+    """``{number: file}`` of the files in ``folder`` whose name matches ``pattern`` (case-insensitive;
+    the number is regex group ``group``); the others are appended to ``bad``.
+
+    Raises:
+        ValueError: two files with one number.
+    """
+    found: dict[int, Path] = {}
+    for f in _files(folder):
+        m = re.fullmatch(pattern, f.name, flags=re.IGNORECASE)
+        if not m:
+            bad.append(f)
+            continue
+        k = int(m.group(group))
+        if k in found:
+            raise ValueError(f"{what} {k} occurs twice in {folder}: {found[k].name} and {f.name}")
+        found[k] = f
+    return found
+
+
 def scan_coma(src: str | os.PathLike) -> list[ImportEntry]:
     """The meshes of a CoMA folder ``<identity>/<expression>/<name>.<frame>.ply`` in import order.
 
@@ -173,16 +193,7 @@ def scan_coma(src: str | os.PathLike) -> list[ImportEntry]:
     bad: list[Path] = []
     for ident_dir in sorted(_subdirs(root), key=lambda p: p.name):
         for expr_dir in sorted(_subdirs(ident_dir), key=lambda p: p.name):
-            frames: dict[int, Path] = {}
-            for f in _files(expr_dir):
-                m = re.fullmatch(r"(.+)\.(\d+)\.(?:ply|obj|off)", f.name, flags=re.IGNORECASE)
-                if not m:
-                    bad.append(f)
-                    continue
-                frame = int(m.group(2))
-                if frame in frames:
-                    raise ValueError(f"frame {frame} occurs twice in {expr_dir}: {frames[frame].name} and {f.name}")
-                frames[frame] = f
+            frames = _numbered_files(expr_dir, r"(.+)\.(\d+)\.(?:ply|obj|off)", 2, "frame", bad)
             for frame in sorted(frames):
                 entries.append(ImportEntry(frames[frame], ident_dir.name, expr_dir.name, None, False,
                                            _rel(frames[frame], root), frame))
@@ -211,16 +222,7 @@ def scan_facewarehouse(src: str | os.PathLike) -> list[ImportEntry]:
         blend = d / "Blendshape"
         if not blend.is_dir():
             raise ValueError(f"{d} has no Blendshape folder (expected {expected})")
-        shapes = {}
-        for f in _files(blend):
-            m = re.fullmatch(r"shape_(\d+)\.(?:obj|ply|off)", f.name, flags=re.IGNORECASE)
-            if not m:
-                bad.append(f)
-                continue
-            j = int(m.group(1))
-            if j in shapes:
-                raise ValueError(f"shape {j} occurs twice in {blend}: {shapes[j].name} and {f.name}")
-            shapes[j] = f
+        shapes = _numbered_files(blend, r"shape_(\d+)\.(?:obj|ply|off)", 1, "shape", bad)
         for j in sorted(shapes):
             entries.append(ImportEntry(shapes[j], d.name, f"shape_{j}", None, j == 0, _rel(shapes[j], root)))
     _raise_misnamed(bad, root, expected)

@@ -191,6 +191,13 @@ def _avd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.norm(a - b, axis=-1).mean(axis=-1)
 
 
+def _curve_inputs(components: Sequence[int], train: Any, test: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    comps = _components(components)
+    x, _ = as_vertex_batch(train, "train")
+    y, _ = as_vertex_batch(test, "test")
+    return comps, x, y
+
+
 def pca_curves(train: Any, test: Any, components: Sequence[int], *, n_samples: int = 1000,
                seed: Any = 0, candidates: int | None = 32) -> ModelCurves:
     """Compactness, generalisation and specificity of PCA models with L = each of ``components``.
@@ -206,9 +213,7 @@ def pca_curves(train: Any, test: Any, components: Sequence[int], *, n_samples: i
     Returns:
         ModelCurves.
     """
-    comps = _components(components)
-    x, _ = as_vertex_batch(train, "train")
-    y, _ = as_vertex_batch(test, "test")
+    comps, x, y = _curve_inputs(components, train, test)
     basis = fit_pca(x, int(comps.max()) if comps.size else None)
     rng = rng_from(seed)
     comp, gen, gmed, spec = [], [], [], []
@@ -238,16 +243,12 @@ def model_curves(fit: Callable[[int], LinearModelFit], components: Sequence[int]
         components: the sizes L to evaluate.
         train: (N, V, 3) float training meshes (compactness and specificity).
         test: (M, V, 3) float held-out meshes (generalisation).
-        n_samples: model samples per L for specificity.
-        seed: None, an int or a numpy Generator (passed on as ``rng`` to ``sample``).
-        candidates: see :func:`facefactor.metrics.generation.specificity`.
+        n_samples, candidates: as :func:`pca_curves`; seed: also passed on as ``rng`` to ``sample``.
 
     Returns:
         ModelCurves.
     """
-    comps = _components(components)
-    x, _ = as_vertex_batch(train, "train")
-    y, _ = as_vertex_batch(test, "test")
+    comps, x, y = _curve_inputs(components, train, test)
     n_samples = positive_int(n_samples, "n_samples")
     rng = rng_from(seed)
     total = float(((x - x.mean(axis=0)) ** 2).sum())

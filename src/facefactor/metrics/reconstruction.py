@@ -199,11 +199,8 @@ def spatial_edge_difference(pred: Any, gt: Any, faces: Any = None, *, edges: Any
     also for a uniform scaling (every ``ed`` equals ``|s - 1|``, whose deviation is 0); it
     measures how *unevenly* edges stretch around each vertex.
 
-    Args:
-        pred: (V, 3) or (B, V, 3) float reconstructed vertices.
-        gt: same shape, original vertices.
-        faces: (F, 3) int triangles, or
-        edges: (2, E) int undirected edges.
+    Args: as :func:`edge_difference_deviation` (``pred`` and ``gt`` (V, 3) or (B, V, 3), ``faces``
+    or ``edges``).
 
     Returns:
         A float for one mesh, or (B,) float64 for a batch.
