@@ -154,15 +154,19 @@ def _parse_vertices(path, buf, starts, ends, v_lines) -> np.ndarray:
                 raise MeshFormatError(path, f"non-numeric vertex coordinate {show_token(tokens[bad])}",
                                       int(i) + 1)
         raise MeshFormatError(path, "unreadable vertex coordinates")  # pragma: no cover
-    short = counts < 3
-    if short.any():
-        i = int(np.flatnonzero(short)[0])
-        raise MeshFormatError(path, f"a vertex needs 3 coordinates x y z, got {counts[i]}",
-                              int(v_lines[i]) + 1)
+    _check_counts(path, counts, v_lines, "a vertex needs 3 coordinates x y z")
     if (counts == 3).all():
         return values.reshape(-1, 3)
     first = np.cumsum(counts) - counts
     return values[first[:, None] + np.arange(3)]
+
+
+def _check_counts(path, counts: np.ndarray, lines: np.ndarray, need: str) -> None:
+    """Raise naming the first line with fewer than 3 numbers (``need``: what a line needs)."""
+    short = counts < 3
+    if short.any():
+        i = int(np.flatnonzero(short)[0])
+        raise MeshFormatError(path, f"{need}, got {counts[i]}", int(lines[i]) + 1)
 
 
 def _parse_faces(path, buf, starts, ends, v_lines, f_lines, n_vertices) -> np.ndarray:
@@ -190,11 +194,7 @@ def _parse_faces(path, buf, starts, ends, v_lines, f_lines, n_vertices) -> np.nd
                         path, f"bad face vertex {show_token(tok)} (expected v, v/vt, v/vt/vn or "
                               f"v//vn with integer indices)", int(i) + 1)
         raise MeshFormatError(path, "unreadable face indices")  # pragma: no cover
-    short = counts < 3
-    if short.any():
-        i = int(np.flatnonzero(short)[0])
-        raise MeshFormatError(path, f"a face needs at least 3 vertices, got {counts[i]}",
-                              int(f_lines[i]) + 1)
+    _check_counts(path, counts, f_lines, "a face needs at least 3 vertices")
 
     def line_of_token(t: int) -> int:
         return int(f_lines[np.searchsorted(np.cumsum(counts), t, side="right")]) + 1

@@ -130,22 +130,20 @@ def expression_grid(identity: np.ndarray, expression: np.ndarray, indices: np.nd
     grid.ravel()[uniq] = np.asarray(indices)[first]
     present = grid >= 0
     dropped: list[str] = []
-    if incomplete == "drop_expressions":
-        keep = present.all(axis=0)
+    if incomplete in ("drop_expressions", "drop_identities"):
+        by_expression = incomplete == "drop_expressions"
+        keep = present.all(axis=0 if by_expression else 1)
         if not keep.all():
-            lost = expressions[~keep]
-            dropped.append(f"{len(lost)} expressions not shared by all {len(identities)} identities "
-                           f"({int(present[:, ~keep].sum())} samples): "
+            lost = (expressions if by_expression else identities)[~keep]
+            what = (f"expressions not shared by all {len(identities)} identities" if by_expression
+                    else f"identities missing some of the {len(expressions)} expressions")
+            n_lost = int((present[:, ~keep] if by_expression else present[~keep]).sum())
+            dropped.append(f"{len(lost)} {what} ({n_lost} samples): "
                            + ", ".join(map(str, lost[:8])) + (" ..." if len(lost) > 8 else ""))
-        expressions, grid = expressions[keep], grid[:, keep]
-    elif incomplete == "drop_identities":
-        keep = present.all(axis=1)
-        if not keep.all():
-            lost = identities[~keep]
-            dropped.append(f"{len(lost)} identities missing some of the {len(expressions)} expressions "
-                           f"({int(present[~keep].sum())} samples): "
-                           + ", ".join(map(str, lost[:8])) + (" ..." if len(lost) > 8 else ""))
-        identities, grid = identities[keep], grid[keep]
+        if by_expression:
+            expressions, grid = expressions[keep], grid[:, keep]
+        else:
+            identities, grid = identities[keep], grid[keep]
     else:
         raise ValueError(f"incomplete: expected one of {', '.join(_INCOMPLETE)}, got {incomplete!r}")
     if grid.size == 0:
