@@ -34,13 +34,17 @@ def _dir_out(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true", help="replace DIR if it exists")
 
 
+def _run_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", metavar="RUN", help="the run directory holding the model")
+
+
 def register(subparsers: Any) -> None:
     """Add the application commands to the CLI."""
     face_help = "a mesh file in the model's topology, or STORE#index"
 
     p = subparsers.add_parser("transfer", help="a face with the identity of A and the expression of B",
                               description="Decode the identity code of A with the expression code of B.")
-    p.add_argument("run", metavar="RUN", help="the run directory holding the model")
+    _run_arg(p)
     p.add_argument("--identity", required=True, metavar="A", help=f"the identity face ({face_help})")
     p.add_argument("--expression", required=True, metavar="B", help=f"the expression face ({face_help})")
     p.add_argument("--intensity", type=_finite_float, default=None, metavar="X",
@@ -50,7 +54,7 @@ def register(subparsers: Any) -> None:
 
     p = subparsers.add_parser("neutralize", help="remove a face's expression (its identity mesh)",
                               description="Write the neutral face of FACE as the model sees it.")
-    p.add_argument("run", metavar="RUN", help="the run directory holding the model")
+    _run_arg(p)
     p.add_argument("face", metavar="FACE", help=face_help)
     _mesh_out(p)
     p.set_defaults(func=run_neutralize)
@@ -59,7 +63,7 @@ def register(subparsers: Any) -> None:
         "interpolate", help="faces from A to B along one code (identity, expression, latent, a part)",
         description="Linear interpolation of one code from A's to B's, the other codes held at A's; "
                     "writes DIR/step_000.obj ... (step 0 is A's reconstruction).")
-    p.add_argument("run", metavar="RUN", help="the run directory holding the model")
+    _run_arg(p)
     p.add_argument("a", metavar="A", help=face_help)
     p.add_argument("b", metavar="B", help=face_help)
     p.add_argument("--factor", required=True, metavar="FACTOR",
@@ -74,7 +78,7 @@ def register(subparsers: Any) -> None:
         description="Draw N faces from the model's prior: whole faces, or with --factor identity "
                     "only identities (neutral faces) or --factor expression only expressions (on "
                     "the mean face). Writes DIR/sample_000.obj ...")
-    p.add_argument("run", metavar="RUN", help="the run directory holding the model")
+    _run_arg(p)
     p.add_argument("-n", type=_positive_int, required=True, metavar="N", help="number of faces")
     p.add_argument("--factor", choices=("identity", "expression"), default=None,
                    help="vary only this factor")
@@ -97,7 +101,7 @@ def register(subparsers: Any) -> None:
                     "its samples not in the gallery. Folders: identity = the first subfolder's name, "
                     "or a top-level file's stem before its first underscore, or labels.csv "
                     "(path,identity).")
-    p.add_argument("run", metavar="RUN", help="the run directory holding the model")
+    _run_arg(p)
     p.add_argument("--gallery", required=True, metavar="DIR_OR_STORE", help="the gallery faces")
     p.add_argument("--probe", required=True, metavar="DIR_OR_STORE", help="the probe faces")
     p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write per-probe results here")
@@ -108,7 +112,7 @@ def register(subparsers: Any) -> None:
         description="Move FACE's code along its K-th principal direction by AMOUNT standard "
                     "deviations. The directions are the PCA of the codes of --stats, else of the "
                     "model's training samples (RUN/config.json).")
-    p.add_argument("run", metavar="RUN", help="the run directory holding the model")
+    _run_arg(p)
     p.add_argument("face", metavar="FACE", help=face_help)
     p.add_argument("--factor", required=True, metavar="FACTOR",
                    help="identity, expression (latent or a part name where the model has them)")

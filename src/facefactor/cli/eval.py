@@ -9,6 +9,7 @@ import argparse
 import json
 from pathlib import Path
 
+from facefactor.cli._runs import add_split_option, run_store_and_split
 from facefactor.cli._types import positive_int as _positive
 
 __all__ = ["register"]
@@ -19,12 +20,8 @@ def _run(args: argparse.Namespace) -> int:
     from facefactor.data import Store
     from facefactor.metrics.protocol import evaluate, format_eval_table
     from facefactor.models import load_model
-    from facefactor.workflow import run_store_split
-
     model = load_model(args.run)
-    store_path, split, notes = run_store_split(args.run, args.store, args.split)
-    for note in notes:
-        print(f"using the run's {note}")
+    store_path, split = run_store_and_split(args.run, args.store, args.split)
     store = Store.open(store_path)
     doc = evaluate(model, store, split=split, part=args.part, batch_size=args.batch_size,
                    generation=not args.no_generation, n_pairs=args.n_pairs,
@@ -52,8 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("run", type=Path, help="run directory (facefactor train --out RUN)")
     p.add_argument("store", type=Path, nargs="?", default=None,
                    help="dataset store (default: the one the run was trained on)")
-    p.add_argument("--split", default=None,
-                   help="split name (default: the run's, else \"default\", else the store's first)")
+    add_split_option(p, "the run's")
     p.add_argument("--part", default="test", choices=("train", "test", "val", "all"))
     p.add_argument("--json", type=Path, default=None, help="write the result document here")
     p.add_argument("--batch-size", type=_positive, default=64)

@@ -34,7 +34,28 @@ _USER_ERRORS = (ValueError, TypeError, KeyError, OSError, ImportError, RuntimeEr
 
 
 class _Parser(argparse.ArgumentParser):
-    """ArgumentParser whose usage errors are one line and exit code 2."""
+    """ArgumentParser whose usage errors are one line and exit code 2.
+
+    ``intermixed=True`` (a subcommand's ``add_parser(..., intermixed=True)``) lets positionals
+    follow the options (``facefactor train METHOD STORE --out RUN latent=50``): plain argparse
+    assigns an empty list to a ``nargs="*"`` positional as soon as it has read the ones before,
+    so values after an option would be "unrecognized"; intermixed parsing reads all options
+    first, then every positional.
+    """
+
+    def __init__(self, *args, intermixed: bool = False, **kwargs):  # type: ignore[no-untyped-def]
+        super().__init__(*args, **kwargs)
+        self._intermixed = intermixed
+        self._inner = False
+
+    def parse_known_args(self, args=None, namespace=None):  # type: ignore[no-untyped-def]
+        if not self._intermixed or self._inner:
+            return super().parse_known_args(args, namespace)
+        self._inner = True
+        try:
+            return self.parse_known_intermixed_args(args, namespace)
+        finally:
+            self._inner = False
 
     def error(self, message: str) -> None:  # noqa: D401 - argparse API
         self.exit(2, f"facefactor: error: {self.prog}: {message}\n")

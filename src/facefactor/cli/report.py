@@ -9,18 +9,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from facefactor.cli._runs import add_split_option, run_store_and_split
+
 __all__ = ["register"]
 
 
 def _run(args: argparse.Namespace) -> int:
     from facefactor.viz.report import write_report
-    from facefactor.workflow import run_store_split
-
     if args.cell < 32 or args.cell > 1024:
         raise ValueError(f"--cell: expected 32 to 1024 pixels, got {args.cell}")
-    store, split, notes = run_store_split(args.runs[0], args.store, args.split)
-    for note in notes:
-        print(f"using the run's {note}")
+    store, split = run_store_and_split(args.runs[0], args.store, args.split)
     out = write_report(args.runs, store, args.out, split=split, cell=(args.cell, args.cell),
                        seed=args.seed)
     print(f"wrote {out}")
@@ -37,8 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--store", type=Path, default=None,
                    help="dataset store, its test part is used (default: the store of the first run)")
     p.add_argument("--out", required=True, type=Path, metavar="report.html", help="the HTML file to write")
-    p.add_argument("--split", default=None,
-                   help="split name (default: the first run's, else \"default\", else the store's first)")
+    add_split_option(p, "the first run's")
     p.add_argument("--cell", type=int, default=160, help="pixels of one rendered face (default 160)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_run)

@@ -14,30 +14,10 @@ from pathlib import Path
 __all__ = ["register", "run"]
 
 
-class _IntermixedMixin:
-    """Lets the ``key=value`` positionals follow the options (``... --out RUN latent=50``).
-
-    Plain argparse assigns an empty list to a ``nargs="*"`` positional as soon as it has read
-    METHOD and STORE, so overrides after ``--out RUN`` would be "unrecognized"; intermixed parsing
-    reads all options first, then every positional.
-    """
-
-    _ff_inner = False
-
-    def parse_known_args(self, args=None, namespace=None):  # type: ignore[no-untyped-def]
-        if self._ff_inner:
-            return super().parse_known_args(args, namespace)  # type: ignore[misc]
-        self._ff_inner = True
-        try:
-            return self.parse_known_intermixed_args(args, namespace)  # type: ignore[attr-defined]
-        finally:
-            self._ff_inner = False
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``facefactor train`` to the CLI."""
     p = subparsers.add_parser(
-        "train", help="train a model (pca, linear, bilinear, ...) on a dataset store",
+        "train", help="train a model (pca, linear, bilinear, ...) on a dataset store", intermixed=True,
         description="Train a registered method on a store's split into a run directory RUN: "
                     "RUN/config.json, RUN/model.safetensors + model.json, RUN/train_summary.json.")
     p.add_argument("method", metavar="METHOD", help="model name (see facefactor.models.available_models)")
@@ -53,7 +33,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing run that holds a model")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. latent=50")
     p.set_defaults(func=run)
-    p.__class__ = type("TrainParser", (_IntermixedMixin, type(p)), {})
 
 
 def run(args: argparse.Namespace) -> int:
