@@ -676,6 +676,13 @@ def _check_torch(x, name: str, last: tuple[int, ...]):
         raise TypeError(f"expected floating-point {name}, got {x.dtype}")
 
 
+def _torch_inputs(solver: "DRSolver", x, name: str, channels: int) -> tuple[int, int, dict]:
+    """``(V, B, the solver's torch buffers in x's dtype and device)`` for a (B, V, channels) tensor."""
+    n = solver.num_vertices
+    _check_torch(x, name, (n, channels))
+    return n, x.shape[0], solver._torch_buffers(x.dtype, x.device)
+
+
 def dr_to_vertices_torch(solver: DRSolver, feats, centroid=None):
     """Differentiable DR inverse: (B, V, 9) tensor -> (B, V, 3) tensor.
 
@@ -694,10 +701,7 @@ def dr_to_vertices_torch(solver: DRSolver, feats, centroid=None):
     """
     import torch
 
-    n = solver.num_vertices
-    _check_torch(feats, "feats", (n, 9))
-    buf = solver._torch_buffers(feats.dtype, feats.device)
-    b = feats.shape[0]
+    n, b, buf = _torch_inputs(solver, feats, "feats", 9)
     rot = rotation_exp_torch(feats[..., :3])  # (B, V, 3, 3)
     s00, s01, s02, s11, s12, s22 = feats[..., 3:].unbind(-1)
     smat = torch.stack([torch.stack([s00, s01, s02], -1), torch.stack([s01, s11, s12], -1),
@@ -737,10 +741,7 @@ def dr_features_torch(solver: DRSolver, verts, consistent: bool = True):
     """
     import torch
 
-    n = solver.num_vertices
-    _check_torch(verts, "verts", (n, 3))
-    buf = solver._torch_buffers(verts.dtype, verts.device)
-    b = verts.shape[0]
+    n, b, buf = _torch_inputs(solver, verts, "verts", 3)
     x = verts.permute(1, 0, 2).reshape(n, 3 * b)
     y = torch.sparse.mm(buf["op"], x).reshape(n, 3, b, 3)  # [i, c, batch, a]
     t = y.permute(2, 0, 3, 1)  # (B, V, 3, 3) [batch, i, a, c]
