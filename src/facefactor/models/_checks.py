@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["as_faces", "as_index_array", "as_vertex_array", "check_code", "check_vertex_batch",
+__all__ = ["as_faces", "as_index_array", "as_vertex_array", "check_code", "check_template", "check_vertex_batch",
            "gaussian_fit", "standard_normal"]
 
 
@@ -107,3 +107,18 @@ def standard_normal(n: int, size: int, generator: torch.Generator | None, like: 
     device = generator.device if generator is not None else like.device
     z = torch.randn(n, size, generator=generator, device=device, dtype=like.dtype)
     return z.to(like.device)
+
+
+def check_template(mean_face: Any, faces: Any, who: str) -> tuple[np.ndarray, np.ndarray]:
+    """A model's template: ``mean_face`` as (V, 3) float64 (V >= 1) and ``faces`` as (F, 3) int64.
+
+    Raises:
+        ValueError: naming ``who`` and the shape that came.
+    """
+    mean_face = np.asarray(mean_face, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    if mean_face.ndim != 2 or mean_face.shape[1] != 3 or mean_face.shape[0] < 1:
+        raise ValueError(f"{who}: expected a mean face of shape (V, 3), got {mean_face.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"{who}: expected faces of shape (F, 3), got {faces.shape}")
+    return mean_face, faces

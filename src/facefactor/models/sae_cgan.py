@@ -65,6 +65,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from facefactor.models._checks import check_template
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.nn import MLP
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
@@ -254,12 +255,7 @@ class SaeCgan(FaceModel):
         """
         config = config or SaeCganConfig()
         config.validate()
-        mean_face = np.asarray(mean_face, dtype=np.float64)
-        faces = np.asarray(faces, dtype=np.int64)
-        if mean_face.ndim != 2 or mean_face.shape[1] != 3 or mean_face.shape[0] < 1:
-            raise ValueError(f"sae-cgan: expected a mean face of shape (V, 3), got {mean_face.shape}")
-        if faces.ndim != 2 or faces.shape[1] != 3:
-            raise ValueError(f"sae-cgan: expected faces of shape (F, 3), got {faces.shape}")
+        mean_face, faces = check_template(mean_face, faces, "sae-cgan")
         if not offset_scale > 0:
             raise ValueError(f"sae-cgan: expected offset_scale > 0, got {offset_scale}")
         if len(identity_names) < 1 or len(expression_names) < 1:

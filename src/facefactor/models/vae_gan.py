@@ -48,6 +48,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from facefactor.models._checks import check_template
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models.vae_gan_losses import LOGVAR_RANGE, LossWeights
 from facefactor.nn import MLP
@@ -287,12 +288,7 @@ class VaeGan(FaceModel):
         """
         config = config or VaeGanConfig()
         config.validate()
-        mean_face = np.asarray(mean_face, dtype=np.float64)
-        faces = np.asarray(faces, dtype=np.int64)
-        if mean_face.ndim != 2 or mean_face.shape[1] != 3 or mean_face.shape[0] < 1:
-            raise ValueError(f"vae-gan: expected a mean face of shape (V, 3), got {mean_face.shape}")
-        if faces.ndim != 2 or faces.shape[1] != 3:
-            raise ValueError(f"vae-gan: expected faces of shape (F, 3), got {faces.shape}")
+        mean_face, faces = check_template(mean_face, faces, "vae-gan")
         model_config = {
             "num_vertices": int(mean_face.shape[0]), "num_faces": int(faces.shape[0]),
             "latent_id": int(config.latent_id), "latent_exp": int(config.latent_exp),
