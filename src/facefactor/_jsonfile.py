@@ -1,4 +1,4 @@
-"""Reading a JSON file with one clear error for a damaged one (the writing side: ``_atomic``)."""
+"""Reading a JSON file with one clear error for a damaged one; writing one atomically."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 import os
 from typing import Any
 
-__all__ = ["read_json"]
+__all__ = ["read_json", "write_json"]
 
 
 def read_json(path: str | os.PathLike, hint: str = "") -> Any:
@@ -22,3 +22,12 @@ def read_json(path: str | os.PathLike, hint: str = "") -> Any:
         return json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"{os.fspath(path)}: not valid JSON ({err}){hint}") from None
+
+
+def write_json(path: str | os.PathLike, doc: Any, indent: int = 2, **kwargs: Any) -> None:
+    """Write ``doc`` as JSON (and a final newline) to ``path`` atomically (``facefactor._atomic``);
+    ``kwargs`` go to ``json.dumps`` (e.g. ``default=str``)."""
+    from facefactor._atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(doc, indent=indent, **kwargs) + "\n")

@@ -32,8 +32,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import facefactor
-from facefactor._atomic import atomic_path
-from facefactor._jsonfile import read_json
+from facefactor._jsonfile import read_json, write_json
 from facefactor.config import config_to_dict, resolve_config, save_config
 from facefactor.train import seed_everything
 
@@ -159,8 +158,7 @@ def train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.Path
         "config": config_to_dict(config),
         "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
-    with atomic_path(run_dir / "train_summary.json") as tmp:
-        tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    write_json(run_dir / "train_summary.json", summary, default=str)
     return run_dir
 
 

@@ -6,7 +6,6 @@ says so."""
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from facefactor.cli._runs import add_split_option, run_store_and_split
@@ -16,7 +15,7 @@ __all__ = ["register"]
 
 
 def _run(args: argparse.Namespace) -> int:
-    from facefactor._atomic import atomic_path
+    from facefactor._jsonfile import write_json
     from facefactor.data import Store
     from facefactor.metrics.protocol import evaluate, format_eval_table
     from facefactor.models import load_model
@@ -35,8 +34,7 @@ def _run(args: argparse.Namespace) -> int:
         print("  generation: " + ", ".join(f"{k}={g[k]:.4g}" for k in ("div", "div_id", "div_exp", "sp")
                                            if g.get(k) is not None))
     if args.json:
-        with atomic_path(args.json) as tmp:
-            tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        write_json(args.json, doc)
         print(f"wrote {args.json}")
     return 0
 

@@ -1,22 +1,12 @@
 """``facefactor metrics PRED GT``: reconstruction metrics between two stores or two mesh folders.
 
-PRED and GT are either two dataset stores (samples matched by index; their identity and
-expression labels must agree) or two folders of mesh files (.obj .ply .off .wrl, searched
-recursively) matched by relative path without the suffix. Pairs with the same vertex count are
-corresponded: E_avd and E_sed (and per-region values with ``--regions``). When every pair has
-different vertex counts (different topologies, e.g. an implicit model's output), or with
-``--surface``, the symmetric Chamfer distance and F-scores over surface samples are computed.
-A mix of corresponded and uncorresponded pairs is an error (name the intent with ``--surface``).
-
-Prints a markdown table (mean, median, std, n over samples) and, with ``--json OUT``, writes the
-summaries and the per-sample values atomically (schema ``facefactor.metrics/1``). The work is
-:func:`facefactor.metrics.files.compute_metrics`.
+What is compared and how: :mod:`facefactor.metrics.files` (the work is its ``compute_metrics``).
+Prints a markdown table and, with ``--json OUT``, writes the document atomically.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -29,11 +19,12 @@ __all__ = ["register", "run"]
 
 def register(subparsers: Any) -> None:
     """Add ``facefactor metrics`` to the CLI."""
+    from facefactor.metrics import files
     from facefactor.metrics.surface import DEFAULT_SURFACE_SAMPLES, DEFAULT_TAUS
 
     p = subparsers.add_parser(
         "metrics", help="reconstruction metrics between two stores or mesh folders",
-        description=__doc__.split("\n\n")[1].replace("\n", " ").replace("``", ""))
+        description=files.__doc__.split("\n\n")[1].replace("\n", " ").replace("``", ""))
     p.add_argument("pred", metavar="PRED", help="predicted meshes: a dataset store or a folder of meshes")
     p.add_argument("gt", metavar="GT", help="ground truth: a dataset store or a folder of meshes")
     p.add_argument("--json", metavar="OUT", type=Path, help="write summaries and per-sample values here")
@@ -69,9 +60,8 @@ def run(args: argparse.Namespace) -> int:
           + ("corresponded" if doc["corresponded"] else "different topologies: surface metrics only"))
     print(format_table(doc))
     if args.json is not None:
-        from facefactor._atomic import atomic_path
+        from facefactor._jsonfile import write_json
 
-        with atomic_path(args.json) as tmp:
-            tmp.write_text(json.dumps(doc, indent=1) + "\n")
+        write_json(args.json, doc, indent=1)
         print(f"wrote {args.json}", file=sys.stderr)
     return 0

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["check_faces", "check_points", "check_triangles", "check_vertices", "is_torch", "num_vertices_of"]
+__all__ = ["check_faces", "check_faces_and_count", "check_points", "check_triangles", "check_vertices", "is_torch", "num_vertices_of"]
 
 
 def check_faces(faces, num_vertices: int | None = None, *, name: str = "faces") -> np.ndarray:
@@ -143,3 +143,9 @@ def num_vertices_of(faces: np.ndarray, num_vertices: int | None) -> int:
     if int(num_vertices) < 0:
         raise ValueError(f"expected num_vertices >= 0, got {num_vertices}")
     return int(num_vertices)
+
+
+def check_faces_and_count(faces, num_vertices: int | None = None) -> tuple[np.ndarray, int]:
+    """``(check_faces(faces, num_vertices), V)``, V = ``num_vertices`` or ``faces.max() + 1``."""
+    f = check_faces(faces, num_vertices)
+    return f, num_vertices_of(f, num_vertices)

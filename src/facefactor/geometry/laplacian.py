@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from ._checks import check_faces, check_vertices, num_vertices_of
+from ._checks import check_faces, check_faces_and_count, check_vertices
 from .topology import edges
 
 __all__ = [
@@ -46,8 +46,7 @@ def adjacency_matrix(faces, num_vertices: int | None = None) -> sp.csr_matrix:
     Returns:
         (V, V) float64 csr with ``A_ij = 1`` for every edge (i, j), zero diagonal.
     """
-    f = check_faces(faces, num_vertices)
-    n = num_vertices_of(f, num_vertices)
+    f, n = check_faces_and_count(faces, num_vertices)
     e = edges(f)
     rows = np.concatenate([e[0], e[1]])
     cols = np.concatenate([e[1], e[0]])
@@ -77,8 +76,7 @@ def uniform_laplacian(faces, num_vertices: int | None = None) -> sp.csr_matrix:
     Returns:
         (V, V) float64 csr, symmetric PSD: ``L_ii = degree(i)``, ``L_ij = -1`` for edges.
     """
-    f = check_faces(faces, num_vertices)
-    n = num_vertices_of(f, num_vertices)
+    f, n = check_faces_and_count(faces, num_vertices)
     e = edges(f)
     return _laplacian_from_weights(e, np.ones(e.shape[1]), n)
 

@@ -1,15 +1,16 @@
 """Mesh topology from a shared triangle list: edges, one-ring neighbours, degrees, boundary loops.
 
 All functions take ``faces`` as an (F, 3) integer array of 0-based vertex indices (any integer
-dtype; returned indices are int64). They depend on the faces only, so one call serves every mesh
-of a topology.
+dtype; returned indices are int64) and, where they give one value per vertex, ``num_vertices`` V
+(default ``faces.max() + 1``). They depend on the faces only, so one call serves every mesh of a
+topology.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ._checks import check_faces, num_vertices_of
+from ._checks import check_faces, check_faces_and_count
 
 __all__ = [
     "check_faces",
@@ -55,8 +56,7 @@ def vertex_neighbors(faces, num_vertices: int | None = None) -> list[np.ndarray]
     Returns:
         List of V sorted int64 arrays; entry i holds the vertices sharing an edge with i.
     """
-    f = check_faces(faces, num_vertices)
-    n = num_vertices_of(f, num_vertices)
+    f, n = check_faces_and_count(faces, num_vertices)
     e = edges(f)
     src = np.concatenate([e[0], e[1]])
     dst = np.concatenate([e[1], e[0]])
@@ -67,33 +67,15 @@ def vertex_neighbors(faces, num_vertices: int | None = None) -> list[np.ndarray]
 
 
 def vertex_degrees(faces, num_vertices: int | None = None) -> np.ndarray:
-    """Number of distinct neighbours of each vertex.
-
-    Args:
-        faces: (F, 3) int.
-        num_vertices: V (default ``faces.max() + 1``).
-
-    Returns:
-        (V,) int64.
-    """
-    f = check_faces(faces, num_vertices)
-    n = num_vertices_of(f, num_vertices)
+    """Number of distinct neighbours of each vertex: (V,) int64."""
+    f, n = check_faces_and_count(faces, num_vertices)
     e = edges(f)
     return np.bincount(e.ravel(), minlength=n).astype(np.int64)
 
 
 def vertex_faces(faces, num_vertices: int | None = None) -> list[np.ndarray]:
-    """Faces incident to each vertex.
-
-    Args:
-        faces: (F, 3) int.
-        num_vertices: V (default ``faces.max() + 1``).
-
-    Returns:
-        List of V sorted int64 arrays of face indices.
-    """
-    f = check_faces(faces, num_vertices)
-    n = num_vertices_of(f, num_vertices)
+    """Faces incident to each vertex: a list of V sorted int64 arrays of face indices."""
+    f, n = check_faces_and_count(faces, num_vertices)
     v = f.ravel()
     fid = np.repeat(np.arange(len(f), dtype=np.int64), 3)
     order = np.lexsort((fid, v))
@@ -140,17 +122,8 @@ def boundary_edges(faces) -> np.ndarray:
 
 
 def boundary_vertices(faces, num_vertices: int | None = None) -> np.ndarray:
-    """Boolean mask of the vertices on a boundary edge.
-
-    Args:
-        faces: (F, 3) int.
-        num_vertices: V (default ``faces.max() + 1``).
-
-    Returns:
-        (V,) bool.
-    """
-    f = check_faces(faces, num_vertices)
-    n = num_vertices_of(f, num_vertices)
+    """Boolean mask (V,) of the vertices on a boundary edge."""
+    f, n = check_faces_and_count(faces, num_vertices)
     mask = np.zeros(n, dtype=bool)
     mask[boundary_edges(f).ravel()] = True
     return mask

@@ -107,28 +107,24 @@ class ProceduralFace(_Topology, _Landmarks, _Rig):
             raise ValueError(f"n must be a non-negative int, got {n!r}")
         return _as_generator(rng).standard_normal((int(n), self.n_identity))
 
+    @staticmethod
+    def _check_rows(x, size: int, what: str, values: str) -> tuple[np.ndarray, bool]:
+        """``x`` (size,) or (B, size) as (B, size) float64 and whether it was batched."""
+        arr = np.asarray(x, dtype=np.float64)
+        batched = arr.ndim == 2
+        if arr.ndim == 1:
+            arr = arr[None]
+        if arr.ndim != 2 or arr.shape[1] != size:
+            raise ValueError(f"expected {what} of shape ({size},) or (B, {size}), got {np.shape(x)}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{values} contain NaN or inf")
+        return arr, batched
+
     def _check_identity(self, identity) -> tuple[np.ndarray, bool]:
-        p = np.asarray(identity, dtype=np.float64)
-        batched = p.ndim == 2
-        if p.ndim == 1:
-            p = p[None]
-        if p.ndim != 2 or p.shape[1] != self.n_identity:
-            raise ValueError(f"expected identity of shape ({self.n_identity},) or "
-                             f"(B, {self.n_identity}), got {np.shape(identity)}")
-        if not np.all(np.isfinite(p)):
-            raise ValueError("identity coefficients contain NaN or inf")
-        return p, batched
+        return self._check_rows(identity, self.n_identity, "identity", "identity coefficients")
 
     def _check_weights(self, weights) -> tuple[np.ndarray, bool]:
-        w = np.asarray(weights, dtype=np.float64)
-        batched = w.ndim == 2
-        if w.ndim == 1:
-            w = w[None]
-        if w.ndim != 2 or w.shape[1] != self.n_expression:
-            raise ValueError(f"expected expression weights of shape ({self.n_expression},) or "
-                             f"(B, {self.n_expression}), got {np.shape(weights)}")
-        if not np.all(np.isfinite(w)):
-            raise ValueError("expression weights contain NaN or inf")
+        w, batched = self._check_rows(weights, self.n_expression, "expression weights", "expression weights")
         if w.size and (w.min() < 0.0 or w.max() > _MAX_WEIGHT):
             bad = np.argwhere((w < 0) | (w > _MAX_WEIGHT))[0]
             raise ValueError(f"expression weights must lie in [0, {_MAX_WEIGHT}] (1 is the full "
