@@ -34,6 +34,8 @@ from facefactor.geometry.laplacian import chebyshev_laplacian
 from facefactor.geometry.topology import edges
 from facefactor.nn import ChebConv
 
+RESULTS = Path(__file__).resolve().parent / "results"  # where write_result puts this script's JSON
+
 B, C_IN, C_OUT, K = 16, 16, 16, 6
 
 
@@ -194,7 +196,7 @@ def main() -> None:
                              "torch_geometric": pyg_version, "quick": args.quick, "coma": coma},
                      wall_time_s=time.perf_counter() - t0, notes=notes,
                      columns=["mesh", "V", "impl", "forward_ms", "fwd_bwd_ms", "max_abs_diff",
-                              "fwd_bwd_vs_facefactor", "samples_per_s"])
+                              "fwd_bwd_vs_facefactor", "samples_per_s"], out_dir=RESULTS)
 
 
 if __name__ == "__main__":

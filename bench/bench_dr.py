@@ -37,6 +37,8 @@ from scipy.sparse.linalg import spsolve
 from facefactor.geometry import DeformationTransfer, DRSolver, _kernels
 from facefactor.geometry.deformation import edge_weights
 
+RESULTS = Path(__file__).resolve().parent / "results"  # where write_result puts this script's JSON
+
 
 def ict_path() -> Path:
     env = os.environ.get("FACEFACTOR_ICT")
@@ -261,7 +263,7 @@ def main(argv=None) -> int:
                     "c_kernels": _kernels.AVAILABLE, "threads": os.environ.get("OMP_NUM_THREADS", "default")},
             wall_time_s=wall, columns=sorted({k for r in rows + speed for k in r}),
             notes="Round-trip errors in mm after matching each expression's centroid. Timings on the "
-                  "2-core CPU machine, best of the repeats; see docs/benchmarks.md for what ran beside it.")
+                  "2-core CPU machine, best of the repeats; see docs/benchmarks.md for what ran beside it.", out_dir=RESULTS)
         print(f"wrote {path}")
     return 0
 

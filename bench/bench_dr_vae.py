@@ -56,6 +56,8 @@ import facefactor.models.coma  # noqa: E402,F401  (registers the models if the p
 import facefactor.models.dr_vae  # noqa: E402,F401
 from facefactor.bench_results import format_table, write_result  # noqa: E402
 
+RESULTS = Path(__file__).resolve().parent / "results"  # where write_result puts this script's JSON
+
 #: The paper's ratios to the bilinear model on FaceWarehouse (Table 1: Ours / Bilinear).
 PAPER_RATIOS = {"e_avd": 0.472 / 0.993, "e_sed": 0.00333 / 0.0243, "e_id": 0.121 / 0.477, "e_exp": 0.0388 / 0.527}
 ISSUE_TARGETS = {"e_avd": 0.475, "e_id": 0.254, "e_exp": 0.074}
@@ -555,7 +557,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n## {name} ({wall:.0f} s)\n\n{format_table(rows)}\n\n{notes}\n", flush=True)
         if not args.no_save:
             write_result(name, rows, params={"profile": args.profile, **params}, wall_time_s=wall, notes=notes,
-                         command=" ".join([".venv/bin/python", "bench/bench_dr_vae.py", *sys.argv[1:]]))
+                         command=" ".join([".venv/bin/python", "bench/bench_dr_vae.py", *sys.argv[1:]]), out_dir=RESULTS)
     return 0
 
 

@@ -29,6 +29,8 @@ from facefactor.metrics.protocol import evaluate  # noqa: E402
 from facefactor.models import available_models, load_model  # noqa: E402
 from facefactor.workflow import train_run  # noqa: E402
 
+RESULTS = Path(__file__).resolve().parent / "results"  # where write_result puts this script's JSON
+
 # CoMA on 2 CPU cores: the paper's 300 SGD epochs do not fit; Adam (lr 1e-3, cosine) converges
 # much faster in few epochs. A deviation from CoMA's schedule, stated in docs/benchmarks.md.
 _COMA_FAST = ["optimizer.name=adam", "optimizer.lr=1e-3", "optimizer.weight_decay=0",
@@ -105,7 +107,7 @@ def main() -> None:
                                                                "store": str(store_path), **options},
                  wall_time_s=wall, columns=cols,
                  notes="E_* in mm (E_sed unitless); rank1 share; paper_E_avd: Jiang et al. 2019 Table 1 "
-                       "on FaceWarehouse (bilinear, FLAME as 'linear', MeshAE as 'coma')")
+                       "on FaceWarehouse (bilinear, FLAME as 'linear', MeshAE as 'coma')", out_dir=RESULTS)
     if args.runs is None:
         shutil.rmtree(runs, ignore_errors=True)
 

@@ -27,6 +27,8 @@ import numpy as np
 from facefactor.bench_results import format_table, write_result
 from facefactor.io import write_mesh
 
+RESULTS = Path(__file__).resolve().parent / "results"  # where write_result puts this script's JSON
+
 GRID = 82  # 82 * 82 = 6724 vertices
 
 
@@ -98,7 +100,7 @@ def main() -> None:
                                                     "layouts": args.layouts},
                             wall_time_s=time.perf_counter() - start,
                             notes="CLI import in a fresh process per run (start-up included); OBJ written by "
-                                  "facefactor.io.write_mesh (%.17g coordinates).")
+                                  "facefactor.io.write_mesh (%.17g coordinates).", out_dir=RESULTS)
         print(f"wrote {path}", file=sys.stderr)
 
 

@@ -24,6 +24,8 @@ import numpy as np
 
 from facefactor.io import read_mesh, write_obj, write_ply
 
+RESULTS = Path(__file__).resolve().parent / "results"  # where write_result puts this script's JSON
+
 
 def grid_mesh(n_vertices: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """A jittered square grid of about ``n_vertices`` vertices, two triangles per cell.
@@ -140,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         path = write_result("io_read", rows, columns=columns, wall_time_s=wall, notes=notes,
                             params={"vertices": args.vertices, "seconds": args.seconds},
                             command=" ".join(["python bench/bench_io.py",
-                                              *(sys.argv[1:] if argv is None else argv)]))
+                                              *(sys.argv[1:] if argv is None else argv)]), out_dir=RESULTS)
         print(f"wrote {path}")
     return 0
 

@@ -67,6 +67,8 @@ from facefactor.models import Codes, load_model  # noqa: E402
 from facefactor.models import sae_cgan  # noqa: E402,F401  (registers "sae-cgan")
 from facefactor.workflow import train_run  # noqa: E402
 
+RESULTS = Path(__file__).resolve().parent / "results"  # where write_result puts this script's JSON
+
 _LOOP = ["progress=false", "log_every=0", "tensorboard=false"]
 _COSINE = ["optimizer.name=adam", "optimizer.lr=1e-3", "optimizer.schedule=cosine", "optimizer.min_lr=1e-5"]
 _COMA_FAST = ["optimizer.name=adam", "optimizer.lr=1e-3", "optimizer.weight_decay=0",
@@ -595,7 +597,7 @@ def main() -> None:
         print(format_table(rows, [c for c in cols if any(c in r for r in rows)]))
         if not args.no_save:
             path = write_result(f"sae_cgan_{key}_{args.profile}", rows, wall_time_s=wall, columns=cols,
-                                params={**params, "train_s": dict(bench.train_s)}, notes=notes)
+                                params={**params, "train_s": dict(bench.train_s)}, notes=notes, out_dir=RESULTS)
             print(f"wrote {path}", flush=True)
 
     for exp in [e for e in args.experiments.split(",") if e]:

@@ -30,6 +30,8 @@ from facefactor.data import Store  # noqa: E402
 from facefactor.metrics import average_vertex_distance  # noqa: E402
 from facefactor.models.linear import LinearConfig, LinearModel  # noqa: E402
 
+RESULTS = Path(__file__).resolve().parent / "results"  # where write_result puts this script's JSON
+
 
 def nonlinearity(store: Store) -> float:
     """(a): mean |offset_ie - mean_i offset_ie| over identities i, expressions e != neutral."""
@@ -97,7 +99,7 @@ def main() -> None:
     print(f"wall time {wall:.0f} s")
     write_result("synth", rows, params=vars(args), wall_time_s=wall, columns=cols,
                  notes="targets: fw generation <= 180 s, scape <= 1200 s on 2 CPU cores; "
-                       "nonlinear part >= 0.3 mm")
+                       "nonlinear part >= 0.3 mm", out_dir=RESULTS)
 
 
 if __name__ == "__main__":

@@ -71,6 +71,8 @@ from facefactor.models import available_models, load_model  # noqa: E402
 from facefactor.models import vae_gan  # noqa: E402,F401  (registers "vae-gan")
 from facefactor.workflow import train_run  # noqa: E402
 
+RESULTS = Path(__file__).resolve().parent / "results"  # where write_result puts this script's JSON
+
 DATASETS = ("coma", "bu", "scape")
 LATENT = {"coma": 4, "bu": 40, "scape": 64}
 
@@ -371,7 +373,7 @@ def main() -> None:
                                         # earlier invocation: wall_time_s is then only this one's evaluation)
                                         "train_time_s_sum": sum(r.get("train_s") or 0.0 for r in rows),
                                         "threads": args.threads or None, "runs": str(bench.runs)},
-                                notes=notes)
+                                notes=notes, out_dir=RESULTS)
             print(f"wrote {path}")
 
 

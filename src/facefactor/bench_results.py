@@ -1,6 +1,7 @@
 """The one results schema of every benchmark in ``bench/``.
 
-Every bench script prints its table and writes ``bench/results/<experiment>.json``::
+Every bench script prints its table and writes ``<out_dir>/<experiment>.json`` (the scripts pass
+their ``bench/results``; the library never guesses where a checkout is)::
 
     {
       "schema": "facefactor.bench/1",
@@ -30,19 +31,20 @@ from typing import Any, Sequence
 
 from facefactor._atomic import atomic_path
 
-__all__ = ["SCHEMA", "machine_info", "git_revision", "write_result", "format_table", "results_dir"]
+__all__ = ["SCHEMA", "machine_info", "git_revision", "write_result", "format_table"]
 
 SCHEMA = "facefactor.bench/1"
 
 
-def results_dir() -> Path:
-    """``bench/results`` of the checkout this package was installed from (editable install)."""
-    return Path(__file__).resolve().parents[2] / "bench" / "results"
-
-
 def git_revision() -> str:
-    root = Path(__file__).resolve().parents[2]
+    """The git revision of the checkout this package runs from (``-dirty`` with uncommitted
+    changes), or "unknown" for an installed copy outside a git checkout of facefactor."""
+    root = Path(__file__).resolve().parent
     try:
+        top = Path(subprocess.run(["git", "rev-parse", "--show-toplevel"], cwd=root, capture_output=True,
+                                  text=True, check=True).stdout.strip())
+        if not (top / "src" / "facefactor" / "__init__.py").is_file():
+            return "unknown"  # installed inside somebody else's repository
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
                              text=True, check=True).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
@@ -98,9 +100,9 @@ def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None =
 def write_result(experiment: str, rows: Sequence[dict[str, Any]], *, command: str | None = None,
                  params: dict[str, Any] | None = None, wall_time_s: float | None = None,
                  notes: str = "", columns: Sequence[str] | None = None,
-                 out_dir: str | os.PathLike | None = None) -> Path:
+                 out_dir: str | os.PathLike) -> Path:
     """Write one experiment's results as ``<out_dir>/<experiment>.json`` (atomically)."""
-    out = Path(out_dir) if out_dir is not None else results_dir()
+    out = Path(out_dir)
     doc = {
         "schema": SCHEMA,
         "experiment": experiment,
