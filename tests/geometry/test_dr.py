@@ -153,7 +153,7 @@ def test_ict_round_trip(ict):
     ex = ict.expressions()
     back = solver.vertices(solver.features(ex), centroid=ex.mean(1))
     err = np.linalg.norm(back - ex, axis=-1)
-    assert err.mean() < 0.01  # millimetres, the target
+    assert err.mean() < 0.01  # millimetres, the DR round-trip target
     exact = DRSolver(ict.neutral, ict.faces, gao_weight=0.0)
     sub = ex[[24, 0, 40]]
     back = exact.vertices(exact.features(sub), centroid=sub.mean(1))

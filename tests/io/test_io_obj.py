@@ -187,7 +187,7 @@ def test_error_line_numbers_count_every_line(write_file):
 
 @pytest.mark.slow
 def test_not_slower_than_trimesh(tmp_path):
-    """The issue's speed bar: a 10k-vertex OBJ reads at least as fast as trimesh reads it."""
+    """The speed bar: a 10k-vertex OBJ reads at least as fast as trimesh reads it."""
     import time
 
     side = 100

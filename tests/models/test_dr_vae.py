@@ -405,7 +405,7 @@ def test_procedural_store(tmp_path) -> None:
         from facefactor.data.synth import SynthConfig, synthesize
 
         synthesize(SynthConfig(preset="fw", source="procedural", ids=3, resolution=24), tmp_path / "store")
-    except ImportError as err:  # the procedural generator belongs to another issue
+    except ImportError as err:  # the procedural generator is optional here
         pytest.skip(f"procedural store unavailable: {err}")
     from facefactor.data import Store
 

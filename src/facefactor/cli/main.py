@@ -16,8 +16,8 @@ import facefactor
 
 __all__ = ["main", "entry", "build_parser"]
 
-# Subcommand modules, in the order they appear in --help. A module that does not exist yet
-# (a later issue adds it) is skipped.
+# Subcommand modules, in the order they appear in --help. A module that is not importable
+# (not installed in this copy) is skipped.
 _COMMAND_MODULES = (
     "facefactor.cli.data",
     "facefactor.cli.metrics",

@@ -189,8 +189,8 @@ def disentanglement_error(identity_meshes: Any, identity_labels: Any, *, min_siz
     """E_dis (Gu 2024, eq. 3.10): consistency of the neutrals extracted from one person's expressions.
 
     Gu writes ``E_dis = sigma(||X_hat_(i,a) - X_bar_(i,a)||_2)`` with ``X_bar`` the mean of the K
-    extracted identity shapes of identity i. The operator sigma is not spelled out; following
-    the issue we take, per identity, the mean over its K extracted neutrals of their average
+    extracted identity shapes of identity i. The operator sigma is not spelled out; we take,
+    per identity, the mean over its K extracted neutrals of their average
     vertex distance to the centroid (:func:`centroid_distance`), then mean and median over
     identities. Unlike Jiang's E_id (a per-vertex RMS over k), this averages plain distances, so
     E_dis <= E_id for the same meshes.
