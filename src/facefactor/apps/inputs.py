@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from facefactor._batching import batch_slices, batches
 from facefactor.data.importers import TopologyMismatchError
 from facefactor.models.base import Codes, FaceModel
 
@@ -106,8 +107,7 @@ def encode_faces(model: FaceModel, verts: Any, batch_size: int = ENCODE_BATCH) -
     n = int(verts.shape[0])
     if n == 0:
         raise ValueError("encode_faces: no faces to encode")
-    return Codes.cat(model.encode(to_model(model, verts[s:s + batch_size])).detach()
-                     for s in range(0, n, batch_size))
+    return Codes.cat(model.encode(to_model(model, block)).detach() for block in batches(verts, batch_size))
 
 
 def decode_numpy(verts: Tensor) -> np.ndarray:
@@ -307,12 +307,12 @@ class FaceSet:
         """Vertices in blocks (b, V, 3), in order; files are read (and checked) a block at a time."""
         from facefactor.io import read_mesh
 
-        for s in range(0, len(self), batch_size):
+        for sl in batch_slices(len(self), batch_size):
             if self.is_store:
-                yield np.asarray(self._store.vertices[self.indices[s:s + batch_size]])
+                yield np.asarray(self._store.vertices[self.indices[sl]])
             else:
                 block = []
-                for f, name in zip(self._files[s:s + batch_size], self.names[s:s + batch_size]):
+                for f, name in zip(self._files[sl], self.names[sl]):
                     mesh = read_mesh(f)
                     check_topology(model, mesh.n_vertices, mesh.faces, str(self.source / name))
                     block.append(mesh.vertices)

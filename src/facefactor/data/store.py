@@ -29,6 +29,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from facefactor._batching import batches
 from facefactor._atomic import PARTIAL_MARKER
 from facefactor._jsonfile import read_json
 from facefactor.data._checks import index_array, check_split_parts, first_appearance
@@ -356,8 +357,8 @@ class Store:
     def _chunks(self, indices: np.ndarray) -> Iterator[np.ndarray]:
         """Yield (B, V, 3) float32 blocks of ``vertices[indices]`` of at most ~_CHUNK_BYTES each."""
         rows = max(1, _CHUNK_BYTES // max(1, self.num_vertices * 12))
-        for start in range(0, len(indices), rows):
-            yield np.asarray(self._vertices[indices[start:start + rows]])
+        for block in batches(indices, rows):
+            yield np.asarray(self._vertices[block])
 
     def mean_face(self, indices: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
         """Mean of the given samples' vertices (all samples by default), summed in float64.

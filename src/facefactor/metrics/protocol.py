@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from facefactor._batching import batches
 from facefactor.metrics.curves import cumulative_error_curve
 from facefactor.metrics.decomposition import (
     disentanglement_error,
@@ -45,11 +46,6 @@ __all__ = ["EVAL_SCHEMA", "evaluate", "format_eval_table", "CURVE_THRESHOLDS"]
 EVAL_SCHEMA = "facefactor.eval/1"
 #: thresholds (mm) of the cumulative error curve
 CURVE_THRESHOLDS = tuple(float(x) for x in np.round(np.arange(0.0, 5.01, 0.25), 2))
-
-
-def _batches(indices: np.ndarray, size: int):
-    for start in range(0, len(indices), size):
-        yield indices[start:start + size]
 
 
 def _to_tensor(model: Any, verts: np.ndarray) -> torch.Tensor:
@@ -108,7 +104,7 @@ def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "t
     id_codes, id_meshes, exp_meshes = [], [], []
     t_enc = t_dec = 0.0
     warm = False
-    for b in _batches(idx, batch_size):
+    for b in batches(idx, batch_size):
         gt = np.asarray(store.vertices[b], dtype=np.float64)
         x = _to_tensor(model, gt)
         if not warm:  # one warm-up call so timings exclude lazy initialisation

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from torch import Tensor
 
+from facefactor._batching import batches
 from facefactor.models.coma_losses import coma_loss
 
 if TYPE_CHECKING:
@@ -60,11 +61,11 @@ def normalization_stats(vertices: Any, indices: Any, chunk: int = 1024) -> tuple
     if idx.size == 0:
         raise ValueError("normalization_stats: no samples")
     total = np.zeros(vertices.shape[1:], dtype=np.float64)
-    for start in range(0, idx.size, chunk):
-        total += np.asarray(vertices[np.sort(idx[start:start + chunk])], dtype=np.float64).sum(0)
+    for block in batches(idx, chunk):
+        total += np.asarray(vertices[np.sort(block)], dtype=np.float64).sum(0)
     mean = total / idx.size
     sq = np.zeros_like(total)
-    for start in range(0, idx.size, chunk):
-        block = np.asarray(vertices[np.sort(idx[start:start + chunk])], dtype=np.float64) - mean
+    for block in batches(idx, chunk):
+        block = np.asarray(vertices[np.sort(block)], dtype=np.float64) - mean
         sq += (block * block).sum(0)
     return mean, np.sqrt(sq / idx.size)

@@ -83,6 +83,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from facefactor._batching import batches
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models.dr_vae_losses import PHASES, LossWeights
 from facefactor.models._checks import check_code, check_vertex_batch, standard_normal
@@ -604,8 +605,8 @@ class DRVAE(FaceModel):
         was_training = self.training
         self.eval()
         with torch.no_grad():
-            for s in range(0, len(rows), 64):
-                x = torch.from_numpy(data.features[rows[s:s + 64]]).to(device)
+            for block in batches(rows, 64):
+                x = torch.from_numpy(data.features[block]).to(device)
                 mus_id.append(self.id_branch.encode(x)[0].double().cpu())
                 mus_exp.append(self.exp_branch.encode(x)[0].double().cpu())
         self.train(was_training)

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from facefactor._batching import batch_slices, batches
 from facefactor._atomic import atomic_path
 from facefactor.models.dr_vae_losses import phase_loss
 from facefactor.models._checks import as_index_array
@@ -164,8 +165,8 @@ def prepare_training_data(store: Any, train_indices: Any, config: DRVAEConfig) -
     faces = np.asarray(store.faces, dtype=np.int64)
     nv = int(store.vertices.shape[1])
     verts = np.empty((idx.size, nv, 3), dtype=np.float64)
-    for s in range(0, idx.size, _CHUNK):
-        verts[s:s + _CHUNK] = store.vertices[idx[s:s + _CHUNK]]
+    for sl in batch_slices(idx.size, _CHUNK):
+        verts[sl] = store.vertices[idx[sl]]
     neutral_pos = np.searchsorted(idx, neutral_index)  # rows of each identity's neutral
     id_row = neutral_pos[row_identity]
     ref = verts[neutral_pos].mean(axis=0)
@@ -177,8 +178,8 @@ def prepare_training_data(store: Any, train_indices: Any, config: DRVAEConfig) -
 
     def feats_of(v: np.ndarray) -> np.ndarray:
         out = np.empty(v.shape[:2] + (c,), dtype=np.float32)
-        for s in range(0, len(v), _CHUNK):
-            out[s:s + _CHUNK] = solver.features(v[s:s + _CHUNK]) if dr else v[s:s + _CHUNK]
+        for sl in batch_slices(len(v), _CHUNK):
+            out[sl] = solver.features(v[sl]) if dr else v[sl]
         return out
 
     n = idx.size
@@ -202,8 +203,8 @@ def prepare_training_data(store: Any, train_indices: Any, config: DRVAEConfig) -
             for i, pos in enumerate(neutral_pos):
                 rows = np.flatnonzero(row_identity == i)
                 own = DRSolver(verts[pos], faces, weights=config.dr_weights, inverse=config.dr_inverse)
-                for s in range(0, len(rows), _CHUNK):
-                    exp_raw[rows[s:s + _CHUNK]] = own.features(verts[rows[s:s + _CHUNK]])
+                for block in batches(rows, _CHUNK):
+                    exp_raw[block] = own.features(verts[block])
         else:
             exp_raw = (ref + verts - verts[id_row]).astype(np.float32)
         exp_centroid = ref.mean(axis=0) + centroid - centroid[id_row]
@@ -220,8 +221,8 @@ def prepare_training_data(store: Any, train_indices: Any, config: DRVAEConfig) -
     features = np.concatenate([real, aug]) if a else real
     del real, aug
     center, scale = feature_normalization([features, exp_raw], config.normalize, config.bound)
-    for s in range(0, len(features), _CHUNK):
-        features[s:s + _CHUNK] = (features[s:s + _CHUNK] - center) / scale
+    for sl in batch_slices(len(features), _CHUNK):
+        features[sl] = (features[sl] - center) / scale
     exp_features = ((exp_raw - center) / scale).astype(np.float32)
     return TrainingData(
         ref_verts=ref, features=features, id_row=np.concatenate([id_row, n + np.arange(a)]).astype(np.int64),

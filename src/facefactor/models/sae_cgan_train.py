@@ -10,6 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from facefactor._batching import batches
 from facefactor.models.sae_cgan_losses import discriminator_loss, generator_loss, sae_loss
 from facefactor.train import Stage, run_stages
 from facefactor.train.trainer import StepContext
@@ -45,8 +46,8 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
         raise ValueError(f"sae-cgan: condition=au but store {store.path} has no 'au' label "
                          f"(it has: {store.label_names})")
     mean_face = store.mean_face(idx)
-    sq = sum(float(((np.asarray(store.vertices[idx[s:s + 256]], dtype=np.float64) - mean_face) ** 2).sum())
-             for s in range(0, idx.size, 256))
+    sq = sum(float(((np.asarray(store.vertices[block], dtype=np.float64) - mean_face) ** 2).sum())
+             for block in batches(idx, 256))
     rms = float(np.sqrt(sq / (idx.size * mean_face.size)))
     model = cls.build(mean_face, store.faces, rms if rms > 0 else 1.0, id_names.tolist(), exp_names.tolist(),
                       config, au_columns, au_aliases)
@@ -100,8 +101,8 @@ def _fit_code_statistics(model: SaeCgan, store: Any, idx: np.ndarray) -> Tensor:
     device = next(model.parameters()).device
     with torch.no_grad():
         zi, ze = [], []
-        for s in range(0, idx.size, 256):
-            v = torch.as_tensor(np.asarray(store.vertices[idx[s:s + 256]]), dtype=torch.float32, device=device)
+        for block in batches(idx, 256):
+            v = torch.as_tensor(np.asarray(store.vertices[block]), dtype=torch.float32, device=device)
             c = model.encode(v)
             zi.append(c.identity)
             ze.append(c.expression)

@@ -48,6 +48,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from facefactor._batching import batches
 from facefactor.models._checks import check_template
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models.vae_gan_losses import LOGVAR_RANGE, LossWeights
@@ -510,8 +511,7 @@ def point_cloud_errors(model: VaeGan, verts: Any, num_points: int, seed: Any = 0
     model.eval()
     dtype, device = model.mean_face.dtype, model.mean_face.device
     out = {"points": [], "vertices": [], "identity_gap": []}
-    for start in range(0, len(v), batch_size):
-        block = v[start:start + batch_size]
+    for block in batches(v, batch_size):
         pts = np.stack([sample_points(f, faces, num_points, seed=rng) for f in block])
         gt = torch.as_tensor(block, dtype=dtype, device=device)
         c_pts = model.encode_points(torch.as_tensor(pts, dtype=dtype, device=device))
