@@ -17,7 +17,8 @@ import facefactor.models.sae_cgan  # noqa: F401  (registers "sae-cgan")
 from facefactor.data import Store
 from facefactor.models import load_model
 from facefactor.models.base import Codes
-from facefactor.models.sae_cgan import SaeCgan, SaeCganConfig, discriminator_loss, generator_loss, sae_loss
+from facefactor.models.sae_cgan import SaeCgan, SaeCganConfig
+from facefactor.models.sae_cgan_losses import discriminator_loss, generator_loss, sae_loss
 
 TINY = Path(__file__).resolve().parents[2] / "configs" / "sae-cgan-tiny.yaml"
 
@@ -42,14 +43,14 @@ def store_path(tmp_path_factory, _one_thread) -> Path:
 
 @pytest.fixture(scope="module")
 def run_class(store_path, tmp_path_factory) -> Path:
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     return train_run("sae-cgan", store_path, tmp_path_factory.mktemp("sae_cgan") / "run", config_yaml=TINY)
 
 
 @pytest.fixture(scope="module")
 def run_au(store_path, tmp_path_factory) -> Path:
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     return train_run("sae-cgan", store_path, tmp_path_factory.mktemp("sae_cgan") / "run_au", config_yaml=TINY,
                      overrides=["condition=au", "z_id=gaussian", "gan_epochs=20"])

@@ -1,25 +1,28 @@
-"""``facefactor eval RUN STORE``: the shared evaluation protocol (facefactor.metrics.protocol)."""
+"""``facefactor eval RUN [STORE]``: the shared evaluation protocol (facefactor.metrics.protocol).
+
+Without STORE (or ``--split``) the run's own, from ``RUN/config.json``, are used, and the command
+says so."""
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
+from facefactor.cli._runs import add_split_option, run_store_and_split
 from facefactor.cli._types import positive_int as _positive
 
 __all__ = ["register"]
 
 
 def _run(args: argparse.Namespace) -> int:
-    from facefactor._atomic import atomic_path
+    from facefactor._jsonfile import write_json
     from facefactor.data import Store
     from facefactor.metrics.protocol import evaluate, format_eval_table
     from facefactor.models import load_model
-
     model = load_model(args.run)
-    store = Store.open(args.store)
-    doc = evaluate(model, store, split=args.split, part=args.part, batch_size=args.batch_size,
+    store_path, split = run_store_and_split(args.run, args.store, args.split)
+    store = Store.open(store_path)
+    doc = evaluate(model, store, split=split, part=args.part, batch_size=args.batch_size,
                    generation=not args.no_generation, n_pairs=args.n_pairs,
                    n_specificity=args.n_specificity, seed=args.seed)
     doc["run"] = str(args.run)
@@ -31,12 +34,9 @@ def _run(args: argparse.Namespace) -> int:
         print("  generation: " + ", ".join(f"{k}={g[k]:.4g}" for k in ("div", "div_id", "div_exp", "sp")
                                            if g.get(k) is not None))
     if args.json:
-        with atomic_path(args.json) as tmp:
-            tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        write_json(args.json, doc)
         print(f"wrote {args.json}")
     return 0
-
-
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -45,8 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "E_dis, AVD_neu), rank-1 identification, generation (DIV, SP) and "
                                    "timings of a trained model on the test samples of a split.")
     p.add_argument("run", type=Path, help="run directory (facefactor train --out RUN)")
-    p.add_argument("store", type=Path, help="dataset store")
-    p.add_argument("--split", default="default", help="split name (default: default)")
+    p.add_argument("store", type=Path, nargs="?", default=None,
+                   help="dataset store (default: the one the run was trained on)")
+    add_split_option(p, "the run's")
     p.add_argument("--part", default="test", choices=("train", "test", "val", "all"))
     p.add_argument("--json", type=Path, default=None, help="write the result document here")
     p.add_argument("--batch-size", type=_positive, default=64)

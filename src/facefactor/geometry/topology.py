@@ -1,13 +1,16 @@
 """Mesh topology from a shared triangle list: edges, one-ring neighbours, degrees, boundary loops.
 
 All functions take ``faces`` as an (F, 3) integer array of 0-based vertex indices (any integer
-dtype; returned indices are int64). They depend on the faces only, so one call serves every mesh
-of a topology.
+dtype; returned indices are int64) and, where they give one value per vertex, ``num_vertices`` V
+(default ``faces.max() + 1``). They depend on the faces only, so one call serves every mesh of a
+topology.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from ._checks import check_faces, check_faces_and_count
 
 __all__ = [
     "check_faces",
@@ -20,54 +23,6 @@ __all__ = [
     "boundary_loops",
     "isolated_vertices",
 ]
-
-
-def check_faces(faces, num_vertices: int | None = None, *, name: str = "faces") -> np.ndarray:
-    """Validate a triangle list and return it as a C-contiguous (F, 3) int64 array.
-
-    Args:
-        faces: (F, 3) integer array (numpy or anything ``np.asarray`` accepts).
-        num_vertices: if given, every index must lie in ``[0, num_vertices)``.
-        name: what to call the array in error messages.
-
-    Returns:
-        (F, 3) int64 array.
-
-    Raises:
-        TypeError: if ``faces`` is not of an integer dtype.
-        ValueError: if the shape is not (F, 3), an index is negative or ``>= num_vertices``, or a
-            triangle repeats a vertex.
-    """
-    arr = np.asarray(faces)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"expected {name} of shape (F, 3), got {arr.shape}")
-    if arr.size and not np.issubdtype(arr.dtype, np.integer):
-        raise TypeError(f"expected integer {name}, got dtype {arr.dtype}")
-    arr = np.ascontiguousarray(arr, dtype=np.int64)
-    if arr.size:
-        lo = int(arr.min())
-        if lo < 0:
-            bad = int(np.argwhere(arr < 0)[0, 0])
-            raise ValueError(f"{name} has a negative vertex index {lo} (face {bad})")
-        if num_vertices is not None:
-            hi = int(arr.max())
-            if hi >= num_vertices:
-                bad = int(np.argwhere(arr >= num_vertices)[0, 0])
-                raise ValueError(
-                    f"{name} index {hi} out of range for {num_vertices} vertices (face {bad})")
-        rep = (arr[:, 0] == arr[:, 1]) | (arr[:, 1] == arr[:, 2]) | (arr[:, 0] == arr[:, 2])
-        if rep.any():
-            bad = int(np.flatnonzero(rep)[0])
-            raise ValueError(f"{name} {bad} repeats a vertex: {arr[bad].tolist()}")
-    return arr
-
-
-def _num_vertices(faces: np.ndarray, num_vertices: int | None) -> int:
-    if num_vertices is None:
-        return int(faces.max()) + 1 if faces.size else 0
-    if int(num_vertices) < 0:
-        raise ValueError(f"expected num_vertices >= 0, got {num_vertices}")
-    return int(num_vertices)
 
 
 def _directed_half_edges(faces: np.ndarray) -> np.ndarray:
@@ -101,8 +56,7 @@ def vertex_neighbors(faces, num_vertices: int | None = None) -> list[np.ndarray]
     Returns:
         List of V sorted int64 arrays; entry i holds the vertices sharing an edge with i.
     """
-    f = check_faces(faces, num_vertices)
-    n = _num_vertices(f, num_vertices)
+    f, n = check_faces_and_count(faces, num_vertices)
     e = edges(f)
     src = np.concatenate([e[0], e[1]])
     dst = np.concatenate([e[1], e[0]])
@@ -113,33 +67,15 @@ def vertex_neighbors(faces, num_vertices: int | None = None) -> list[np.ndarray]
 
 
 def vertex_degrees(faces, num_vertices: int | None = None) -> np.ndarray:
-    """Number of distinct neighbours of each vertex.
-
-    Args:
-        faces: (F, 3) int.
-        num_vertices: V (default ``faces.max() + 1``).
-
-    Returns:
-        (V,) int64.
-    """
-    f = check_faces(faces, num_vertices)
-    n = _num_vertices(f, num_vertices)
+    """Number of distinct neighbours of each vertex: (V,) int64."""
+    f, n = check_faces_and_count(faces, num_vertices)
     e = edges(f)
     return np.bincount(e.ravel(), minlength=n).astype(np.int64)
 
 
 def vertex_faces(faces, num_vertices: int | None = None) -> list[np.ndarray]:
-    """Faces incident to each vertex.
-
-    Args:
-        faces: (F, 3) int.
-        num_vertices: V (default ``faces.max() + 1``).
-
-    Returns:
-        List of V sorted int64 arrays of face indices.
-    """
-    f = check_faces(faces, num_vertices)
-    n = _num_vertices(f, num_vertices)
+    """Faces incident to each vertex: a list of V sorted int64 arrays of face indices."""
+    f, n = check_faces_and_count(faces, num_vertices)
     v = f.ravel()
     fid = np.repeat(np.arange(len(f), dtype=np.int64), 3)
     order = np.lexsort((fid, v))
@@ -186,17 +122,8 @@ def boundary_edges(faces) -> np.ndarray:
 
 
 def boundary_vertices(faces, num_vertices: int | None = None) -> np.ndarray:
-    """Boolean mask of the vertices on a boundary edge.
-
-    Args:
-        faces: (F, 3) int.
-        num_vertices: V (default ``faces.max() + 1``).
-
-    Returns:
-        (V,) bool.
-    """
-    f = check_faces(faces, num_vertices)
-    n = _num_vertices(f, num_vertices)
+    """Boolean mask (V,) of the vertices on a boundary edge."""
+    f, n = check_faces_and_count(faces, num_vertices)
     mask = np.zeros(n, dtype=bool)
     mask[boundary_edges(f).ravel()] = True
     return mask

@@ -43,11 +43,11 @@ import torch
 from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
-from facefactor.models.pca import check_vertex_batch
+from facefactor.models._checks import check_vertex_batch
 from facefactor.nn import ChebConv, FixedSparseMatrix
-from facefactor.train.trainer import OptimizerConfig, TrainConfig, Trainer, make_optimizer, make_scheduler
+from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
-__all__ = ["ComaConfig", "Coma", "coma_loss", "normalization_stats"]
+__all__ = ["ComaConfig", "Coma"]
 
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU}
 _LOSSES = ("l1", "l2")
@@ -105,31 +105,6 @@ class ComaConfig(TrainConfig):
         self.optimizer.validate()
 
 
-def normalization_stats(vertices: Any, indices: Any, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
-    """Per-vertex mean and standard deviation over samples, read in chunks (memmap friendly).
-
-    Args:
-        vertices: (N, V, 3) float array (e.g. a store's memory-mapped vertices).
-        indices: (n,) sample indices, n >= 1.
-        chunk: samples read at once.
-
-    Returns:
-        ``(mean, std)``: (V, 3) float64 each; ``std`` is the population standard deviation.
-    """
-    idx = np.asarray(indices, dtype=np.int64)
-    if idx.size == 0:
-        raise ValueError("normalization_stats: no samples")
-    total = np.zeros(vertices.shape[1:], dtype=np.float64)
-    for start in range(0, idx.size, chunk):
-        total += np.asarray(vertices[np.sort(idx[start:start + chunk])], dtype=np.float64).sum(0)
-    mean = total / idx.size
-    sq = np.zeros_like(total)
-    for start in range(0, idx.size, chunk):
-        block = np.asarray(vertices[np.sort(idx[start:start + chunk])], dtype=np.float64) - mean
-        sq += (block * block).sum(0)
-    return mean, np.sqrt(sq / idx.size)
-
-
 @register_model("coma")
 class Coma(FaceModel):
     """The CoMA mesh autoencoder; see the module docstring.
@@ -144,6 +119,7 @@ class Coma(FaceModel):
 
     capabilities = frozenset({"reconstruct"})
     Config = ComaConfig
+    normalization = ("mean", "std")  # per vertex coordinate: (B, V, 3) -> (B, V, 3)
 
     def __init__(self, config: dict[str, Any], matrices: dict[str, list[Any]] | None = None):
         super().__init__(config)
@@ -229,14 +205,6 @@ class Coma(FaceModel):
         return model
 
     # -- the autoencoder ------------------------------------------------------------------------
-    def normalize(self, verts: Tensor) -> Tensor:
-        """``(verts - mean) / std``. verts: (B, V, 3) -> (B, V, 3)."""
-        return (verts - self.mean.to(verts.dtype)) / self.std.to(verts.dtype)
-
-    def denormalize(self, x: Tensor) -> Tensor:
-        """Inverse of :meth:`normalize`."""
-        return x * self.std.to(x.dtype) + self.mean.to(x.dtype)
-
     def encode_normalized(self, x: Tensor) -> Tensor:
         """Latent (B, L) of normalised vertices x (B, V, 3)."""
         for conv, down in zip(self.enc_convs, self.downs):
@@ -279,58 +247,6 @@ class Coma(FaceModel):
         continues a killed run. With ``val_fraction > 0`` the best model on the held-out samples
         is returned, else the last one.
         """
-        from facefactor.models.pca import as_index_array
+        from facefactor.models.coma_train import train_coma
 
-        from facefactor.train.trainer import seed_everything
-
-        config.validate()
-        seed_everything(config.seed)  # the initial weights are a function of the seed alone
-        idx = as_index_array(train_indices, len(store), "train_indices")
-        if idx.size < 1:
-            raise ValueError("coma: no training samples")
-        rng = np.random.default_rng(np.random.SeedSequence([config.seed, 0xC0FA]))
-        n_val = int(round(config.val_fraction * idx.size))
-        if n_val >= idx.size:
-            raise ValueError(f"coma: val_fraction {config.val_fraction} leaves no training samples of {idx.size}")
-        perm = rng.permutation(idx.size)
-        val_idx, fit_idx = np.sort(idx[perm[:n_val]]), np.sort(idx[perm[n_val:]])
-        mean, std = normalization_stats(store.vertices, fit_idx)
-        model = cls.build(mean, store.faces, config, mean=mean, std=std)
-
-        opt = make_optimizer(model.parameters(), config.optimizer)
-        sched = make_scheduler(opt, config.optimizer, config.epochs)
-        loss_kind = config.loss
-
-        def loss_fn(m: "Coma", batch: dict[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
-            return coma_loss(m, batch["vertices"], loss_kind)
-
-        trainer = Trainer(model, store.torch_dataset(fit_idx), config, run_dir, loss_fn=loss_fn,
-                          optimizers=opt, schedulers=sched,
-                          val_data=store.torch_dataset(val_idx) if n_val else None)
-        result = trainer.fit()
-        if n_val and config.keep_best and result.best_epoch is not None:
-            from facefactor.train.checkpoint import load_checkpoint
-
-            model.load_state_dict(load_checkpoint(Path(run_dir) / "checkpoints" / "best").model_state)
-        return model.cpu().eval()
-
-
-def coma_loss(model: Coma, verts: Tensor, kind: str = "l1") -> tuple[Tensor, dict[str, Tensor]]:
-    """CoMA's training loss on a batch and the mean vertex distance in mm.
-
-    Args:
-        model: the autoencoder.
-        verts: (B, V, 3) float faces, mm.
-        kind: ``"l1"`` (mean absolute error) or ``"l2"`` (mean squared error) of the normalised
-            coordinates.
-
-    Returns:
-        ``(loss, {"v2v_mm": mean Euclidean vertex error in mm})``; both means over the batch.
-    """
-    x = model.normalize(verts)
-    pred = model.decode_normalized(model.encode_normalized(x))
-    diff = pred - x
-    loss = diff.abs().mean() if kind == "l1" else diff.square().mean()
-    with torch.no_grad():
-        v2v = (diff * model.std.to(diff.dtype)).norm(dim=-1).mean()
-    return loss, {"v2v_mm": v2v}
+        return train_coma(cls, store, train_indices, config, run_dir)
