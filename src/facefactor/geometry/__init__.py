@@ -15,6 +15,7 @@ from .topology import (
     vertex_faces,
     vertex_neighbors,
 )
+from .spirals import one_ring_fans, spiral_sequences
 from .laplacian import (
     adjacency_matrix,
     chebyshev_laplacian,
@@ -61,6 +62,9 @@ __all__ = [
     "vertex_degrees",
     "vertex_faces",
     "vertex_neighbors",
+    # spirals
+    "one_ring_fans",
+    "spiral_sequences",
     # laplacians
     "adjacency_matrix",
     "chebyshev_laplacian",
