@@ -5,6 +5,7 @@ from facefactor.nn.mlp import MLP
 from facefactor.nn.normalize import denormalize, normalize
 from facefactor.nn.pointnet import PointNet
 from facefactor.nn.pool import FixedSparseMatrix, as_coo_arrays, sparse_mm
+from facefactor.nn.spiral_conv import SpiralConv
 
-__all__ = ["ChebConv", "FixedSparseMatrix", "MLP", "PointNet", "as_coo_arrays", "chebyshev_basis", "denormalize", "normalize",
-           "sparse_mm"]
+__all__ = ["ChebConv", "FixedSparseMatrix", "MLP", "PointNet", "SpiralConv", "as_coo_arrays", "chebyshev_basis",
+           "denormalize", "normalize", "sparse_mm"]
