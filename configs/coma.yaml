@@ -8,6 +8,10 @@ channels: [16, 16, 16, 32]
 K: 6
 factors: [4, 4, 4, 4]
 activation: elu
+# backbone: cheb (CoMA's ChebConv) or spiral (SpiralNet++'s SpiralConv, spiral_length entries)
+backbone: cheb
+spiral_length: 9
+spiral_dilation: 1
 loss: l1
 val_fraction: 0.0
 epochs: 300

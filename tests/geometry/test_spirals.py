@@ -94,3 +94,15 @@ def test_bad_input_is_refused() -> None:
     bowtie = np.array([[0, 1, 2], [0, 3, 4]])  # two fans meeting at vertex 0
     with pytest.raises(ValueError, match="vertex 0 form 2 separate fans"):
         one_ring_fans(bowtie)
+
+
+def test_non_manifold_vertices_are_ordered_fan_by_fan_when_not_strict() -> None:
+    bowtie = np.array([[0, 1, 2], [0, 3, 4]])
+    assert one_ring_fans(bowtie, strict=False)[0].tolist() == [1, 2, 3, 4]
+    flipped = OCTAHEDRON.copy()
+    flipped[0] = flipped[0, ::-1]
+    nbrs = vertex_neighbors(flipped)
+    for v, fan in enumerate(one_ring_fans(flipped, strict=False)):
+        assert sorted(fan.tolist()) == sorted(nbrs[v].tolist())  # every neighbour once
+    table = spiral_sequences(flipped, 6, strict=False)
+    assert all(sorted(row.tolist()) == list(range(6)) for row in table)

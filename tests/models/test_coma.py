@@ -160,6 +160,28 @@ def test_train_lowers_loss_saves_and_reloads_identically(store: Path, tmp_path: 
         assert torch.equal(loaded.encode(x).latent, model.encode(x).latent)
 
 
+def test_spiral_backbone_trains_saves_and_reloads_identically(store: Path, tmp_path: Path) -> None:
+    from facefactor.data import Store
+    from facefactor.nn import SpiralConv
+
+    st = Store.open(store)
+    cfg = _tiny(epochs=8, backbone="spiral", spiral_length=7)
+    model = Coma.train_model(st, st.split("default").train, cfg, tmp_path / "run")
+    convs = [*model.enc_convs, *model.dec_convs, model.out_conv]
+    assert all(isinstance(c, SpiralConv) and c.length == 7 for c in convs)
+    assert [c.num_vertices for c in model.enc_convs] == model.config["level_vertices"][:3]
+    losses = _epoch_losses(tmp_path / "run")
+    assert len(losses) == 8 and losses[-1] < 0.65 * losses[0], losses
+    model.save(tmp_path / "saved")
+    loaded = load_model(tmp_path / "saved")
+    assert loaded.config["backbone"] == "spiral"
+    x = torch.from_numpy(np.asarray(st.vertices[st.split("default").test])).float()
+    with torch.no_grad():
+        assert torch.equal(loaded.reconstruct(x), model.reconstruct(x))
+    with pytest.raises(ValueError, match="config backbone: expected one of"):
+        _tiny(backbone="graph")
+
+
 def _cli_train(store: Path, run: Path, *extra: str) -> int:
     return main(["train", "coma", str(store), "--out", str(run), "--config", str(TINY), *extra])
 

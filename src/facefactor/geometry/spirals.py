@@ -32,12 +32,16 @@ from .topology import check_faces
 __all__ = ["spiral_sequences", "one_ring_fans"]
 
 
-def one_ring_fans(faces: Any, num_vertices: int | None = None) -> list[np.ndarray]:
+def one_ring_fans(faces: Any, num_vertices: int | None = None, *, strict: bool = True) -> list[np.ndarray]:
     """Each vertex's neighbours in counter-clockwise order around it.
 
     Args:
         faces: (F, 3) int triangles, consistently oriented.
         num_vertices: V (default ``faces.max() + 1``).
+        strict: raise for a vertex whose faces do not form a single consistently oriented fan.
+            With ``strict=False`` such a vertex (decimated meshes have a few at their coarsest
+            levels) gets its fans one after another: each walked counter-clockwise as far as it
+            goes, the next starting at the lowest-index neighbour not yet reached.
 
     Returns:
         V arrays of neighbour indices. An interior vertex's fan is a cycle (its first entry is the
@@ -45,8 +49,8 @@ def one_ring_fans(faces: Any, num_vertices: int | None = None) -> list[np.ndarra
         other. An isolated vertex has an empty fan.
 
     Raises:
-        ValueError: for bad faces, or a vertex whose faces do not form a single fan (a non-manifold
-            vertex, or faces of inconsistent orientation).
+        ValueError: for bad faces, or (``strict``) a vertex whose faces do not form a single fan
+            (a non-manifold vertex, or faces of inconsistent orientation).
     """
     f = check_faces(faces, num_vertices)
     n = int(f.max()) + 1 if num_vertices is None else int(num_vertices)
@@ -62,31 +66,38 @@ def one_ring_fans(faces: Any, num_vertices: int | None = None) -> list[np.ndarra
         if corners.size == 0:
             fans.append(np.zeros(0, dtype=np.int64))
             continue
-        step = dict(zip(nxt[corners].tolist(), after[corners].tolist()))
-        if len(step) != corners.size:
+        step: dict[int, int] = {}
+        for a, b in zip(nxt[corners].tolist(), after[corners].tolist()):
+            step.setdefault(a, b)
+        if strict and len(step) != corners.size:
             raise ValueError(f"faces: vertex {v} has two faces with the same counter-clockwise edge "
                              "(inconsistent orientation or a non-manifold vertex)")
         targets = set(step.values())
-        open_starts = [u for u in step if u not in targets]
-        if len(open_starts) > 1:
+        open_starts = sorted(u for u in step if u not in targets)
+        if strict and len(open_starts) > 1:
             raise ValueError(f"faces: the faces around vertex {v} form {len(open_starts)} separate fans "
                              "(a non-manifold vertex)")
-        u = open_starts[0] if open_starts else min(step)
-        fan = [u]
-        while u in step and len(fan) <= corners.size:
-            u = step[u]
-            if u == fan[0]:
-                break
-            fan.append(u)
-        if len(fan) != len(step) + (1 if open_starts else 0):
-            raise ValueError(f"faces: the faces around vertex {v} do not form a single fan "
-                             "(a non-manifold vertex)")
+        neighbours = set(step) | targets
+        fan: list[int] = []
+        reached: set[int] = set()
+        while len(reached) < len(neighbours):
+            pending = [u for u in open_starts if u not in reached]
+            u = pending[0] if pending else min(neighbours - reached)
+            while u not in reached:
+                fan.append(u)
+                reached.add(u)
+                if u not in step:
+                    break
+                u = step[u]
+            if strict and len(reached) < len(neighbours):
+                raise ValueError(f"faces: the faces around vertex {v} do not form a single fan "
+                                 "(a non-manifold vertex)")
         fans.append(np.asarray(fan, dtype=np.int64))
     return fans
 
 
 def spiral_sequences(faces: Any, length: int, num_vertices: int | None = None, *,
-                     dilation: int = 1) -> np.ndarray:
+                     dilation: int = 1, strict: bool = True) -> np.ndarray:
     """The spiral of every vertex, as a (V, length) index table.
 
     Args:
@@ -94,19 +105,21 @@ def spiral_sequences(faces: Any, length: int, num_vertices: int | None = None, *
         length: S, entries per spiral including the centre (SpiralNet++ uses 9 on CoMA's meshes).
         num_vertices: V (default ``faces.max() + 1``).
         dilation: take every ``dilation``-th entry after the centre (1 = no dilation).
+        strict: refuse non-manifold vertices (see :func:`one_ring_fans`); ``False`` orders them
+            fan by fan.
 
     Returns:
         (V, S) int64: row ``v`` starts with ``v``; ``-1`` pads spirals that run out of vertices.
 
     Raises:
-        ValueError: for ``length < 1``, ``dilation < 1`` or faces that are not a consistently
-            oriented manifold.
+        ValueError: for ``length < 1``, ``dilation < 1`` or (``strict``) faces that are not a
+            consistently oriented manifold.
     """
     if length < 1:
         raise ValueError(f"length: expected >= 1, got {length}")
     if dilation < 1:
         raise ValueError(f"dilation: expected >= 1, got {dilation}")
-    fans = one_ring_fans(faces, num_vertices)
+    fans = one_ring_fans(faces, num_vertices, strict=strict)
     n = len(fans)
     need = 1 + (length - 1) * dilation
     out = np.full((n, length), -1, dtype=np.int64)

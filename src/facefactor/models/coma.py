@@ -16,6 +16,9 @@ Architecture (for the default ``channels = [16, 16, 16, 32]``, ``K = 6``, ``fact
   ``ChebConv_K(L~_0)`` to 3 channels;
 
 with ``L~_k`` the scaled normalised Laplacian of level k (:class:`facefactor.nn.ChebConv`).
+``backbone="spiral"`` replaces every ChebConv by a :class:`facefactor.nn.SpiralConv` over the
+spirals of that level's mesh (SpiralNet++, Gong et al. 2019: ``spiral_length`` entries, 9 in
+their CoMA experiments), with the same hierarchy, widths and recipe; ``K`` is then unused.
 Inputs are normalised per vertex coordinate by the training mean and standard deviation
 (buffers ``mean``, ``std``; ``std`` floored at 1% of its average so a vertex that never moves
 in training does not blow up), and the loss is, as in the paper, the L1 error of the normalised
@@ -44,13 +47,14 @@ from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models._checks import check_vertex_batch
-from facefactor.nn import ChebConv, FixedSparseMatrix
+from facefactor.nn import ChebConv, FixedSparseMatrix, SpiralConv
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
 __all__ = ["ComaConfig", "Coma"]
 
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU}
 _LOSSES = ("l1", "l2")
+_BACKBONES = ("cheb", "spiral")
 
 
 def _coma_optimizer() -> OptimizerConfig:
@@ -68,6 +72,10 @@ class ComaConfig(TrainConfig):
         K: Chebyshev terms per convolution.
         factors: decimation factor per level (one per entry of ``channels``).
         activation: ``"elu"`` or ``"relu"``.
+        backbone: ``"cheb"`` (CoMA's ChebConv, the paper) or ``"spiral"`` (SpiralNet++'s
+            SpiralConv).
+        spiral_length: entries per spiral, the centre included (``backbone="spiral"``).
+        spiral_dilation: dilation of the spirals (1 = none; SpiralNet++ uses 1 on CoMA data).
         loss: ``"l1"`` (paper) or ``"l2"`` (mean squared error), on normalised coordinates.
         val_fraction: share of the training samples held out for validation (chosen by
             ``seed``); with validation the returned model is the best one on it.
@@ -81,6 +89,9 @@ class ComaConfig(TrainConfig):
     K: int = 6
     factors: list[int] = field(default_factory=lambda: [4, 4, 4, 4])
     activation: str = "elu"
+    backbone: str = "cheb"
+    spiral_length: int = 9
+    spiral_dilation: int = 1
     loss: str = "l1"
     val_fraction: float = 0.0
     optimizer: OptimizerConfig = field(default_factory=_coma_optimizer)
@@ -98,6 +109,11 @@ class ComaConfig(TrainConfig):
             raise ValueError(f"config K: expected >= 1, got {self.K}")
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"config activation: expected one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
+        if self.backbone not in _BACKBONES:
+            raise ValueError(f"config backbone: expected one of {list(_BACKBONES)}, got {self.backbone!r}")
+        if self.spiral_length < 1 or self.spiral_dilation < 1:
+            raise ValueError(f"config spiral_length / spiral_dilation: expected >= 1, got "
+                             f"{self.spiral_length} / {self.spiral_dilation}")
         if self.loss not in _LOSSES:
             raise ValueError(f"config loss: expected one of {list(_LOSSES)}, got {self.loss!r}")
         if not 0.0 <= self.val_fraction < 1.0:
@@ -114,7 +130,8 @@ class Coma(FaceModel):
     (2, nnz) int64 and ``values`` (nnz,) float64.
 
     Config keys (``model.json``): num_vertices, num_faces, latent, channels, K, activation,
-    level_vertices (V_0..V_n), laplacian_nnz (levels 0..n-1), down_nnz, up_nnz (levels 1..n).
+    level_vertices (V_0..V_n), laplacian_nnz (levels 0..n-1), down_nnz, up_nnz (levels 1..n),
+    backbone ("cheb" when absent: checkpoints from before the switch), spiral_length.
     """
 
     capabilities = frozenset({"reconstruct"})
@@ -133,6 +150,11 @@ class Coma(FaceModel):
             raise ValueError(f"coma config: level_vertices[0]={sizes[0]} != num_vertices={cfg['num_vertices']}")
         m = matrices or {}
         laps, downs, ups = m.get("laplacians", [None] * n), m.get("down", [None] * n), m.get("up", [None] * n)
+        spirals = m.get("spirals", [None] * n)
+        backbone = cfg.get("backbone", "cheb")
+        if backbone not in _BACKBONES:
+            raise ValueError(f"coma config: backbone expected one of {list(_BACKBONES)}, got {backbone!r}")
+        spiral_length = int(cfg.get("spiral_length", 9))
         lap_nnz, down_nnz, up_nnz = cfg["laplacian_nnz"], cfg["down_nnz"], cfg["up_nnz"]
         self.latent_size = latent
         self.register_buffer("faces_buf", torch.zeros(int(cfg["num_faces"]), 3, dtype=torch.int64))
@@ -140,7 +162,9 @@ class Coma(FaceModel):
         self.register_buffer("std", torch.ones(sizes[0], 3))
         self.act = _ACTIVATIONS[cfg["activation"]]()
 
-        def conv(c_in: int, c_out: int, level: int) -> ChebConv:
+        def conv(c_in: int, c_out: int, level: int) -> nn.Module:
+            if backbone == "spiral":
+                return SpiralConv(c_in, c_out, spirals[level], num_vertices=sizes[level], length=spiral_length)
             return ChebConv(c_in, c_out, K, laps[level], num_vertices=sizes[level], nnz=lap_nnz[level])
 
         ins = [3] + channels[:-1]
@@ -175,6 +199,7 @@ class Coma(FaceModel):
         """
         from facefactor.geometry.decimation import mesh_hierarchy
         from facefactor.geometry.laplacian import chebyshev_laplacian
+        from facefactor.geometry.spirals import spiral_sequences
 
         config = config or ComaConfig()
         config.validate()
@@ -185,7 +210,15 @@ class Coma(FaceModel):
             raise ValueError(f"coma: expected a template of shape (V, 3), got {template.shape}")
         hier = mesh_hierarchy(template, faces, [int(f) for f in config.factors])
         sizes = hier.num_vertices
-        laps = [chebyshev_laplacian(hier[k].faces, sizes[k])[0] for k in range(len(config.channels))]
+        levels = range(len(config.channels))
+        if config.backbone == "spiral":
+            # decimation leaves a few non-manifold vertices at the coarse levels: fan by fan there
+            spirals = [spiral_sequences(hier[k].faces, config.spiral_length, sizes[k],
+                                        dilation=config.spiral_dilation, strict=False) for k in levels]
+            laps = []
+        else:
+            spirals = [None] * len(levels)
+            laps = [chebyshev_laplacian(hier[k].faces, sizes[k])[0] for k in levels]
         downs, ups = hier.down_matrices, hier.up_matrices
         nnz = lambda mats: [int(m.nnz) for m in mats]  # noqa: E731
         model_config = {
@@ -194,8 +227,12 @@ class Coma(FaceModel):
             "activation": config.activation, "factors": [int(f) for f in config.factors],
             "level_vertices": [int(s) for s in sizes], "laplacian_nnz": nnz(laps),
             "down_nnz": nnz(downs), "up_nnz": nnz(ups),
+            "backbone": config.backbone, "spiral_length": int(config.spiral_length),
         }
-        model = cls(model_config, matrices={"laplacians": laps, "down": downs, "up": ups})
+        matrices = {"down": downs, "up": ups, "spirals": spirals}
+        if laps:
+            matrices["laplacians"] = laps
+        model = cls(model_config, matrices=matrices)
         model.faces_buf.copy_(torch.from_numpy(faces))
         mean = template if mean is None else np.asarray(mean, dtype=np.float64)
         std = np.ones_like(template) if std is None else np.asarray(std, dtype=np.float64)
