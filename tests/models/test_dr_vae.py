@@ -375,6 +375,23 @@ def test_ablation_switches_run(store, tmp_path) -> None:
                 assert torch.allclose(model.fuse(gi, ge), gi + ge - model.mean_feature)
 
 
+def test_spiral_backbone_trains_and_reloads_identically(store, tmp_path) -> None:
+    from facefactor.nn import SpiralConv
+
+    train = store.split("default").train
+    model = DRVAE.train_model(store, train, _tiny(epochs=2, augment=0, backbone="spiral", spiral_length=5),
+                              tmp_path / "run")
+    convs = [*model.id_branch.convs, *model.exp_branch.convs, model.fusion_net.out]
+    assert all(isinstance(c, SpiralConv) and c.length == 5 for c in convs)
+    model.save(tmp_path / "saved")
+    loaded = load_model(tmp_path / "saved")
+    v = _verts(store, [0, 3])
+    with torch.no_grad():
+        assert torch.equal(loaded.decode(loaded.encode(v)), model.decode(model.encode(v)))
+    with pytest.raises(ValueError, match="config backbone: expected one of cheb, spiral"):
+        _tiny(backbone="graph")
+
+
 def test_config_validation() -> None:
     with pytest.raises(ValueError, match="config representation: expected one of dr, euclidean"):
         _tiny(representation="coords")

@@ -47,14 +47,13 @@ from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models._checks import check_vertex_batch
-from facefactor.nn import ChebConv, FixedSparseMatrix, SpiralConv
+from facefactor.nn import BACKBONES, FixedSparseMatrix, MeshConvFactory
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
 __all__ = ["ComaConfig", "Coma"]
 
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU}
 _LOSSES = ("l1", "l2")
-_BACKBONES = ("cheb", "spiral")
 
 
 def _coma_optimizer() -> OptimizerConfig:
@@ -109,8 +108,8 @@ class ComaConfig(TrainConfig):
             raise ValueError(f"config K: expected >= 1, got {self.K}")
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"config activation: expected one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
-        if self.backbone not in _BACKBONES:
-            raise ValueError(f"config backbone: expected one of {list(_BACKBONES)}, got {self.backbone!r}")
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"config backbone: expected one of {list(BACKBONES)}, got {self.backbone!r}")
         if self.spiral_length < 1 or self.spiral_dilation < 1:
             raise ValueError(f"config spiral_length / spiral_dilation: expected >= 1, got "
                              f"{self.spiral_length} / {self.spiral_dilation}")
@@ -152,8 +151,6 @@ class Coma(FaceModel):
         laps, downs, ups = m.get("laplacians", [None] * n), m.get("down", [None] * n), m.get("up", [None] * n)
         spirals = m.get("spirals", [None] * n)
         backbone = cfg.get("backbone", "cheb")
-        if backbone not in _BACKBONES:
-            raise ValueError(f"coma config: backbone expected one of {list(_BACKBONES)}, got {backbone!r}")
         spiral_length = int(cfg.get("spiral_length", 9))
         lap_nnz, down_nnz, up_nnz = cfg["laplacian_nnz"], cfg["down_nnz"], cfg["up_nnz"]
         self.latent_size = latent
@@ -163,9 +160,10 @@ class Coma(FaceModel):
         self.act = _ACTIVATIONS[cfg["activation"]]()
 
         def conv(c_in: int, c_out: int, level: int) -> nn.Module:
-            if backbone == "spiral":
-                return SpiralConv(c_in, c_out, spirals[level], num_vertices=sizes[level], length=spiral_length)
-            return ChebConv(c_in, c_out, K, laps[level], num_vertices=sizes[level], nnz=lap_nnz[level])
+            cheb = backbone == "cheb"
+            return MeshConvFactory(backbone, sizes[level], K=K, laplacian=laps[level] if cheb else None,
+                                   nnz=lap_nnz[level] if cheb else None, spirals=spirals[level],
+                                   length=spiral_length)(c_in, c_out)
 
         ins = [3] + channels[:-1]
         self.enc_convs = nn.ModuleList([conv(ins[k], channels[k], k) for k in range(n)])

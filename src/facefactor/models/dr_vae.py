@@ -77,7 +77,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -87,7 +87,7 @@ from facefactor._batching import batches
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models.dr_vae_losses import PHASES, LossWeights
 from facefactor.models._checks import check_code, check_vertex_batch, standard_normal
-from facefactor.nn import ChebConv
+from facefactor.nn import BACKBONES, MeshConvFactory
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
 if TYPE_CHECKING:
@@ -129,6 +129,9 @@ class DRVAEConfig(TrainConfig):
         augment_r: range of the augmentation weights' norm.
         latent_id, latent_exp: code sizes (50 and 25, §4.3.1).
         K: Chebyshev terms per convolution (3: polynomials of degree 2, supplement A).
+        backbone: ``"cheb"`` (the paper's ChebConv) or ``"spiral"`` (SpiralNet++'s SpiralConv,
+            Gong et al. 2019, in every convolution of the branches and the fusion network).
+        spiral_length: entries per spiral, the centre included (``backbone="spiral"``).
         channels: the encoders' hidden ChebConv widths (Fig. 6: 128, 64, 64, 64).
         id_conv_out, exp_conv_out: channels of each encoder's last ChebConv (Fig. 6: 3 and 1).
         hidden: width of the fully connected layers around the codes (300).
@@ -166,6 +169,8 @@ class DRVAEConfig(TrainConfig):
     latent_id: int = 50
     latent_exp: int = 25
     K: int = 3
+    backbone: str = "cheb"
+    spiral_length: int = 9
     channels: list[int] = field(default_factory=lambda: [128, 64, 64, 64])
     id_conv_out: int = 3
     exp_conv_out: int = 1
@@ -194,6 +199,10 @@ class DRVAEConfig(TrainConfig):
         super().validate()
         choices = (("representation", _REPRESENTATIONS), ("fusion", _FUSIONS), ("normalize", _NORMALIZATIONS),
                    ("exp_target", _EXP_TARGETS), ("centroid", _CENTROIDS), ("prior", _PRIORS))
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"config backbone: expected one of {', '.join(BACKBONES)}, got {self.backbone!r}")
+        if self.spiral_length < 1:
+            raise ValueError(f"config spiral_length: expected >= 1, got {self.spiral_length}")
         for name, allowed in choices:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"config {name}: expected one of {', '.join(allowed)}, got {getattr(self, name)!r}")
@@ -266,16 +275,20 @@ class BranchVAE(nn.Module):
         hidden: width of the fully connected layers.
         negative_slope: LeakyReLU slope.
         tanh_output: squash the decoder output by tanh.
+        conv: a factory ``conv(c_in, c_out)`` of the mesh convolutions (e.g. a
+            :class:`facefactor.nn.MeshConvFactory` for SpiralConv); None for ChebConv with
+            ``laplacian``, ``nnz`` and ``K``.
     """
 
     def __init__(self, num_vertices: int, in_channels: int, latent: int, laplacian: Any = None, *,
                  nnz: int | None = None, K: int = 3, channels: Sequence[int] = (128, 64, 64, 64),
-                 conv_out: int = 3, hidden: int = 300, negative_slope: float = 0.1, tanh_output: bool = True):
+                 conv_out: int = 3, hidden: int = 300, negative_slope: float = 0.1, tanh_output: bool = True,
+                 conv: Callable[[int, int], nn.Module] | None = None):
         super().__init__()
         self.num_vertices, self.in_channels, self.latent = num_vertices, in_channels, latent
+        conv = conv or MeshConvFactory("cheb", num_vertices, K=K, laplacian=laplacian, nnz=nnz)
         widths = [in_channels, *channels, conv_out]
-        self.convs = nn.ModuleList([
-            ChebConv(a, b, K, laplacian, num_vertices=num_vertices, nnz=nnz) for a, b in zip(widths[:-1], widths[1:])])
+        self.convs = nn.ModuleList([conv(a, b) for a, b in zip(widths[:-1], widths[1:])])
         self.act = nn.LeakyReLU(negative_slope)
         self.enc_fc = nn.Linear(num_vertices * conv_out, hidden)
         self.fc_mu = nn.Linear(hidden, latent)
@@ -320,15 +333,15 @@ class FusionNet(nn.Module):
         blocks: residual blocks ``h + act(conv(h))`` at ``channels[-1]``.
         tail: widths after the blocks (then one ChebConv to C, no activation).
         negative_slope: LeakyReLU slope.
+        conv: a factory ``conv(c_in, c_out)`` of the mesh convolutions; None for ChebConv.
     """
 
     def __init__(self, num_vertices: int, channels_per_vertex: int, laplacian: Any = None, *,
                  nnz: int | None = None, K: int = 3, channels: Sequence[int] = (256, 128), blocks: int = 3,
-                 tail: Sequence[int] = (64,), negative_slope: float = 0.1):
+                 tail: Sequence[int] = (64,), negative_slope: float = 0.1,
+                 conv: Callable[[int, int], nn.Module] | None = None):
         super().__init__()
-
-        def conv(a: int, b: int) -> ChebConv:
-            return ChebConv(a, b, K, laplacian, num_vertices=num_vertices, nnz=nnz)
+        conv = conv or MeshConvFactory("cheb", num_vertices, K=K, laplacian=laplacian, nnz=nnz)
 
         c = channels_per_vertex
         head = [2 * c, *channels]
@@ -375,7 +388,7 @@ class DRVAE(FaceModel):
     Config = DRVAEConfig
     normalization = ("feat_center", "feat_scale")  # features (B, V, C) -> (B, V, C)
 
-    def __init__(self, config: dict[str, Any], laplacian: Any = None):
+    def __init__(self, config: dict[str, Any], laplacian: Any = None, spirals: Any = None):
         super().__init__(config)
         cfg = self.config
         v, f = int(cfg["num_vertices"]), int(cfg["num_faces"])
@@ -385,16 +398,19 @@ class DRVAE(FaceModel):
         c = 9 if cfg["representation"] == "dr" else 3
         li, le = int(cfg["latent_id"]), int(cfg["latent_exp"])
         self.latent_id, self.latent_exp, self.channels_per_vertex = li, le, c
-        nnz = None if laplacian is not None else int(cfg["laplacian_nnz"])
-        common = dict(nnz=nnz, K=int(cfg["K"]), channels=[int(x) for x in cfg["channels"]],
+        backbone = cfg.get("backbone", "cheb")  # absent in checkpoints from before the switch
+        cheb = backbone == "cheb"
+        nnz = None if laplacian is not None or not cheb else int(cfg["laplacian_nnz"])
+        conv = MeshConvFactory(backbone, v, K=int(cfg["K"]), laplacian=laplacian, nnz=nnz, spirals=spirals,
+                               length=int(cfg.get("spiral_length", 9)))
+        common = dict(channels=[int(x) for x in cfg["channels"]], conv=conv,
                       hidden=int(cfg["hidden"]), negative_slope=float(cfg["negative_slope"]),
                       tanh_output=cfg["normalize"] == "minmax")
-        self.id_branch = BranchVAE(v, c, li, laplacian, conv_out=int(cfg["id_conv_out"]), **common)
-        self.exp_branch = BranchVAE(v, c, le, laplacian, conv_out=int(cfg["exp_conv_out"]), **common)
+        self.id_branch = BranchVAE(v, c, li, conv_out=int(cfg["id_conv_out"]), **common)
+        self.exp_branch = BranchVAE(v, c, le, conv_out=int(cfg["exp_conv_out"]), **common)
         self.fusion_net = None
         if cfg["fusion"] == "network":
-            self.fusion_net = FusionNet(v, c, laplacian, nnz=nnz, K=int(cfg["K"]),
-                                        channels=[int(x) for x in cfg["fusion_channels"]],
+            self.fusion_net = FusionNet(v, c, channels=[int(x) for x in cfg["fusion_channels"]], conv=conv,
                                         blocks=int(cfg["fusion_blocks"]), tail=[int(x) for x in cfg["fusion_tail"]],
                                         negative_slope=float(cfg["negative_slope"]))
         self.register_buffer("faces_buf", torch.zeros(f, 3, dtype=torch.int64))
@@ -437,7 +453,13 @@ class DRVAE(FaceModel):
         faces = np.asarray(faces, dtype=np.int64)
         if ref.ndim != 2 or ref.shape[1] != 3:
             raise ValueError(f"dr-vae: expected reference vertices of shape (V, 3), got {ref.shape}")
-        lap, _ = chebyshev_laplacian(faces, ref.shape[0])
+        lap, spirals = None, None
+        if config.backbone == "spiral":
+            from facefactor.geometry.spirals import spiral_sequences
+
+            spirals = spiral_sequences(faces, config.spiral_length, ref.shape[0], strict=False)
+        else:
+            lap, _ = chebyshev_laplacian(faces, ref.shape[0])
         model_config = {
             "num_vertices": int(ref.shape[0]), "num_faces": int(faces.shape[0]),
             "representation": config.representation, "fusion": config.fusion,
@@ -449,9 +471,10 @@ class DRVAE(FaceModel):
             "normalize": config.normalize, "bound": float(config.bound), "exp_target": exp_target,
             "centroid": config.centroid, "prior": config.prior, "dr_weights": config.dr_weights,
             "dr_inverse": config.dr_inverse,
-            "dr_gao_weight": float(config.dr_gao_weight), "laplacian_nnz": int(lap.nnz),
+            "dr_gao_weight": float(config.dr_gao_weight), "laplacian_nnz": int(lap.nnz) if lap is not None else 0,
+            "backbone": config.backbone, "spiral_length": int(config.spiral_length),
         }
-        model = cls(model_config, laplacian=lap)
+        model = cls(model_config, laplacian=lap, spirals=spirals)
         c = model.channels_per_vertex
         center = np.zeros((ref.shape[0], c)) if center is None else np.asarray(center, dtype=np.float64)
         scale = np.ones((ref.shape[0], c)) if scale is None else np.asarray(scale, dtype=np.float64)

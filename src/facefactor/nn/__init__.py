@@ -1,11 +1,12 @@
 """Reusable neural network layers for meshes of a fixed topology."""
 
 from facefactor.nn.cheb_conv import ChebConv, chebyshev_basis
+from facefactor.nn.mesh_conv import BACKBONES, MeshConvFactory
 from facefactor.nn.mlp import MLP
 from facefactor.nn.normalize import denormalize, normalize
 from facefactor.nn.pointnet import PointNet
 from facefactor.nn.pool import FixedSparseMatrix, as_coo_arrays, sparse_mm
 from facefactor.nn.spiral_conv import SpiralConv
 
-__all__ = ["ChebConv", "FixedSparseMatrix", "MLP", "PointNet", "SpiralConv", "as_coo_arrays", "chebyshev_basis",
+__all__ = ["BACKBONES", "ChebConv", "MeshConvFactory", "FixedSparseMatrix", "MLP", "PointNet", "SpiralConv", "as_coo_arrays", "chebyshev_basis",
            "denormalize", "normalize", "sparse_mm"]
