@@ -10,6 +10,8 @@ augment_r: [0.5, 1.2]
 latent_id: 50
 latent_exp: 25
 K: 3                       # Chebyshev polynomials of degree 2 (supplement A)
+backbone: cheb              # cheb (the paper's ChebConv) or spiral (SpiralNet++'s SpiralConv)
+spiral_length: 9            # entries per spiral with backbone=spiral
 channels: [128, 64, 64, 64]
 id_conv_out: 3
 exp_conv_out: 1
