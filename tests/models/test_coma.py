@@ -182,6 +182,45 @@ def test_spiral_backbone_trains_saves_and_reloads_identically(store: Path, tmp_p
         _tiny(backbone="graph")
 
 
+def test_linear_residual_starts_as_pca_and_learns_what_it_misses(store: Path, tmp_path: Path) -> None:
+    from facefactor.data import Store
+    from facefactor.models.pca import PCAConfig, PCAModel
+
+    st = Store.open(store)
+    train = st.split("default").train
+    x = torch.from_numpy(np.asarray(st.vertices[train])).float()
+    # latent 4 < the spheres' rank 7: PCA-4 misses three directions of variation (two bumps' gains
+    # and scales) that the networks can learn
+    cfg = _tiny(epochs=20, residual="linear", latent=4)
+    # the untrained model is PCA-L of the fitted meshes, exactly
+    from facefactor.models.coma_train import normalization_stats
+    from facefactor.models.pca import RowSource, principal_components
+    from facefactor.train import holdout
+
+    groups = st.samples.identity[train]
+    fit, val = holdout(np.asarray(train), 0.25, 0, 0xC0FA, "coma", groups=groups)
+    assert set(st.samples.identity[val]).isdisjoint(st.samples.identity[fit]) and len(val) == 2 * N_EXP
+    mean, std = normalization_stats(st.vertices, fit)
+    fresh = Coma.build(mean, st.faces, cfg, mean=mean, std=std)
+    pca = principal_components(RowSource(st.vertices, fit), 4)
+    fresh.set_linear_basis(pca.basis, np.sqrt(pca.sq_singular / (pca.n - 1)))
+    ref = PCAModel.fit(np.asarray(st.vertices[fit]), st.faces, PCAConfig(latent=4))
+    with torch.no_grad():
+        torch.testing.assert_close(fresh.reconstruct(x), ref.reconstruct(x).float(), rtol=0, atol=2e-3)
+    pca_err = float((ref.reconstruct(x).float() - x).norm(dim=-1).mean())
+    # training lowers the error below PCA's on the fitted faces; the model saves and reloads
+    trained = Coma.train_model(st, train, cfg, tmp_path / "run")
+    with torch.no_grad():
+        err = float((trained.reconstruct(x) - x).norm(dim=-1).mean())
+    assert err < 0.93 * pca_err, (err, pca_err)
+    trained.save(tmp_path / "saved")
+    loaded = load_model(tmp_path / "saved")
+    with torch.no_grad():
+        assert torch.equal(loaded.reconstruct(x), trained.reconstruct(x))
+    with pytest.raises(ValueError, match="config residual: expected one of"):
+        _tiny(residual="pca")
+
+
 def _cli_train(store: Path, run: Path, *extra: str) -> int:
     return main(["train", "coma", str(store), "--out", str(run), "--config", str(TINY), *extra])
 

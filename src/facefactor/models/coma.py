@@ -19,6 +19,13 @@ with ``L~_k`` the scaled normalised Laplacian of level k (:class:`facefactor.nn.
 ``backbone="spiral"`` replaces every ChebConv by a :class:`facefactor.nn.SpiralConv` over the
 spirals of that level's mesh (SpiralNet++, Gong et al. 2019: ``spiral_length`` entries, 9 in
 their CoMA experiments), with the same hierarchy, widths and recipe; ``K`` is then unused.
+
+``residual="linear"`` (not in the paper; ``"none"``, the default, is the published model) builds
+the autoencoder on top of PCA with the same latent size, fitted on the same training meshes:
+with ``B`` (3V, L) the principal directions and ``sd`` (L,) their standard deviations, the code
+is ``z = B^T (x - mean) / sd + enc(x)`` and the face ``x = mean + B (sd z) + std * dec(z)``, where
+the networks' last layers start at zero. The untrained model is then exactly PCA-L, and training
+(with early stopping on held-out identities, ``val_by="identity"``) learns only what PCA misses.
 Inputs are normalised per vertex coordinate by the training mean and standard deviation
 (buffers ``mean``, ``std``; ``std`` floored at 1% of its average so a vertex that never moves
 in training does not blow up), and the loss is, as in the paper, the L1 error of the normalised
@@ -54,6 +61,7 @@ __all__ = ["ComaConfig", "Coma"]
 
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU}
 _LOSSES = ("l1", "l2")
+_RESIDUALS = ("none", "linear")
 
 
 def _coma_optimizer() -> OptimizerConfig:
@@ -75,6 +83,10 @@ class ComaConfig(TrainConfig):
             SpiralConv).
         spiral_length: entries per spiral, the centre included (``backbone="spiral"``).
         spiral_dilation: dilation of the spirals (1 = none; SpiralNet++ uses 1 on CoMA data).
+        residual: ``"none"`` (the paper's autoencoder) or ``"linear"`` (PCA-L plus the networks'
+            residual; see the module docstring).
+        val_by: what ``val_fraction`` holds out: ``"sample"`` (random faces) or ``"identity"``
+            (whole identities, so that early stopping measures generalisation to new faces).
         loss: ``"l1"`` (paper) or ``"l2"`` (mean squared error), on normalised coordinates.
         val_fraction: share of the training samples held out for validation (chosen by
             ``seed``); with validation the returned model is the best one on it.
@@ -91,6 +103,8 @@ class ComaConfig(TrainConfig):
     backbone: str = "cheb"
     spiral_length: int = 9
     spiral_dilation: int = 1
+    residual: str = "none"
+    val_by: str = "sample"
     loss: str = "l1"
     val_fraction: float = 0.0
     optimizer: OptimizerConfig = field(default_factory=_coma_optimizer)
@@ -113,6 +127,10 @@ class ComaConfig(TrainConfig):
         if self.spiral_length < 1 or self.spiral_dilation < 1:
             raise ValueError(f"config spiral_length / spiral_dilation: expected >= 1, got "
                              f"{self.spiral_length} / {self.spiral_dilation}")
+        if self.residual not in _RESIDUALS:
+            raise ValueError(f"config residual: expected one of {list(_RESIDUALS)}, got {self.residual!r}")
+        if self.val_by not in ("sample", "identity"):
+            raise ValueError(f"config val_by: expected 'sample' or 'identity', got {self.val_by!r}")
         if self.loss not in _LOSSES:
             raise ValueError(f"config loss: expected one of {list(_LOSSES)}, got {self.loss!r}")
         if not 0.0 <= self.val_fraction < 1.0:
@@ -130,7 +148,9 @@ class Coma(FaceModel):
 
     Config keys (``model.json``): num_vertices, num_faces, latent, channels, K, activation,
     level_vertices (V_0..V_n), laplacian_nnz (levels 0..n-1), down_nnz, up_nnz (levels 1..n),
-    backbone ("cheb" when absent: checkpoints from before the switch), spiral_length.
+    backbone ("cheb" when absent: checkpoints from before the switch), spiral_length, residual
+    ("none" when absent). With ``residual="linear"`` also the buffers ``lin_basis`` (3V, L) and
+    ``lin_sd`` (L,) float32, the PCA the networks correct.
     """
 
     capabilities = frozenset({"reconstruct"})
@@ -177,6 +197,15 @@ class Coma(FaceModel):
         self.dec_convs = nn.ModuleList([
             conv(channels[min(k + 1, n - 1)], channels[k], k) for k in reversed(range(n))])
         self.out_conv = conv(channels[0], 3, 0)
+        self.residual = cfg.get("residual", "none")
+        if self.residual not in _RESIDUALS:
+            raise ValueError(f"coma config: residual expected one of {list(_RESIDUALS)}, got {self.residual!r}")
+        if self.residual == "linear":
+            self.register_buffer("lin_basis", torch.zeros(3 * sizes[0], latent))
+            self.register_buffer("lin_sd", torch.ones(latent))
+            for layer in (self.enc_fc, self.out_conv):  # the untrained model is the linear one
+                for p in layer.parameters():
+                    nn.init.zeros_(p)
 
     # -- construction from data ---------------------------------------------------------------
     @classmethod
@@ -226,6 +255,7 @@ class Coma(FaceModel):
             "level_vertices": [int(s) for s in sizes], "laplacian_nnz": nnz(laps),
             "down_nnz": nnz(downs), "up_nnz": nnz(ups),
             "backbone": config.backbone, "spiral_length": int(config.spiral_length),
+            "residual": config.residual,
         }
         matrices = {"down": downs, "up": ups, "spirals": spirals}
         if laps:
@@ -240,11 +270,26 @@ class Coma(FaceModel):
         return model
 
     # -- the autoencoder ------------------------------------------------------------------------
+    def set_linear_basis(self, basis: Any, sd: Any) -> None:
+        """The PCA of ``residual="linear"``: ``basis`` (3V, L) orthonormal, ``sd`` (L,) > 0, mm."""
+        if self.residual != "linear":
+            raise ValueError("coma: set_linear_basis needs residual='linear'")
+        basis, sd = torch.as_tensor(np.asarray(basis)), torch.as_tensor(np.asarray(sd))
+        if tuple(basis.shape) != tuple(self.lin_basis.shape) or tuple(sd.shape) != tuple(self.lin_sd.shape):
+            raise ValueError(f"coma: expected a basis {tuple(self.lin_basis.shape)} and sd {tuple(self.lin_sd.shape)},"
+                             f" got {tuple(basis.shape)} and {tuple(sd.shape)}")
+        self.lin_basis.copy_(basis)
+        self.lin_sd.copy_(torch.clamp(sd, min=1e-8))
+
     def encode_normalized(self, x: Tensor) -> Tensor:
         """Latent (B, L) of normalised vertices x (B, V, 3)."""
+        h = x
         for conv, down in zip(self.enc_convs, self.downs):
-            x = down(self.act(conv(x)))
-        return self.enc_fc(x.reshape(x.shape[0], -1))
+            h = down(self.act(conv(h)))
+        z = self.enc_fc(h.reshape(h.shape[0], -1))
+        if self.residual == "linear":  # PCA code of x - mean = std * x, in units of sd
+            z = z + ((x * self.std).reshape(x.shape[0], -1) @ self.lin_basis) / self.lin_sd
+        return z
 
     def decode_normalized(self, z: Tensor) -> Tensor:
         """Normalised vertices (B, V, 3) of latents z (B, L)."""
@@ -252,7 +297,11 @@ class Coma(FaceModel):
         h = self.dec_fc(z).view(z.shape[0], sizes[-1], channels[-1])  # (B, V_n, C_n)
         for up, conv in zip(reversed(self.ups), self.dec_convs):
             h = self.act(conv(up(h)))
-        return self.out_conv(h).contiguous()
+        out = self.out_conv(h)
+        if self.residual == "linear":
+            lin = ((z * self.lin_sd) @ self.lin_basis.T).view(z.shape[0], -1, 3)  # (B, V, 3) mm from mean
+            out = out + lin / self.std
+        return out.contiguous()
 
     def encode(self, verts: Tensor) -> Codes:
         """Codes.latent (B, L) of faces ``verts`` (B, V, 3) float, mm."""

@@ -30,9 +30,21 @@ def train_coma(cls: Any, store: Any, train_indices: Any, config: ComaConfig, run
     idx = as_index_array(train_indices, len(store), "train_indices")
     if idx.size < 1:
         raise ValueError("coma: no training samples")
-    fit_idx, val_idx = holdout(idx, config.val_fraction, config.seed, _HOLDOUT_STREAM, "coma")
+    groups = store.samples.identity[idx] if config.val_by == "identity" else None
+    fit_idx, val_idx = holdout(idx, config.val_fraction, config.seed, _HOLDOUT_STREAM, "coma", groups=groups)
     mean, std = normalization_stats(store.vertices, fit_idx)
     model = cls.build(mean, store.faces, config, mean=mean, std=std)
+    if config.residual == "linear":
+        from facefactor.models.pca import RowSource, principal_components
+
+        # where the data's rank is below the latent size, the extra code entries are the networks' own
+        pca = principal_components(RowSource(store.vertices, fit_idx), config.latent, truncate=True)
+        k = pca.basis.shape[1]
+        basis = np.zeros((pca.basis.shape[0], config.latent))
+        basis[:, :k] = pca.basis
+        sd = np.ones(config.latent)
+        sd[:k] = np.sqrt(pca.sq_singular / max(pca.n - 1, 1))
+        model.set_linear_basis(basis, sd)
     loss_kind = config.loss
 
     def loss_fn(m: "Coma", batch: dict[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:

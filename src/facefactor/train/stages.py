@@ -43,8 +43,8 @@ def train_config_of(config: Any, **changes: Any) -> TrainConfig:
     return TrainConfig(**{**{n: getattr(config, n) for n in names}, **changes})
 
 
-def holdout(indices: np.ndarray, fraction: float, seed: int, stream: int, who: str
-            ) -> tuple[np.ndarray, np.ndarray]:
+def holdout(indices: np.ndarray, fraction: float, seed: int, stream: int, who: str, *,
+            groups: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Split training samples into the ones fitted and a validation subset.
 
     The subset is ``round(fraction * n)`` samples drawn by a permutation from the generator
@@ -52,20 +52,35 @@ def holdout(indices: np.ndarray, fraction: float, seed: int, stream: int, who: s
     trained with one seed do not hold out the same samples by construction, and a method's split
     is a function of its seed alone.
 
+    With ``groups`` (one label per index, e.g. the identity of each sample) whole groups are held
+    out instead: ``round(fraction * number of groups)`` groups drawn the same way, so that the
+    validation error measures generalisation to new identities, not to new faces of known ones.
+
     Args:
         indices: (n,) int64 sample indices.
         fraction: share held out, in [0, 1).
         seed: the run's seed.
         stream: the method's random stream (any int constant).
         who: the method, for the message.
+        groups: optional (n,) labels of the samples; held out group by group.
 
     Returns:
         ``(fit, val)``: sorted int64 indices; ``val`` is empty for ``fraction == 0``.
 
     Raises:
-        ValueError: the fraction leaves no sample to fit.
+        ValueError: the fraction leaves no sample (or group) to fit, or groups do not match.
     """
     rng = np.random.default_rng(np.random.SeedSequence([seed, stream]))
+    if groups is not None:
+        groups = np.asarray(groups)
+        if groups.shape != indices.shape:
+            raise ValueError(f"{who}: expected one group label per index ({indices.size}), got {groups.shape}")
+        names, inverse = np.unique(groups, return_inverse=True)
+        n_val = int(round(fraction * names.size))
+        if n_val >= names.size:
+            raise ValueError(f"{who}: val_fraction {fraction} leaves no training identities of {names.size}")
+        held = np.isin(inverse, rng.permutation(names.size)[:n_val])
+        return np.sort(indices[~held]), np.sort(indices[held])
     n_val = int(round(fraction * indices.size))
     if n_val >= indices.size:
         raise ValueError(f"{who}: val_fraction {fraction} leaves no training samples of {indices.size}")
