@@ -294,8 +294,9 @@ def _get(server, path, headers=None):
     return r.status, r.getheader("Content-Type"), body
 
 
-def _post(server, path, body: bytes, content_type="application/json"):
-    req = urllib.request.Request(server.url.rstrip("/") + path, data=body, headers={"Content-Type": content_type})
+def _post(server, path, body: bytes, content_type="application/json", headers=None, token=True):
+    h = {"Content-Type": content_type, **({"X-Facefactor-Token": server.token} if token else {}), **(headers or {})}
+    req = urllib.request.Request(server.url.rstrip("/") + path, data=body, headers=h)
     try:
         with urllib.request.urlopen(req, timeout=30) as r:
             return r.status, r.headers, r.read()
@@ -361,6 +362,7 @@ def test_server_upload_errors_are_messages(server, runs, tmp_path):
     # a body over the cap is refused from its Content-Length, before it is sent
     conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=20)
     conn.putrequest("POST", "/api/upload?run=0&name=big.obj")
+    conn.putheader("X-Facefactor-Token", server.token)
     conn.putheader("Content-Length", str(10**9))
     conn.endheaders()
     r = conn.getresponse()
@@ -368,6 +370,7 @@ def test_server_upload_errors_are_messages(server, runs, tmp_path):
     conn.close()
     conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=20)
     conn.putrequest("POST", "/api/upload?run=0&name=x.obj")
+    conn.putheader("X-Facefactor-Token", server.token)
     conn.endheaders()  # no Content-Length
     r = conn.getresponse()
     assert r.status == 411
@@ -389,6 +392,164 @@ def test_server_download_is_an_obj_attachment(server, tmp_path):
     assert headers["Content-Disposition"].startswith('attachment; filename="') and ".obj" in headers["Content-Disposition"]
     (tmp_path / "d.obj").write_bytes(body)
     np.testing.assert_array_equal(read_mesh(tmp_path / "d.obj").vertices, server.app.compute(req)["meshes"]["edited"])
+
+
+# ---------------------------------------------------------------------------------------------
+# Hardening: who may ask, what a request may hold, load
+
+
+@pytest.mark.parametrize("host", ["127.0.0.1:8765@evil.com", "localhost:evil", "localhost", "127.0.0.1",
+                                  "evil.example", "127.0.0.1:1@127.0.0.1", "localhost.evil.com:{port}",
+                                  "127.0.0.1:{port}.evil.com", "127.0.0.1:0{port}", ""])
+def test_server_host_must_be_exactly_its_own(server, host):
+    status, _, body = _get(server, "/api/info", headers={"Host": host.format(port=server.port)})
+    assert status == 403 and "its own address" in json.loads(body)["error"]
+
+
+def test_server_host_variants_of_its_own_address(server):
+    for host in (f"localhost:{server.port}", f"127.0.0.1:{server.port}"):
+        assert _get(server, "/api/info", headers={"Host": host})[0] == 200
+
+
+def test_server_refuses_cross_origin_and_tokenless_posts(server):
+    req = json.dumps({"run": 0, "face": {"store": 0, "index": 0}}).encode()
+    status, _, body = _post(server, "/api/compute", req, token=False)
+    assert status == 403 and "session token" in json.loads(body)["error"]
+    status, _, body = _post(server, "/api/compute", req, headers={"X-Facefactor-Token": "x" * 32})
+    assert status == 403 and "session token" in json.loads(body)["error"]
+    status, _, body = _post(server, "/api/compute", req, headers={"Origin": "http://evil.example"})
+    assert status == 403 and "cross-origin" in json.loads(body)["error"]
+    status, _, body = _post(server, "/api/compute", req, headers={"Origin": "null"})
+    assert status == 403 and "cross-origin" in json.loads(body)["error"]
+    status, _, body = _post(server, "/api/compute", req, headers={"Sec-Fetch-Site": "cross-site"})
+    assert status == 403 and "cross-site" in json.loads(body)["error"]
+    # the "simple request" a foreign form can send: text/plain, no token
+    status, _, body = _post(server, "/api/compute", req, "text/plain", token=False)
+    assert status == 403
+    status, _, body = _post(server, "/api/compute", req, "text/plain")
+    assert status == 415 and "application/json" in json.loads(body)["error"]
+    status, _, body = _post(server, "/api/upload?run=0&name=a.obj", b"v 0 0 0\n", "application/octet-stream",
+                            token=False)
+    assert status == 403
+    # the page's own origin, with its token, is served
+    status, _, _ = _post(server, "/api/compute", req, headers={"Origin": server.url.rstrip("/")})
+    assert status == 200
+    # the page carries the token; nothing else does
+    page = _get(server, "/")[2]
+    assert f'<meta name="facefactor-token" content="{server.token}">'.encode() in page
+    assert server.token.encode() not in _get(server, "/api/info")[2]
+
+
+def test_server_json_depth_and_hostile_uploads_are_4xx(server):
+    deep = b"[" * 100_000 + b"]" * 100_000
+    status, _, body = _post(server, "/api/compute", deep)
+    assert status == 400 and "nested deeper than 32" in json.loads(body)["error"]
+    status, _, body = _post(server, "/api/compute", b'{"a":' * 40 + b"1" + b"}" * 40)
+    assert status == 400 and "nested deeper than 32" in json.loads(body)["error"]
+    ply = b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\n" \
+          b"property float z\nelement face 1000000000000\nproperty list uchar int vertex_indices\nend_header\n" \
+          + b"\0" * 36 + b"\x03" + b"\0" * 12
+    status, _, body = _post(server, "/api/upload?run=0&name=huge.ply", ply, "application/octet-stream")
+    assert status == 400 and "huge.ply" in json.loads(body)["error"]
+    assert _get(server, "/api/info")[0] == 200
+
+
+def _load_server(app, fake_three, **limits):
+    from facefactor.viz.viewer import make_server
+
+    srv = make_server(app, "127.0.0.1", 0, three_dir=fake_three, **limits)
+    srv.start_background()
+    return srv
+
+
+def test_server_holds_under_load(app, fake_three, capfd):
+    """500 idle and 20 slow-upload connections, then 200 computes over 50 client threads: every answer
+    is 200 or 503, no thread per connection, no traceback, and the server answers at once afterwards."""
+    import socket
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    srv = _load_server(app, fake_three, workers=4, queue_size=32, read_timeout=1.0, idle_timeout=5.0)
+    try:
+        threads_before = threading.active_count()
+        idle = [socket.create_connection(("127.0.0.1", srv.port), timeout=5) for _ in range(500)]
+        slow = []
+        for _ in range(20):  # half-sent uploads: headers promise 100 kB, 10 bytes arrive
+            c = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+            c.sendall(f"POST /api/upload?run=0&name=s.obj HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\n"
+                      f"X-Facefactor-Token: {srv.token}\r\nContent-Length: 100000\r\n\r\nv 0 0 0\n".encode())
+            slow.append(c)
+        half = []
+        for _ in range(20):  # half-sent heads
+            c = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+            c.sendall(b"GET /api/info HTTP/1.1\r\nHost: 127.0")
+            half.append(c)
+        assert threading.active_count() - threads_before < 5  # connections cost no threads
+        body = json.dumps({"run": 0, "face": {"store": 0, "index": 1}}).encode()
+
+        def one(i):  # a polite client: retry a 503 after a pause, at most 100 times; every 4th a compute
+            got = []
+            for _ in range(100):
+                try:
+                    got.append(_post(srv, "/api/compute", body)[0] if i % 4 == 0 else _get(srv, "/api/info")[0])
+                except (ConnectionError, OSError) as err:  # a reset would be a failure of the server
+                    got.append(f"{type(err).__name__}: {err}")
+                if got[-1] != 503:
+                    break
+                time.sleep(0.1)
+            return got
+
+        t0 = time.monotonic()
+        with ThreadPoolExecutor(50) as pool:
+            answers = list(pool.map(one, range(200)))
+        wall = time.monotonic() - t0
+        statuses = [s for a in answers for s in a]
+        assert set(statuses) <= {200, 503}, sorted(set(map(str, statuses)))
+        assert [a[-1] for a in answers] == [200] * 200
+        deadline = time.monotonic() + 3.0  # the stalled reads are cut at their deadline (1 s + 0.4 s)
+        while srv.stats["timed_out"] < 40 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert srv.stats["timed_out"] == 40
+        slow_answer = slow[0].recv(1000)
+        assert slow_answer.startswith(b"HTTP/1.1 408 ")
+        t0 = time.monotonic()
+        status, _, _ = _get(srv, "/api/info")
+        latency = time.monotonic() - t0
+        assert status == 200 and latency < 1.0  # with 500 idle connections still open
+        for c in idle + slow + half:
+            c.close()
+    finally:
+        srv.shutdown()
+        srv.server_close()
+    out = capfd.readouterr()
+    assert "Traceback" not in out.err and "BrokenPipe" not in out.err
+    with capfd.disabled():
+        print(f"\nviewer load: 200 requests (50 computes, 150 info) over 50 clients in {wall:.2f} s, "
+              f"{statuses.count(503)} answers 503 (retried), others all 200; 500 idle + 20 slow uploads + "
+              f"20 half heads open, 40 cut at their deadline; then /api/info in {latency * 1000:.0f} ms")
+
+
+def test_server_is_quiet_when_clients_vanish(app, fake_three, capfd):
+    import socket
+    import time
+
+    srv = _load_server(app, fake_three, workers=2)
+    try:
+        req = json.dumps({"run": 0, "face": {"store": 0, "index": 1}}).encode()
+        for _ in range(30):  # send a compute and hang up before the answer
+            c = socket.create_connection(("127.0.0.1", srv.port), timeout=5)
+            c.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\1\0\0\0\0\0\0\0")
+            c.sendall(f"POST /api/compute HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\nContent-Type: application/json"
+                      f"\r\nX-Facefactor-Token: {srv.token}\r\nContent-Length: {len(req)}\r\n\r\n".encode() + req)
+            c.close()  # SO_LINGER 0: a reset
+        time.sleep(0.5)
+        assert _get(srv, "/api/info")[0] == 200
+    finally:
+        srv.shutdown()
+        srv.server_close()
+    err = capfd.readouterr().err
+    assert "Traceback" not in err and "Broken" not in err and "reset" not in err.lower()
 
 
 # ---------------------------------------------------------------------------------------------

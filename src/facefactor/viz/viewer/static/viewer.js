@@ -24,8 +24,14 @@ function showMessage(text, kind = "error") {
   m.className = text ? kind : "";
 }
 
+// The session token the server put in the page; every POST carries it (the server refuses one without).
+const TOKEN = document.querySelector('meta[name="facefactor-token"]').content;
+
 async function api(path, options = {}) {
   let response;
+  if (options.method === "POST") {
+    options = { ...options, headers: { ...(options.headers || {}), "X-Facefactor-Token": TOKEN } };
+  }
   try {
     response = await fetch(path, options);
   } catch (err) {
