@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -126,9 +127,16 @@ def test_manifest_rejects_escapes(manifest_csv, tmp_path, kit, path, match):
 
 def test_manifest_inside_symlink_allowed_and_header_errors(manifest_csv, tmp_path):
     os.symlink(manifest_csv.parent / "meshes", manifest_csv.parent / "alias")
+    shutil.copy(manifest_csv.parent / "meshes/bob/smile.obj", manifest_csv.parent / "meshes/bob/smile2.obj")
+    text = manifest_csv.read_text()
     with open(manifest_csv, "a") as fh:
-        fh.write("alias/bob/smile.obj,carol,neutral,0\n")
+        fh.write("alias/bob/smile2.obj,carol,neutral,0\n")
     assert len(_import("manifest", manifest_csv, tmp_path / "store")) == 7
+    # the same file through the symlink is the same mesh: listed twice
+    manifest_csv.write_text(text + "alias/bob/smile.obj,carol,neutral,0\n")
+    with pytest.raises(ValueError, match=r"manifest.csv:8: mesh 'alias/bob/smile.obj' is already listed at line "
+                                         r"\d: one mesh under two labels \(bob/smile and carol/neutral\)"):
+        _import("manifest", manifest_csv, tmp_path / "s1")
     manifest_csv.write_text("file,identity,expression\nx.obj,a,b\n")
     with pytest.raises(ValueError, match=r"manifest.csv:1: the header must name path, identity and expression; "
                                          "missing path"):
@@ -237,3 +245,47 @@ def test_scan_errors(tmp_path):
     (tmp_path / "fw" / "Tester_3").mkdir(parents=True)
     with pytest.raises(ValueError, match="Tester_3 has no Blendshape folder"):
         scan_layout("facewarehouse", tmp_path / "fw")
+
+
+# ---------------------------------------------------------------------------------------------
+# Hostile and careless manifests: one line naming the file and the line, never a traceback
+
+
+def test_manifest_oversized_cell_and_encoding_errors_name_the_file(manifest_csv, tmp_path):
+    text = manifest_csv.read_text()
+    manifest_csv.write_text(text + "meshes/bob/smile.obj,carol," + "x" * 140_000 + ",0\n")
+    with pytest.raises(ValueError, match=r"manifest.csv:8: malformed CSV \(field larger than field limit"):
+        _import("manifest", manifest_csv, tmp_path / "s1")
+    manifest_csv.write_bytes((text + "meshes/bob/smile.obj,Jos\xe9,smile,0\n").encode("latin-1"))
+    with pytest.raises(ValueError, match=r"manifest.csv:8: not UTF-8 text \(byte 0xe9 at offset \d+\); save the "
+                                         "manifest as UTF-8"):
+        _import("manifest", manifest_csv, tmp_path / "s2")
+    manifest_csv.write_text(text + 'meshes/bob/smile.obj,"carol,smile,0\n')
+    with pytest.raises(ValueError, match=r"manifest.csv:8: expected 4 fields, got 2"):  # an unclosed quote
+        _import("manifest", manifest_csv, tmp_path / "s3")
+    manifest_csv.write_bytes(text.encode() + b"a\0b,c,d,0\n")
+    with pytest.raises(ValueError, match=r"manifest.csv:8: binary data"):
+        _import("manifest", manifest_csv, tmp_path / "s4")
+    manifest_csv.write_bytes(b"\xef\xbb\xbf" + text.encode())  # a BOM is fine
+    assert len(_import("manifest", manifest_csv, tmp_path / "s5")) == 6
+    assert not any((tmp_path / f"s{i}").exists() for i in range(1, 5))
+
+
+def test_manifest_duplicates_refused_two_neutrals_warned(manifest_csv, tmp_path, capsys):
+    text = manifest_csv.read_text()
+    rows = text.splitlines()
+    manifest_csv.write_text(text + rows[3] + "\n")  # the same row again
+    with pytest.raises(ValueError, match=r"manifest.csv:8: mesh 'meshes/alice/frown.ply' is already listed at "
+                                         r"line 4: the same row twice; list each mesh once"):
+        _import("manifest", manifest_csv, tmp_path / "s1")
+    manifest_csv.write_text(text + "meshes/alice/smile.obj,bob,happy,1\n")  # one file, two labels
+    with pytest.raises(ValueError, match=r"manifest.csv:8: mesh 'meshes/alice/smile.obj' is already listed at "
+                                         r"line 3: one mesh under two labels \(alice/smile and bob/happy\)"):
+        _import("manifest", manifest_csv, tmp_path / "s2")
+    shutil.copy(manifest_csv.parent / "meshes/bob/smile.obj", manifest_csv.parent / "meshes/bob/n2.obj")
+    manifest_csv.write_text(text + "meshes/bob/n2.obj,bob,neutral,0\n")  # a second neutral: legitimate
+    store = _import("manifest", manifest_csv, tmp_path / "s3")
+    err = capsys.readouterr().err
+    assert "warning: " in err and "identity 'bob' has 2 neutrals (lines 5, 8); all are kept, and the first " \
+                                  "(line 5) is its reference neutral" in err
+    assert len(store) == 7 and store.neutral_index("bob") == 3

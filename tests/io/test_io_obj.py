@@ -214,3 +214,16 @@ def test_not_slower_than_trimesh(tmp_path):
     t_ours = best(read_obj)
     t_trimesh = best(lambda p: trimesh.load(p, process=False))
     assert t_ours <= t_trimesh, f"read_obj {t_ours * 1e3:.1f} ms, trimesh {t_trimesh * 1e3:.1f} ms"
+
+
+def test_obj_with_utf8_bom(tmp_path):
+    from facefactor.io import read_mesh
+
+    p = tmp_path / "bom.obj"
+    p.write_bytes(b"\xef\xbb\xbfv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nq 1\n")
+    with pytest.raises(MeshFormatError, match=r"bom.obj:5: "):  # line numbers still count from the BOM's line
+        read_mesh(p)
+    p.write_bytes(b"\xef\xbb\xbfv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    m = read_mesh(p)
+    np.testing.assert_array_equal(m.faces, [[0, 1, 2]])
+    np.testing.assert_array_equal(m.vertices, [[0, 0, 0], [1, 0, 0], [0, 1, 0]])

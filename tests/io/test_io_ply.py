@@ -234,3 +234,27 @@ def test_binary_empty_list_element_before_faces(write_file):
             + b"\x03" + np.array([2, 1, 0], "<i4").tobytes())
     mesh = read_ply(write_file("e.ply", header.encode() + body))
     np.testing.assert_array_equal(mesh.faces, [[2, 1, 0]])
+
+
+@pytest.mark.parametrize("count", [10**10, 10**12, 2**62, 2**63 - 1])
+@pytest.mark.parametrize("element", ["face", "other"])
+def test_binary_declared_counts_checked_before_allocation(tmp_path, count, element):
+    """A header may declare any count: it is checked against the bytes that remain before anything
+    is allocated from it (a MemoryError or a hang would be the failure)."""
+    import tracemalloc
+
+    faces = count if element == "face" else 1
+    extra = (f"element other {count}\nproperty list uint int stuff\n" if element == "other" else "")
+    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+            f"property float z\nelement face {faces}\nproperty list uchar int vertex_indices\n{extra}end_header\n")
+    p = tmp_path / "huge.ply"
+    p.write_bytes(head.encode() + b"\0" * 36 + b"\x03" + b"\0" * 12 + b"\0" * 8)
+    tracemalloc.start()
+    try:
+        with pytest.raises(MeshFormatError, match=rf"huge.ply: truncated file: element '{element}' declares "
+                                                  rf"{count} rows of at least \d+ bytes each"):
+            read_mesh(p)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 1 << 20

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import collections
 import csv
+import io
 import itertools
 import multiprocessing
 import os
@@ -346,63 +347,116 @@ def scan_manifest(src: str | os.PathLike, *, neutral_expression: str = "neutral"
             this expression are neutral.
 
     Raises:
-        ValueError: a missing header or column, an unknown column, an empty cell, a bad number or
-            boolean, a path that is absolute or leaves the CSV's folder ("file:line: ..." messages).
+        ValueError: text that is not UTF-8 (a byte-order mark is fine), malformed CSV (a cell over
+            the csv module's 131,072 characters, an unclosed quote), a missing header or column, an
+            unknown column, an empty cell, a bad number or boolean, a path that is absolute or leaves
+            the CSV's folder, a mesh listed twice ("file:line: ..." messages). Two neutrals of one
+            identity are a warning on stderr (see :func:`_check_manifest_duplicates`).
         FileNotFoundError: the CSV or a listed mesh does not exist.
     """
     csv_path = _manifest_csv(src)
     root = csv_path.parent.resolve()
-    entries: list[ImportEntry] = []
-    with open(csv_path, newline="", encoding="utf-8-sig") as fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if not header:
-            raise ValueError(f"{csv_path}:1: empty manifest (expected a header path,identity,expression"
-                             "[,intensity][,is_neutral])")
-        columns = [h.strip() for h in header]
-        missing = [c for c in ("path", "identity", "expression") if c not in columns]
-        if missing:
-            raise ValueError(f"{csv_path}:1: the header must name path, identity and expression; missing "
-                             f"{', '.join(missing)} (got {','.join(columns)})")
-        unknown = [c for c in columns if c not in ("path", "identity", "expression", "intensity", "is_neutral")]
-        if unknown:
-            raise ValueError(f"{csv_path}:1: unknown column(s) {', '.join(unknown)} (allowed: path, identity, "
-                             "expression, intensity, is_neutral)")
-        if len(set(columns)) != len(columns):
-            raise ValueError(f"{csv_path}:1: a column is named twice in {','.join(columns)}")
-        col = {c: i for i, c in enumerate(columns)}
-        for row in reader:
-            line = reader.line_num
-            if not row or all(not c.strip() for c in row):
-                continue
-            if len(row) != len(columns):
-                raise ValueError(f"{csv_path}:{line}: expected {len(columns)} fields, got {len(row)}")
-            where = f"{csv_path}:{line}"
-            rel = row[col["path"]].strip()
-            identity, expression = row[col["identity"]].strip(), row[col["expression"]].strip()
-            for what, value in (("path", rel), ("identity", identity), ("expression", expression)):
-                if not value:
-                    raise ValueError(f"{where}: empty {what}")
-            path = _manifest_path(rel, root, where)
-            intensity = None
-            if "intensity" in col and row[col["intensity"]].strip():
-                try:
-                    intensity = float(row[col["intensity"]])
-                except ValueError:
-                    raise ValueError(f"{where}: intensity {row[col['intensity']]!r} is not a number") from None
-                if not np.isfinite(intensity):
-                    raise ValueError(f"{where}: intensity {intensity} is not finite")
-            neutral = expression == neutral_expression
-            if "is_neutral" in col and row[col["is_neutral"]].strip():
-                parsed = _parse_bool(row[col["is_neutral"]])
-                if parsed is None:
-                    raise ValueError(f"{where}: is_neutral {row[col['is_neutral']]!r} is not a boolean (1/0, "
-                                     "true/false)")
-                neutral = parsed
-            entries.append(ImportEntry(path, identity, expression, intensity, neutral, rel))
+    raw = csv_path.read_bytes()
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        line = raw[:err.start].count(b"\n") + 1
+        raise ValueError(f"{csv_path}:{line}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset {err.start}); "
+                         "save the manifest as UTF-8") from None
+    if "\0" in text:
+        line = text[:text.index("\0")].count("\n") + 1
+        raise ValueError(f"{csv_path}:{line}: binary data (a NUL character) in a text manifest")
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        entries, lines = _manifest_rows(reader, csv_path, root, neutral_expression)
+    except csv.Error as err:
+        raise ValueError(f"{csv_path}:{reader.line_num}: malformed CSV ({err})") from None
     if not entries:
         raise ValueError(f"{csv_path}: the manifest lists no meshes")
+    _check_manifest_duplicates(entries, lines, csv_path)
     return entries
+
+
+def _check_manifest_duplicates(entries: list[ImportEntry], lines: list[int], csv_path: Path) -> None:
+    """Refuse a file listed twice (the same row twice, or one mesh under two labels: a sample cannot be
+    two samples); warn of two neutrals for one identity, which real captures can have (a neutral
+    scan at the start and the end of a session): the store keeps both, and whatever needs *the*
+    neutral of an identity takes the first (``Store.neutral_index``)."""
+    seen: dict[str, int] = {}
+    for entry, line in zip(entries, lines):
+        key = os.path.normcase(str(Path(entry.path).resolve()))
+        if key in seen:
+            j = seen[key]
+            other = entries[j]
+            same = (other.identity, other.expression) == (entry.identity, entry.expression)
+            what = ("the same row twice" if same else
+                    f"one mesh under two labels ({other.identity}/{other.expression} and "
+                    f"{entry.identity}/{entry.expression})")
+            raise ValueError(f"{csv_path}:{line}: mesh {entry.source!r} is already listed at line {lines[j]}: "
+                             f"{what}; list each mesh once")
+        seen[key] = len(seen)
+    neutral_lines: dict[str, list[int]] = {}
+    for entry, line in zip(entries, lines):
+        if entry.is_neutral:
+            neutral_lines.setdefault(entry.identity, []).append(line)
+    for identity, ls in neutral_lines.items():
+        if len(ls) > 1:
+            _stderr_log(f"warning: {csv_path}: identity {identity!r} has {len(ls)} neutrals (lines "
+                        f"{', '.join(map(str, ls))}); all are kept, and the first (line {ls[0]}) is its "
+                        "reference neutral")
+
+
+def _manifest_rows(reader: Any, csv_path: Path, root: Path, neutral_expression: str
+                   ) -> tuple[list[ImportEntry], list[int]]:
+    entries: list[ImportEntry] = []
+    lines: list[int] = []
+    header = next(reader, None)
+    if not header:
+        raise ValueError(f"{csv_path}:1: empty manifest (expected a header path,identity,expression"
+                         "[,intensity][,is_neutral])")
+    columns = [h.strip() for h in header]
+    missing = [c for c in ("path", "identity", "expression") if c not in columns]
+    if missing:
+        raise ValueError(f"{csv_path}:1: the header must name path, identity and expression; missing "
+                         f"{', '.join(missing)} (got {','.join(columns)})")
+    unknown = [c for c in columns if c not in ("path", "identity", "expression", "intensity", "is_neutral")]
+    if unknown:
+        raise ValueError(f"{csv_path}:1: unknown column(s) {', '.join(unknown)} (allowed: path, identity, "
+                         "expression, intensity, is_neutral)")
+    if len(set(columns)) != len(columns):
+        raise ValueError(f"{csv_path}:1: a column is named twice in {','.join(columns)}")
+    col = {c: i for i, c in enumerate(columns)}
+    for row in reader:
+        line = reader.line_num
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(columns):
+            raise ValueError(f"{csv_path}:{line}: expected {len(columns)} fields, got {len(row)}")
+        where = f"{csv_path}:{line}"
+        rel = row[col["path"]].strip()
+        identity, expression = row[col["identity"]].strip(), row[col["expression"]].strip()
+        for what, value in (("path", rel), ("identity", identity), ("expression", expression)):
+            if not value:
+                raise ValueError(f"{where}: empty {what}")
+        path = _manifest_path(rel, root, where)
+        intensity = None
+        if "intensity" in col and row[col["intensity"]].strip():
+            try:
+                intensity = float(row[col["intensity"]])
+            except ValueError:
+                raise ValueError(f"{where}: intensity {row[col['intensity']]!r} is not a number") from None
+            if not np.isfinite(intensity):
+                raise ValueError(f"{where}: intensity {intensity} is not finite")
+        neutral = expression == neutral_expression
+        if "is_neutral" in col and row[col["is_neutral"]].strip():
+            parsed = _parse_bool(row[col["is_neutral"]])
+            if parsed is None:
+                raise ValueError(f"{where}: is_neutral {row[col['is_neutral']]!r} is not a boolean (1/0, "
+                                 "true/false)")
+            neutral = parsed
+        entries.append(ImportEntry(path, identity, expression, intensity, neutral, rel))
+        lines.append(line)
+    return entries, lines
 
 
 def _manifest_path(rel: str, root: Path, where: str) -> Path:

@@ -87,6 +87,8 @@ def _gather(buf: bytearray, starts: np.ndarray, ends: np.ndarray, lines: np.ndar
 
 def _parse_obj(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
     """Parse OBJ bytes into (V, 3) float64 vertices and (F, 3) int64 faces (0-based)."""
+    if data.startswith(b"\xef\xbb\xbf"):  # a UTF-8 byte-order mark: blanks, so offsets and lines hold
+        data = b"   " + data[3:]
     nul = data.find(b"\0")
     if nul >= 0:
         raise MeshFormatError(path, "binary data (a NUL byte) where a text OBJ file was expected",

@@ -245,6 +245,14 @@ def _read_binary_lists(path, data: bytes, offset: int, element: _Element, order:
                                      f"past the end of the data (byte offset {at}; are the "
                                      f"header's counts right?)")
 
+    # every row holds at least its scalars and its lists' counts: check the declared row count
+    # against the bytes that remain before allocating anything from it
+    least = sum(np.dtype(p.type if p.count_type is None else p.count_type).itemsize for p in element.props)
+    if n * least > len(data) - offset:
+        raise MeshFormatError(path, f"truncated file: element {element.name!r} declares {n} rows of "
+                                    f"at least {least} bytes each, but {len(data) - offset} bytes remain "
+                                    f"(are the header's counts right?)")
+
     # lengths of the first row's lists
     pos, first = offset, {}
     for p in element.props:
