@@ -253,3 +253,67 @@ def test_progress_goes_to_stderr_as_plain_lines(tmp_path: Path, capsys) -> None:
     assert "\r" not in err  # not a terminal: no redraws
     assert any(line.startswith("epoch 1/2 [") and "loss" in line for line in lines)
     assert lines[-1].startswith("epoch 2/2 ") and "samples/s" in lines[-1] and "run ETA 00:00" in lines[-1]
+
+
+# ---------------------------------------------------------------------------------------------
+# A damaged checkpoint: one error naming the file and the field, never a restart from epoch 1
+
+
+@pytest.mark.parametrize("lost", [".json", ".safetensors"])
+def test_resume_from_an_incomplete_checkpoint_is_an_error(tmp_path: Path, lost: str) -> None:
+    run = tmp_path / "r"
+    make_trainer(run, epochs=2).fit()
+    rows = _rows(run / "log.csv")
+    (run / "checkpoints" / f"last{lost}").unlink()
+    other = ".safetensors" if lost == ".json" else ".json"
+    for resume in (True, False):
+        with pytest.raises(ValueError, match=rf"checkpoints/last: incomplete checkpoint: last\{lost} is missing "
+                                             rf"\(last\{other} is there\); the run cannot resume from it"):
+            make_trainer(run, epochs=3, resume=resume).fit()
+    assert _rows(run / "log.csv") == rows  # nothing appended
+
+
+def _damage_state(path: Path, edit) -> None:
+    doc = json.loads(path.read_text())
+    edit(doc["state"])
+    path.write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda s: s.update(epoch="2"), r"state.epoch: expected a non-negative integer, got '2'"),
+    (lambda s: s.update(epoch=-1), r"state.epoch: expected a non-negative integer, got -1"),
+    (lambda s: s.update(epoch=7), r"state.history: expected 7 epoch rows \(one per epoch\), got 2"),
+    (lambda s: s.pop("step"), r"state.step: missing"),
+    (lambda s: s.update(config=[1]), r"state.config: expected an object"),
+    (lambda s: s["rng"].pop("numpy"), r"state.rng.numpy: missing"),
+    (lambda s: s["rng"]["python"]["__tuple__"][1]["__tuple__"].pop(), r"state.rng.python: expected Python's"),
+    (lambda s: s["rng"]["numpy"]["state"].update(key=[1, 2]), r"state.rng.numpy: expected numpy's MT19937"),
+    (lambda s: s["optimizers"].clear(), r"state.optimizers: no state for optimizer 'main'"),
+    (lambda s: s["optimizers"]["main"].update(param_groups=5), r"state.optimizers.main: cannot be restored"),
+    (lambda s: s.update(best={"value": "x", "epoch": 1}), r"state.best.value: expected a number"),
+    (lambda s: s.update(history={"__tuple__": 3}), r"state: malformed encoding"),
+])
+def test_resume_from_a_damaged_state_names_the_field(tmp_path: Path, edit, match) -> None:
+    run = tmp_path / "r"
+    make_trainer(run, epochs=2).fit()
+    _damage_state(run / "checkpoints" / "last.json", edit)
+    with pytest.raises(ValueError, match=r"checkpoints/last.json: " + match):
+        make_trainer(run, epochs=3, resume=True).fit()
+
+
+@pytest.mark.parametrize("damage, match", [
+    (lambda b: b"", r"not a safetensors file \(empty file\)"),
+    (lambda b: b[:5], r"not a safetensors file \(5 bytes, shorter than the 8-byte header length\)"),
+    (lambda b: b[:len(b) // 2], r"(runs past the end|outside the \d+ bytes of data)"),
+    (lambda b: (2**62).to_bytes(8, "little") + b[8:], r"the header length 4611686018427387904 runs past the end"),
+    (lambda b: b"\x80\x04" + b[2:], r"a Python pickle; facefactor reads only safetensors and JSON, never pickle"),
+    (lambda b: b"PK\x03\x04" + b[4:], r"a zip archive \(a torch.save file\?\)"),
+    (lambda b: len(b"[1]").to_bytes(8, "little") + b"[1]", r"the header is a JSON list, not an object"),
+])
+def test_resume_from_a_broken_safetensors_is_one_error(tmp_path: Path, damage, match) -> None:
+    run = tmp_path / "r"
+    make_trainer(run, epochs=1).fit()
+    w = run / "checkpoints" / "last.safetensors"
+    w.write_bytes(damage(w.read_bytes()))
+    with pytest.raises(ValueError, match=r"last.safetensors: .*" + match):
+        make_trainer(run, epochs=2, resume=True).fit()

@@ -257,29 +257,119 @@ class FaceModel(nn.Module):
         return model
 
 
+#: Bounds of a saved model's topology (model.json ``config``), checked before anything is built.
+MAX_MODEL_VERTICES = 10_000_000
+MAX_MODEL_FACES = 40_000_000
+#: The largest model.json read.
+MAX_MODEL_JSON_BYTES = 64 << 20
+
+_TORCH_DTYPES = {torch.bool: "BOOL", torch.uint8: "U8", torch.int8: "I8", torch.int16: "I16",
+                 torch.float16: "F16", torch.bfloat16: "BF16", torch.int32: "I32", torch.float32: "F32",
+                 torch.int64: "I64", torch.float64: "F64"}
+
+
+def _read_model_json(meta_path: Path) -> dict[str, Any]:
+    """model.json, validated against its schema (types and ranges); every message names the file
+    and the field."""
+    size = meta_path.stat().st_size
+    if size > MAX_MODEL_JSON_BYTES:
+        raise ValueError(f"{meta_path}: {size} bytes, over the limit of {MAX_MODEL_JSON_BYTES} for a model.json")
+    try:
+        doc = json.loads(meta_path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{meta_path}: not valid JSON ({err})") from None
+    except RecursionError:
+        raise ValueError(f"{meta_path}: not valid JSON (nested too deeply)") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{meta_path}: expected a JSON object, got a JSON {type(doc).__name__}")
+    if doc.get("format_version") != MODEL_FORMAT_VERSION:
+        raise ValueError(f"{meta_path}: format_version {doc.get('format_version')!r}, "
+                         f"expected {MODEL_FORMAT_VERSION}")
+    if not isinstance(doc.get("method"), str):
+        raise ValueError(f"{meta_path}: method: expected a model name (a string), got {doc.get('method')!r}")
+    config = doc.get("config")
+    if not isinstance(config, dict):
+        raise ValueError(f"{meta_path}: config: expected an object, got {type(config).__name__}")
+    for key, low, high in (("num_vertices", 3, MAX_MODEL_VERTICES), ("num_faces", 1, MAX_MODEL_FACES)):
+        value = config.get(key)
+        if type(value) is not int or not low <= value <= high:
+            raise ValueError(f"{meta_path}: config.{key}: expected an integer in [{low}, {high}], got {value!r}")
+    return doc
+
+
+def _expected_state(cls: type[FaceModel], config: dict[str, Any], meta_path: Path) -> dict[str, TensorInfoT] | None:
+    """The (dtype, shape) of each tensor that ``cls(config)`` has, found without allocating (torch's
+    meta device); None when the class cannot be built there (then the file's shapes are checked
+    against the real model after it is built)."""
+    try:
+        with torch.device("meta"):
+            model = cls(config)
+    except (ValueError, TypeError, KeyError, IndexError) as err:
+        text = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+        raise ValueError(f"{meta_path}: config: {text or type(err).__name__}") from None
+    except Exception:  # noqa: BLE001 - a constructor that needs real tensors
+        return None
+    return {k: (_TORCH_DTYPES.get(v.dtype, str(v.dtype)), tuple(v.shape)) for k, v in model.state_dict().items()}
+
+
+TensorInfoT = tuple[str, tuple[int, ...]]
+
+
+def _check_state_shapes(expected: dict[str, TensorInfoT], found: dict[str, TensorInfoT], weights: Path,
+                        cls_name: str, config: dict[str, Any]) -> None:
+    # (missing and unexpected names are the model's load_state_dict's to judge: a model may
+    # load older files that lack a buffer)
+    for k in expected.keys() & found.keys():
+        if tuple(expected[k][1]) != tuple(found[k][1]):
+            raise ValueError(f"{weights}: tensor {k!r} has shape {list(found[k][1])}, but model.json's config "
+                             f"(num_vertices={config['num_vertices']}, num_faces={config['num_faces']}) "
+                             f"expects {list(expected[k][1])}")
+
+
 def load_model(directory: str | os.PathLike, map_location: str = "cpu") -> FaceModel:
-    """Rebuild a model saved by ``FaceModel.save``. Runs no code from the files."""
-    from safetensors.torch import load_file
+    """Rebuild a model saved by ``FaceModel.save``. Runs no code from the files.
+
+    model.json is checked against its schema, the safetensors header against the file's size
+    (:func:`facefactor._safetensors.read_header`) and the tensors' shapes against the model that
+    the config describes (built on torch's meta device), all before anything is allocated.
+
+    Raises:
+        FileNotFoundError: no model.json or model.safetensors.
+        ValueError: naming the file and the field, for a model.json that is not an object of the
+            schema, an unknown method, a damaged or foreign (pickle, ``torch.save``) weights file,
+            or weights of other shapes than the config says.
+    """
+    from facefactor._safetensors import load_tensors, read_header
 
     directory = Path(directory)
     meta_path = directory / "model.json"
     if not meta_path.is_file():
         raise FileNotFoundError(f"{directory}: no model.json (not a saved facefactor model)")
+    doc = _read_model_json(meta_path)
     try:
-        doc = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{meta_path}: not valid JSON ({err})") from None
-    if doc.get("format_version") != MODEL_FORMAT_VERSION:
-        raise ValueError(f"{meta_path}: format_version {doc.get('format_version')!r}, "
-                         f"expected {MODEL_FORMAT_VERSION}")
-    cls = get_model_class(doc.get("method", "?"))
-    model = cls(doc["config"])
-    state = load_file(str(directory / "model.safetensors"), device=map_location)
-    missing, unexpected = model.load_state_dict(state, strict=False)
+        cls = get_model_class(doc["method"])
+    except ValueError as err:
+        raise ValueError(f"{meta_path}: method: {err}") from None
+    config = doc["config"]
+    weights = directory / "model.safetensors"
+    if not weights.is_file():
+        raise FileNotFoundError(f"{directory}: no model.safetensors (the weights of {meta_path})")
+    found, _ = read_header(weights)
+    expected = _expected_state(cls, config, meta_path)
+    if expected is not None:
+        _check_state_shapes(expected, found, weights, cls.name, config)
+    try:
+        model = cls(config)
+    except (ValueError, TypeError, KeyError, IndexError) as err:
+        text = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+        raise ValueError(f"{meta_path}: config: {text or type(err).__name__}") from None
+    state = load_tensors(weights, device=map_location)
+    try:
+        missing, unexpected = model.load_state_dict(state, strict=False)
+    except RuntimeError as err:  # shapes that differ (when the meta check could not run)
+        raise ValueError(f"{weights}: does not match model {cls.name!r}: {' '.join(str(err).split())[:300]}") from None
     if missing or unexpected:
         raise ValueError(f"{directory}: checkpoint does not match model {cls.name!r}: "
                          f"missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}")
     model.eval()
     return model
-
-

@@ -206,34 +206,63 @@ def save_checkpoint(stem: str | os.PathLike, model: nn.Module | dict[str, Tensor
         tmp.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
 
 
+#: The largest checkpoint JSON read.
+MAX_CHECKPOINT_JSON_BYTES = 256 << 20
+
+
+def _checkpoint_json(meta: Path) -> dict[str, Any]:
+    size = meta.stat().st_size
+    if size > MAX_CHECKPOINT_JSON_BYTES:
+        raise ValueError(f"{meta}: {size} bytes, over the limit of {MAX_CHECKPOINT_JSON_BYTES} for a checkpoint")
+    try:
+        doc = json.loads(meta.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{meta}: not valid JSON ({err})") from None
+    except RecursionError:
+        raise ValueError(f"{meta}: not valid JSON (nested too deeply)") from None
+    if not isinstance(doc, dict) or doc.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{meta}: not a {CHECKPOINT_FORMAT} checkpoint")
+    if not isinstance(doc.get("token"), str):
+        raise ValueError(f"{meta}: token: expected a string, got {doc.get('token')!r}")
+    keys = doc.get("model_keys")
+    if not isinstance(keys, list) or not all(isinstance(k, str) for k in keys):
+        raise ValueError(f"{meta}: model_keys: expected a list of strings")
+    if not isinstance(doc.get("state"), dict):
+        raise ValueError(f"{meta}: state: expected an object, got {type(doc.get('state')).__name__}")
+    return doc
+
+
 def load_checkpoint(stem: str | os.PathLike, map_location: str | torch.device = "cpu") -> Checkpoint:
     """Read a checkpoint written by :func:`save_checkpoint`. Runs no code from the files.
 
+    The JSON is checked against its schema and the safetensors header against the file
+    (:func:`facefactor._safetensors.read_header`) before any tensor is read.
+
     Raises:
-        FileNotFoundError: if either file is missing.
-        ValueError: for an unknown format or files from two different saves.
+        FileNotFoundError: if either file is missing (naming which).
+        ValueError: naming the file and the field, for an unknown format, files from two different
+            saves, a damaged or foreign (pickle, ``torch.save``) weights file, or a state that
+            refers to tensors the file lacks or holds malformed markers.
     """
-    from safetensors import safe_open
-    from safetensors.torch import load_file
+    from facefactor._safetensors import load_tensors, read_header
 
     weights, meta = _paths(stem)
     for path in (weights, meta):
         if not path.is_file():
             raise FileNotFoundError(f"checkpoint file {path} not found")
-    try:
-        doc = json.loads(meta.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{meta}: not valid JSON ({err})") from None
-    if not isinstance(doc, dict) or doc.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{meta}: not a {CHECKPOINT_FORMAT} checkpoint")
-    with safe_open(str(weights), framework="pt") as fh:
-        token = (fh.metadata() or {}).get("token")
-    if token != doc.get("token"):
+    doc = _checkpoint_json(meta)
+    _, header_meta = read_header(weights)
+    if header_meta.get("token") != doc["token"]:
         raise ValueError(f"{weights} and {meta} are from different saves (interrupted while writing?)")
-    tensors = load_file(str(weights), device=str(map_location))
-    model_state = {k: tensors[f"model/{k}"] for k in doc["model_keys"] if f"model/{k}" in tensors}
+    tensors = load_tensors(weights, device=str(map_location))
     missing = [k for k in doc["model_keys"] if f"model/{k}" not in tensors]
     if missing:
         raise ValueError(f"{weights}: model tensors missing: {missing[:5]}")
-    state = decode_state(doc["state"], {k: v for k, v in tensors.items() if k.startswith("state/")})
+    model_state = {k: tensors[f"model/{k}"] for k in doc["model_keys"]}
+    try:
+        state = decode_state(doc["state"], {k: v for k, v in tensors.items() if k.startswith("state/")})
+    except ValueError as err:
+        raise ValueError(f"{meta}: {err}") from None
+    except (TypeError, KeyError, AttributeError, RecursionError) as err:
+        raise ValueError(f"{meta}: state: malformed encoding ({type(err).__name__}: {err})") from None
     return Checkpoint(model_state=model_state, state=state)

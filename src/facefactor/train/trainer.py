@@ -538,22 +538,30 @@ class Trainer:
                     shutil.copyfile(last.with_name("last" + suffix), tmp)
 
     def _restore(self) -> None:
+        where = self.checkpoint_dir / "last.json"
         ckpt = load_checkpoint(self.checkpoint_dir / "last", map_location="cpu")
-        state = ckpt.state
-        missing, unexpected = self.model.load_state_dict(ckpt.model_state, strict=False)
+        state = _check_resume_state(ckpt.state, where, self.optimizers, self.schedulers)
+        try:
+            missing, unexpected = self.model.load_state_dict(ckpt.model_state, strict=False)
+        except RuntimeError as err:
+            raise ValueError(f"{self.checkpoint_dir}/last.safetensors: does not match the model: "
+                             f"{' '.join(str(err).split())[:300]}") from None
         if missing or unexpected:
             raise ValueError(f"{self.checkpoint_dir}/last: does not match the model: missing "
                              f"{sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}")
-        for name, opt in self.optimizers.items():
-            if name not in state["optimizers"]:
-                raise ValueError(f"{self.checkpoint_dir}/last: no state for optimizer {name!r}")
-            opt.load_state_dict(state["optimizers"][name])
-        for name, sched in self.schedulers.items():
-            if name not in state["schedulers"]:
-                raise ValueError(f"{self.checkpoint_dir}/last: no state for scheduler {name!r}")
-            sched.load_state_dict(state["schedulers"][name])
-        set_rng_state(state["rng"])
-        saved, now = state.get("config", {}), dataclasses.asdict(self.config)
+        for field, loads in ([(f"optimizers.{n}", (o.load_state_dict, state["optimizers"][n]))
+                              for n, o in self.optimizers.items()]
+                             + [(f"schedulers.{n}", (sc.load_state_dict, state["schedulers"][n]))
+                                for n, sc in self.schedulers.items()]
+                             + [("rng", (set_rng_state, state["rng"]))]):
+            fn, value = loads
+            try:
+                fn(value)
+            except (ValueError, TypeError, KeyError, IndexError, RuntimeError, OverflowError) as err:
+                text = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+                raise ValueError(f"{where}: state.{field}: cannot be restored "
+                                 f"({type(err).__name__}: {' '.join(text.split())[:200]})") from None
+        saved, now = state["config"], dataclasses.asdict(self.config)
         changed = sorted(k for k in set(saved) | set(now)
                          if k not in _RESUME_FREE and saved.get(k) != now.get(k))
         if changed:
@@ -562,7 +570,7 @@ class Trainer:
         if int(state.get("world_size", 1)) != self.dist.world_size:
             warnings.warn(f"resuming a run of {state.get('world_size')} processes on {self.dist.world_size}: "
                           f"the same global batches, but not bit-identical arithmetic", stacklevel=3)
-        self.epoch, self.step = int(state["epoch"]), int(state["step"])
+        self.epoch, self.step = state["epoch"], state["step"]
         self.history = list(state["history"])
         best = state["best"]
         self.best_value, self.best_epoch = best["value"], best["epoch"]
@@ -590,6 +598,7 @@ class Trainer:
         cfg, main = self.config, self.dist.is_main
         self.model.to(self.device)
         resumed_from = None
+        _check_complete(self.checkpoint_dir / "last")
         if checkpoint_exists(self.checkpoint_dir / "last"):
             if not cfg.resume:
                 raise FileExistsError(f"{self.checkpoint_dir}/last already exists: continue that run with "
@@ -710,3 +719,79 @@ class Trainer:
             meter.add(_global_mean(logs, n_local, sizes[index], self.dist.world_size), sizes[index])
         self.model.train(was_training)
         return meter.means()
+
+
+def _check_complete(stem: Path) -> None:
+    """Refuse a checkpoint of which one file is missing: resuming from it, or starting afresh over
+    it, would silently mix two runs."""
+    halves = [stem.with_name(stem.name + suffix) for suffix in (".safetensors", ".json")]
+    present = [p for p in halves if p.is_file()]
+    if len(present) == 1:
+        lost = next(p for p in halves if p not in present)
+        raise ValueError(f"{stem}: incomplete checkpoint: {lost.name} is missing ({present[0].name} is there); "
+                         f"the run cannot resume from it. Restore {lost.name}, or delete {present[0]} and the "
+                         f"run's log.csv to train that run again from epoch 1")
+
+
+def _check_resume_state(state: Any, where: Path, optimizers: dict[str, Any], schedulers: dict[str, Any]
+                        ) -> dict[str, Any]:
+    """The training state of a checkpoint, checked against its schema (types and ranges) before any
+    of it is used; every message names the file and the field."""
+    if not isinstance(state, dict):
+        raise ValueError(f"{where}: state: expected an object")
+
+    def need(key: str, kind: Any, what: str) -> Any:
+        if key not in state:
+            raise ValueError(f"{where}: state.{key}: missing")
+        value = state[key]
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise ValueError(f"{where}: state.{key}: expected {what}, got {_short_repr(value)}")
+        return value
+
+    epoch = need("epoch", int, "a non-negative integer")
+    step = need("step", int, "a non-negative integer")
+    for key, value in (("epoch", epoch), ("step", step)):
+        if not 0 <= value < 2**53:
+            raise ValueError(f"{where}: state.{key}: expected a non-negative integer, got {value}")
+    history = need("history", list, "a list of epoch rows")
+    if len(history) != epoch or not all(isinstance(r, dict) for r in history):
+        raise ValueError(f"{where}: state.history: expected {epoch} epoch rows (one per epoch), got "
+                         f"{len(history)}")
+    best = need("best", dict, "an object {value, epoch}")
+    if set(best) < {"value", "epoch"}:
+        raise ValueError(f"{where}: state.best: expected keys value and epoch, got {sorted(best)}")
+    if best["value"] is not None and not isinstance(best["value"], (int, float)):
+        raise ValueError(f"{where}: state.best.value: expected a number, got {_short_repr(best['value'])}")
+    if best["epoch"] is not None and (type(best["epoch"]) is not int or not 0 <= best["epoch"] <= epoch):
+        raise ValueError(f"{where}: state.best.epoch: expected an epoch in [0, {epoch}], got "
+                         f"{_short_repr(best['epoch'])}")
+    need("config", dict, "an object")
+    for key, wanted in (("optimizers", optimizers), ("schedulers", schedulers)):
+        got = need(key, dict, "an object")
+        for name in wanted:
+            if name not in got:
+                raise ValueError(f"{where}: state.{key}: no state for {key[:-1]} {name!r}")
+            if not isinstance(got[name], dict):
+                raise ValueError(f"{where}: state.{key}.{name}: expected an object")
+    rng = need("rng", dict, "an object {python, numpy, torch}")
+    for key in ("python", "numpy", "torch"):
+        if key not in rng:
+            raise ValueError(f"{where}: state.rng.{key}: missing")
+    py = rng["python"]
+    if (not isinstance(py, (list, tuple)) or len(py) != 3 or not isinstance(py[1], (list, tuple))
+            or len(py[1]) != 625 or not all(type(v) is int and 0 <= v < 2**32 for v in py[1])):
+        raise ValueError(f"{where}: state.rng.python: expected Python's Mersenne Twister state "
+                         "(version, 625 32-bit words, gauss)")
+    if not isinstance(rng["torch"], torch.Tensor) or rng["torch"].dtype != torch.uint8 or rng["torch"].ndim != 1:
+        raise ValueError(f"{where}: state.rng.torch: expected a 1-d uint8 tensor")
+    np_state = rng["numpy"]
+    key = np_state.get("state", {}).get("key") if isinstance(np_state, dict) and isinstance(
+        np_state.get("state"), dict) else None
+    if not isinstance(key, list) or len(key) != 624 or not all(type(v) is int and 0 <= v < 2**32 for v in key):
+        raise ValueError(f"{where}: state.rng.numpy: expected numpy's MT19937 state (624 32-bit words)")
+    return state
+
+
+def _short_repr(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
