@@ -141,3 +141,42 @@ def test_parse_indices_and_extension_hook():
             cli_data.add_data_command("info", configure, lambda a: 0)
     finally:
         cli_data._EXTRA_COMMANDS.clear()
+
+
+def test_nan_vertices_in_a_damaged_store_are_located(manifest_csv, tmp_path, capsys):
+    """The writer refuses non-finite vertices; a store damaged afterwards is reported where it is
+    damaged (data info), and eval blames the store, not the prediction."""
+    from facefactor.data.store_writer import StoreWriter
+
+    out = tmp_path / "s"
+    assert main(["data", "import", "manifest", str(manifest_csv), str(out)]) == 0
+    store = Store.open(out)
+    v = np.asarray(store.vertices[0], np.float64).copy()
+    v[5, 1] = np.nan
+    with pytest.raises(ValueError, match="non-finite vertex coordinates"):
+        with StoreWriter(tmp_path / "w", name="w", faces=store.faces, num_vertices=store.num_vertices) as w:
+            w.add(v, "a", "neutral")
+    assert not (tmp_path / "w").exists()
+    lo, hi = store.bounding_box()
+    mm = np.load(out / "vertices.npy", mmap_mode="r+")
+    mm[2, 7, 0] = np.nan
+    mm[4, 0, 2] = np.inf
+    mm.flush()
+    del mm
+    capsys.readouterr()
+    assert main(["data", "info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert ("DAMAGED      2 sample(s) with non-finite vertices (NaN or inf): sample 2 (alice/frown) at vertex 7, "
+            "sample 4 (bob/smile) at vertex 0") in text
+    bbox = next(line for line in text.splitlines() if line.startswith("bbox"))
+    assert "nan" not in bbox and bbox.endswith("(of the finite vertices)")
+    assert main(["data", "info", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["non_finite"]["num_samples"] == 2 and info["non_finite"]["samples"][0]["first_vertex"] == 7
+    damaged = Store.open(out)
+    lo2, hi2 = damaged.bounding_box()
+    assert np.isfinite(lo2).all() and np.isfinite(hi2).all()
+    with pytest.raises(ValueError, match=r"2 sample\(s\) have non-finite vertices \(NaN or inf\): sample 2 "
+                                         r"\(alice/frown\) at vertex 7, sample 4 \(bob/smile\) at vertex 0"):
+        damaged.check_finite()
+    damaged.check_finite([0, 1, 3])  # the sound samples

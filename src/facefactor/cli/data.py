@@ -106,6 +106,7 @@ def _run_import(args: argparse.Namespace) -> int:
 def store_summary(store: Any) -> dict[str, Any]:
     """The facts ``facefactor data info --json`` prints about an opened store."""
     lo, hi = store.bounding_box()
+    bad = store.nonfinite_samples()
     s = store.samples
     counts: dict[str, int] = {}
     for e in s.expression.tolist():
@@ -129,6 +130,9 @@ def store_summary(store: Any) -> dict[str, Any]:
         "expressions": store.expressions(),
         "expression_counts": counts,
         "bounding_box_mm": {"min": lo.tolist(), "max": hi.tolist(), "size": (hi - lo).tolist()},
+        "non_finite": {"num_samples": len(bad), "samples": [{"index": i, "identity": s.identity[i],
+                                                             "expression": s.expression[i], "first_vertex": v}
+                                                            for i, v in list(bad.items())[:100]]},
         "splits": splits,
         "labels": {name: store.label_columns(name) for name in store.label_names},
         "num_landmarks": None if store.landmarks is None else int(len(store.landmarks)),
@@ -160,10 +164,17 @@ def _run_info(args: argparse.Namespace) -> int:
         f"store        {info['path']} (name {info['name']!r}, format {info['format_version']}, {info['units']})",
         f"samples      {info['num_samples']} ({info['num_neutral']} neutral)",
         f"topology     {info['num_vertices']} vertices, {info['num_faces']} faces",
-        f"bbox (mm)    min {fmt(box['min'])}  max {fmt(box['max'])}  size {fmt(box['size'])}",
+        f"bbox (mm)    min {fmt(box['min'])}  max {fmt(box['max'])}  size {fmt(box['size'])}"
+        + ("  (of the finite vertices)" if info["non_finite"]["num_samples"] else ""),
         f"identities   {info['num_identities']}: {_short_list(info['identities'])}",
         f"expressions  {info['num_expressions']}: {_short_list(info['expressions'])}",
     ]
+    if info["non_finite"]["num_samples"]:
+        shown = [f"sample {d['index']} ({d['identity']}/{d['expression']}) at vertex {d['first_vertex']}"
+                 for d in info["non_finite"]["samples"][:5]]
+        more = info["non_finite"]["num_samples"] - len(shown)
+        lines.append(f"DAMAGED      {info['non_finite']['num_samples']} sample(s) with non-finite vertices "
+                     f"(NaN or inf): {', '.join(shown)}" + (f", and {more} more" if more else ""))
     if info["splits"]:
         parts = [f"{n} (" + ", ".join(f"{k} {v}" for k, v in p.items()) + ")" for n, p in info["splits"].items()]
         lines.append(f"splits       {len(parts)}: {_short_list(parts, 6)}")

@@ -390,9 +390,40 @@ class Store:
         lo = np.full(3, np.inf)
         hi = np.full(3, -np.inf)
         for block in self._chunks(idx):
+            finite = np.isfinite(block)
+            if not finite.all():  # a damaged store: the box of what is finite (see nonfinite_samples)
+                lo = np.minimum(lo, np.where(finite, block, np.inf).min(axis=(0, 1)))
+                hi = np.maximum(hi, np.where(finite, block, -np.inf).max(axis=(0, 1)))
+                continue
             lo = np.minimum(lo, block.min(axis=(0, 1)))
             hi = np.maximum(hi, block.max(axis=(0, 1)))
         return lo, hi
+
+    def nonfinite_samples(self, indices: Sequence[int] | np.ndarray | None = None) -> dict[int, int]:
+        """Samples whose vertices hold NaN or inf (a damaged store: the writer refuses them), read in
+        bounded chunks.
+
+        Returns:
+            ``{sample index: first vertex index with a non-finite coordinate}``, in sample order
+            (empty for a sound store).
+        """
+        idx = np.arange(len(self)) if indices is None else np.sort(self._check_indices(indices))
+        bad: dict[int, int] = {}
+        start = 0
+        for block in self._chunks(idx):
+            rows = ~np.isfinite(block).all(axis=2)  # (B, V)
+            for r in np.flatnonzero(rows.any(axis=1)):
+                bad[int(idx[start + r])] = int(np.argmax(rows[r]))
+            start += len(block)
+        return bad
+
+    def check_finite(self, indices: Sequence[int] | np.ndarray | None = None) -> None:
+        """Raise ValueError naming the first samples with non-finite vertices, if any."""
+        bad = self.nonfinite_samples(indices)
+        if bad:
+            raise ValueError(f"store {self.path}: {len(bad)} sample(s) have non-finite vertices (NaN or inf): "
+                             + _describe_nonfinite(self, bad) + " (the store is damaged; `facefactor data info` "
+                             "lists them; re-create it)")
 
     # -- labels, landmarks, regions, splits ----------------------------------------------------
 
@@ -622,3 +653,9 @@ def __getattr__(name: str) -> Any:
     if name == "StoreDataset":
         return _dataset_class()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _describe_nonfinite(store: Store, bad: dict[int, int], limit: int = 3) -> str:
+    ident, expr = store.samples.identity, store.samples.expression
+    shown = [f"sample {i} ({ident[i]}/{expr[i]}) at vertex {v}" for i, v in list(bad.items())[:limit]]
+    return ", ".join(shown) + (f", and {len(bad) - limit} more" if len(bad) > limit else "")

@@ -116,6 +116,8 @@ def evaluate(model: Any, store: Any, *, split: str = "default", part: str = "tes
     warm = False
     for b in _batches(idx, batch_size):
         gt = np.asarray(store.vertices[b], dtype=np.float64)
+        if not np.isfinite(gt).all():  # the store is damaged, not the model's prediction
+            store.check_finite(b)
         x = _to_tensor(model, gt)
         if not warm:  # one warm-up call so timings exclude lazy initialisation
             model.decode(model.encode(x[:1]))
