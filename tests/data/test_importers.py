@@ -142,7 +142,7 @@ def test_manifest_inside_symlink_allowed_and_header_errors(manifest_csv, tmp_pat
                                          "missing path"):
         _import("manifest", manifest_csv, tmp_path / "s2")
     manifest_csv.write_text("path,identity,expression,mood\nx.obj,a,b,c\n")
-    with pytest.raises(ValueError, match="unknown column.* mood"):
+    with pytest.raises(ValueError, match="unknown column.*mood"):
         _import("manifest", manifest_csv, tmp_path / "s2")
     manifest_csv.write_text("path,identity,expression,intensity\nmeshes/bob/smile.obj,a,b,strong\n")
     with pytest.raises(ValueError, match="manifest.csv:2: intensity 'strong' is not a number"):

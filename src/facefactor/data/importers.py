@@ -418,13 +418,13 @@ def _manifest_rows(reader: Any, csv_path: Path, root: Path, neutral_expression: 
     missing = [c for c in ("path", "identity", "expression") if c not in columns]
     if missing:
         raise ValueError(f"{csv_path}:1: the header must name path, identity and expression; missing "
-                         f"{', '.join(missing)} (got {','.join(columns)})")
+                         f"{', '.join(missing)} (got {','.join(columns)!r})")
     unknown = [c for c in columns if c not in ("path", "identity", "expression", "intensity", "is_neutral")]
     if unknown:
-        raise ValueError(f"{csv_path}:1: unknown column(s) {', '.join(unknown)} (allowed: path, identity, "
+        raise ValueError(f"{csv_path}:1: unknown column(s) {', '.join(map(repr, unknown))} (allowed: path, identity, "
                          "expression, intensity, is_neutral)")
     if len(set(columns)) != len(columns):
-        raise ValueError(f"{csv_path}:1: a column is named twice in {','.join(columns)}")
+        raise ValueError(f"{csv_path}:1: a column is named twice in {','.join(columns)!r}")
     col = {c: i for i, c in enumerate(columns)}
     for row in reader:
         line = reader.line_num

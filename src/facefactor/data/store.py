@@ -186,7 +186,7 @@ class Store:
                              "damaged write?)")
         try:
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
             raise ValueError(f"{meta_path}: not valid JSON ({err}); the store is damaged or was not "
                              "written completely") from None
         if not isinstance(meta, dict):
@@ -520,13 +520,22 @@ def _open_npy(path: Path, shape: tuple[int, ...] | None, dtype: Any, *, mmap: bo
 def _read_samples(path: Path, n: int) -> SampleTable:
     if not path.exists():
         raise ValueError(f"{path} is missing: the store is incomplete or damaged")
+    try:
+        return _read_samples_csv(path, n)
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not UTF-8 text ({err.reason} at byte {err.start}); the store is damaged") from None
+    except csv.Error as err:
+        raise ValueError(f"{path}: malformed CSV ({err}); the store is damaged") from None
+
+
+def _read_samples_csv(path: Path, n: int) -> SampleTable:
     identity, expression, intensity, neutral, source = [], [], [], [], []
     with open(path, newline="", encoding="utf-8") as fh:
         reader = csv.reader(fh)
         header = next(reader, None)
         if header is None or tuple(header) != SAMPLE_COLUMNS:
             raise ValueError(f"{path}:1: expected header {','.join(SAMPLE_COLUMNS)}, got "
-                             f"{','.join(header) if header else 'an empty file'}")
+                             f"{repr(','.join(header))[:200] if header else 'an empty file'}")
         for row in reader:
             line = reader.line_num
             if len(row) != len(SAMPLE_COLUMNS):
@@ -537,6 +546,8 @@ def _read_samples(path: Path, n: int) -> SampleTable:
                 value = float(row[3])
             except ValueError:
                 raise ValueError(f"{path}:{line}: intensity {row[3]!r} is not a number") from None
+            if not abs(value) <= float(np.finfo(np.float32).max):  # NaN, inf and what float32 cannot hold
+                raise ValueError(f"{path}:{line}: intensity {row[3]!r} is not a finite float32")
             if row[4] not in ("0", "1"):
                 raise ValueError(f"{path}:{line}: is_neutral must be 0 or 1, got {row[4]!r}")
             identity.append(row[1])
@@ -566,7 +577,7 @@ def _read_splits(path: Path, n: int) -> dict[str, Split]:
         return {}
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
         raise ValueError(f"{path}: not valid JSON ({err})") from None
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: expected an object {{name: {{train, test, val?}}}}")

@@ -169,7 +169,7 @@ def _faces(path, rows, line_of) -> tuple[np.ndarray, np.ndarray]:
     first = np.cumsum(k) - k
     at = np.repeat(start + 1 - first, k) + np.arange(int(k.sum()))
     flat = values[at]
-    integral = flat == np.round(flat)
+    integral = (flat == np.round(flat)) & (np.abs(flat) < 2.0**53)  # inf and 1e300 are no indices
     if not integral.all():
         t = int(np.flatnonzero(~integral)[0])
         r = int(np.searchsorted(np.cumsum(k), t, side="right"))

@@ -432,7 +432,7 @@ def _ascii_face(path, rows: list[bytes], element: _Element, line0: int):
                 raise MeshFormatError(path, f"face row {r}: expected {k} values, got "
                                             f"{len(tokens)}", line0 + r)
         flat = np.array([v for part in parts for v in part], dtype=np.float64)
-    integral = flat == np.round(flat)
+    integral = (flat == np.round(flat)) & (np.abs(flat) < 2.0**53)  # inf and 1e300 are no indices
     if not integral.all():
         t = int(np.flatnonzero(~integral)[0])
         r = int(np.searchsorted(np.cumsum(counts), t, side="right"))

@@ -227,7 +227,8 @@ class _Scanner:
             tokens = segment.split()
             bad = _bad_token(tokens, dtype)
             kind = "integer index" if dtype == np.int64 else "coordinate"
-            where = pos + int(token_starts[bad]) if bad is not None else pos
+            # (split() and the token mask may disagree on control bytes: then the array's start)
+            where = pos + int(token_starts[bad]) if bad is not None and bad < len(token_starts) else pos
             raise self.error(f"non-numeric {kind} "
                              f"{_show(tokens[bad]) if bad is not None else ''}".rstrip(), where)
         return values, token_starts + pos

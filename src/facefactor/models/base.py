@@ -15,6 +15,7 @@ code from the files (no pickle).
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -290,6 +291,15 @@ def _read_model_json(meta_path: Path) -> dict[str, Any]:
     config = doc.get("config")
     if not isinstance(config, dict):
         raise ValueError(f"{meta_path}: config: expected an object, got {type(config).__name__}")
+    stack = [("config", config)]
+    while stack:  # every number JSON-safe and finite (no 10**30 for a size, no NaN for a weight)
+        where, node = stack.pop()
+        if isinstance(node, dict):
+            stack.extend((f"{where}.{k}", v) for k, v in node.items())
+        elif isinstance(node, list):
+            stack.extend((f"{where}[{i}]", v) for i, v in enumerate(node))
+        elif (type(node) is int and abs(node) > 2**53) or (type(node) is float and not math.isfinite(node)):
+            raise ValueError(f"{meta_path}: {where}: {node!r} is out of range")
     for key, low, high in (("num_vertices", 3, MAX_MODEL_VERTICES), ("num_faces", 1, MAX_MODEL_FACES)):
         value = config.get(key)
         if type(value) is not int or not low <= value <= high:
@@ -304,15 +314,21 @@ def _expected_state(cls: type[FaceModel], config: dict[str, Any], meta_path: Pat
     try:
         with torch.device("meta"):
             model = cls(config)
-    except (ValueError, TypeError, KeyError, IndexError) as err:
-        text = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
-        raise ValueError(f"{meta_path}: config: {text or type(err).__name__}") from None
-    except Exception:  # noqa: BLE001 - a constructor that needs real tensors
+    except (ValueError, TypeError, KeyError, IndexError, OverflowError) as err:
+        raise ValueError(f"{meta_path}: config: {_one_line(err)}") from None
+    except Exception:  # noqa: BLE001 - a constructor that needs real tensors (RuntimeError, NotImplementedError)
         return None
     return {k: (_TORCH_DTYPES.get(v.dtype, str(v.dtype)), tuple(v.shape)) for k, v in model.state_dict().items()}
 
 
 TensorInfoT = tuple[str, tuple[int, ...]]
+
+
+def _one_line(err: BaseException) -> str:
+    """The first line of an exception's message (torch appends C++ frames), or its type's name."""
+    text = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+    first = text.strip().splitlines()[0] if text.strip() else ""
+    return first[:300] or type(err).__name__
 
 
 def _check_state_shapes(expected: dict[str, TensorInfoT], found: dict[str, TensorInfoT], weights: Path,
@@ -360,9 +376,8 @@ def load_model(directory: str | os.PathLike, map_location: str = "cpu") -> FaceM
         _check_state_shapes(expected, found, weights, cls.name, config)
     try:
         model = cls(config)
-    except (ValueError, TypeError, KeyError, IndexError) as err:
-        text = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
-        raise ValueError(f"{meta_path}: config: {text or type(err).__name__}") from None
+    except (ValueError, TypeError, KeyError, IndexError, OverflowError, RuntimeError) as err:
+        raise ValueError(f"{meta_path}: config: {_one_line(err)}") from None
     state = load_tensors(weights, device=map_location)
     try:
         missing, unexpected = model.load_state_dict(state, strict=False)
