@@ -15,14 +15,8 @@ import torch
 from facefactor.config import resolve_config
 from facefactor.data import Store, StoreWriter
 from facefactor.models import load_model
-from facefactor.models.vae_gan import (
-    PairDataset,
-    VaeGan,
-    VaeGanConfig,
-    VaeGanStep,
-    _expression_targets,
-    point_cloud_errors,
-)
+from facefactor.models.vae_gan import VaeGan, VaeGanConfig, point_cloud_errors
+from facefactor.models.vae_gan_train import PairDataset, VaeGanStep, _expression_targets
 from facefactor.models.vae_gan_losses import (
     discriminator_accuracy,
     discriminator_loss,
@@ -282,7 +276,7 @@ def test_applications_on_the_shared_interface(trained, store_path) -> None:
 
 @pytest.mark.parametrize("overrides", [["neutral_gt=false"], ["id_dis=false"], ["neutral_gt=false", "id_dis=false"]])
 def test_switches_train(store_path, tmp_path, overrides) -> None:
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     run = train_run("vae-gan", store_path, tmp_path / "run", config_yaml=TINY,
                     overrides=["epochs=1", "dis_pretrain_epochs=1", *overrides])

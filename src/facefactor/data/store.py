@@ -22,7 +22,6 @@ table, index look-ups, the mean face (in bounded chunks), splits and a torch Dat
 from __future__ import annotations
 
 import csv
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,11 +30,13 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from facefactor._atomic import PARTIAL_MARKER
-from facefactor.data._checks import _as_index_array, _check_split_parts, _first_appearance
+from facefactor._jsonfile import read_json
+from facefactor.data._checks import index_array, check_split_parts, first_appearance
 
 __all__ = [
     "FORMAT_VERSION",
     "SampleTable",
+    "SPLIT_PARTS",
     "Split",
     "Store",
     "open_store",
@@ -45,6 +46,9 @@ __all__ = [
 FORMAT_VERSION = 1
 
 SAMPLE_COLUMNS = ("index", "identity", "expression", "intensity", "is_neutral", "source")
+
+#: Which samples of a split :meth:`Store.resolve` gives; "all" ignores the split (every sample).
+SPLIT_PARTS = ("train", "test", "val", "all")
 
 # Bytes of vertex data read at a time by the chunked reductions (mean face, bounding box).
 _CHUNK_BYTES = 32 * 1024 * 1024
@@ -184,11 +188,7 @@ class Store:
         if not meta_path.exists():
             raise ValueError(f"{path} is not a dataset store: it has no meta.json (an unfinished or "
                              "damaged write?)")
-        try:
-            meta = json.loads(meta_path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
-            raise ValueError(f"{meta_path}: not valid JSON ({err}); the store is damaged or was not "
-                             "written completely") from None
+        meta = read_json(meta_path, "; the store is damaged or was not written completely")
         if not isinstance(meta, dict):
             raise ValueError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
         version = meta.get("format_version")
@@ -347,7 +347,7 @@ class Store:
         return np.array(out, dtype=np.int64)
 
     def _check_indices(self, indices: Any, what: str = "indices") -> np.ndarray:
-        idx = _as_index_array(indices, what)
+        idx = index_array(indices, what)
         if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
             bad = idx[(idx < -len(self)) | (idx >= len(self))][0]
             raise ValueError(f"{what}: sample index {bad} is out of range for {len(self)} samples")
@@ -436,6 +436,11 @@ class Store:
         self._check_label(name)
         return list(self.meta["labels"][name])
 
+    def label_aliases(self, name: str) -> dict[str, list[str]]:
+        """Named groups of the columns of label ``name`` (``meta["label_aliases"]``; {} without)."""
+        self._check_label(name)
+        return {str(k): [str(c) for c in v] for k, v in self.meta.get("label_aliases", {}).get(name, {}).items()}
+
     def _check_label(self, name: str) -> None:
         if name not in self.meta.get("labels", {}):
             raise ValueError(f"store {self.path} has no label {name!r} (it has: {self.label_names})")
@@ -481,6 +486,40 @@ class Store:
         if name not in self._splits:
             raise ValueError(f"store {self.path} has no split {name!r} (it has: {self.splits})")
         return self._splits[name]
+
+    def default_split(self) -> str | None:
+        """The split used where none is named: "default" if the store has it, else its first split
+        (None for a store without splits)."""
+        if "default" in self._splits:
+            return "default"
+        return next(iter(self._splits), None)
+
+    def resolve(self, split: str | None = None, part: str = "train") -> tuple[str | None, np.ndarray]:
+        """The samples of ``part`` of a split: the one rule training, evaluation and the
+        applications use to turn a (split, part) pair into sample indices.
+
+        Args:
+            split: a split name; None: :meth:`default_split`.
+            part: "train", "test", "val" or "all" (every sample of the store; the split is ignored).
+
+        Returns:
+            ``(the split name used, or None for part "all"; (n,) int64 sample indices)``.
+
+        Raises:
+            ValueError: unknown part, no such split, a store without splits, an empty part.
+        """
+        if part not in SPLIT_PARTS:
+            raise ValueError(f"unknown split part {part!r}; expected one of {', '.join(SPLIT_PARTS)}")
+        if part == "all":
+            return None, np.arange(len(self), dtype=np.int64)
+        if split is None:
+            split = self.default_split()
+            if split is None:
+                raise ValueError(f"store {self.path} has no splits; give --part all to use every sample")
+        idx = getattr(self.split(split), part)
+        if idx is None or len(idx) == 0:
+            raise ValueError(f"split {split!r} of store {self.path} has no {part} samples")
+        return split, np.asarray(idx, dtype=np.int64)
 
     # -- torch ----------------------------------------------------------------------------------
 
@@ -566,7 +605,7 @@ def _read_samples_csv(path: Path, n: int) -> SampleTable:
 
 
 def _check_vocab(meta_path: Path, key: str, vocab: list[Any], column: np.ndarray) -> None:
-    order = _first_appearance(column.tolist())
+    order = first_appearance(column.tolist())
     if list(vocab) != order:
         raise ValueError(f"{meta_path}: {key} {vocab[:5]}... disagree with samples.csv, whose first-appearance "
                          f"order is {order[:5]}...")
@@ -575,10 +614,7 @@ def _check_vocab(meta_path: Path, key: str, vocab: list[Any], column: np.ndarray
 def _read_splits(path: Path, n: int) -> dict[str, Split]:
     if not path.exists():
         return {}
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from None
+    doc = read_json(path)
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: expected an object {{name: {{train, test, val?}}}}")
     splits = {}
@@ -588,8 +624,8 @@ def _read_splits(path: Path, n: int) -> dict[str, Split]:
         extra = set(parts) - {"train", "test", "val"}
         if extra:
             raise ValueError(f"{path}: split {name!r} has unknown parts {sorted(extra)}")
-        arrays = {k: _as_index_array(parts[k], f"{path}: split {name!r} {k}") for k in parts}
-        _check_split_parts(name, arrays, n, str(path))
+        arrays = {k: index_array(parts[k], f"{path}: split {name!r} {k}") for k in parts}
+        check_split_parts(name, arrays, n, str(path))
         for a in arrays.values():
             a.setflags(write=False)
         splits[name] = Split(name, arrays["train"], arrays["test"], arrays.get("val"))

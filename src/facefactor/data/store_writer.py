@@ -22,7 +22,7 @@ import numpy as np
 
 import facefactor
 from facefactor._atomic import PARTIAL_MARKER, atomic_dir
-from facefactor.data._checks import _as_index_array, _check_split_parts, _first_appearance
+from facefactor.data._checks import index_array, check_split_parts, first_appearance
 from facefactor.data.store import FORMAT_VERSION, SAMPLE_COLUMNS
 
 __all__ = ["StoreWriter"]
@@ -153,6 +153,7 @@ class StoreWriter:
         try:
             self._vertices = _RowFile(self._tmp / "vertices.npy", (self.num_vertices, 3), np.float32)
             self._labels: dict[str, tuple[list[str], _RowFile]] = {}
+            self._label_aliases: dict[str, dict[str, list[str]]] = {}
             for label, columns in (labels or {}).items():
                 self.declare_label(label, columns)
         except BaseException as err:
@@ -184,8 +185,14 @@ class StoreWriter:
 
     # -- content --------------------------------------------------------------------------------
 
-    def declare_label(self, name: str, columns: Sequence[str]) -> None:
-        """Declare a per-sample label array ``name`` with K named columns (before any :meth:`add`)."""
+    def declare_label(self, name: str, columns: Sequence[str],
+                      aliases: Mapping[str, Sequence[str]] | None = None) -> None:
+        """Declare a per-sample label array ``name`` with K named columns (before any :meth:`add`).
+
+        ``aliases`` names groups of columns (e.g. a FACS action unit "AU12" for the two smile
+        columns of an ICT-named "au" label); they go to ``meta["label_aliases"][name]``, so a model
+        trained on the store learns the names from the data, not from a data source's table.
+        """
         self._check_open()
         if len(self):
             raise ValueError(f"declare label {name!r} before adding samples")
@@ -196,7 +203,13 @@ class StoreWriter:
         cols = [str(c) for c in columns]
         if not cols:
             raise ValueError(f"label {name!r} needs at least one column")
+        groups = {str(k): [str(c) for c in v] for k, v in (aliases or {}).items()}
+        for alias, members in groups.items():
+            if not members or any(c not in cols for c in members):
+                raise ValueError(f"label {name!r} alias {alias!r}: expected columns of the label, got {members}")
         self._labels[name] = (cols, _RowFile(self._tmp / "labels" / f"{name}.npy", (len(cols),), np.float32))
+        if groups:
+            self._label_aliases[name] = groups
 
     def add(self, vertices: np.ndarray, identity: str | Sequence[str], expression: str | Sequence[str], *,
             intensity: float | Sequence[float] | None = None, is_neutral: bool | Sequence[bool] = False,
@@ -276,7 +289,7 @@ class StoreWriter:
     def set_landmarks(self, indices: Sequence[int] | np.ndarray, names: Sequence[str] | None = None) -> None:
         """Store (L,) landmark vertex indices (and optionally their names)."""
         self._check_open()
-        idx = _as_index_array(indices, "landmarks")
+        idx = index_array(indices, "landmarks")
         if idx.size and (idx.min() < 0 or idx.max() >= self.num_vertices):
             raise ValueError(f"landmark vertex indices must lie in [0, {self.num_vertices}), found "
                              f"[{idx.min()}, {idx.max()}]")
@@ -288,7 +301,7 @@ class StoreWriter:
     def set_regions(self, regions: Sequence[int] | np.ndarray, names: Sequence[str]) -> None:
         """Store a region id per vertex: (V,) integers indexing ``names`` (e.g. rest, nose, eyes, mouth)."""
         self._check_open()
-        reg = _as_index_array(regions, "regions")
+        reg = index_array(regions, "regions")
         names = [str(x) for x in names]
         if reg.shape != (self.num_vertices,):
             raise ValueError(f"expected regions of shape ({self.num_vertices},), got {np.shape(regions)}")
@@ -308,14 +321,14 @@ class StoreWriter:
         self._check_open()
         if not isinstance(name, str) or not name:
             raise ValueError(f"split name must be a non-empty string, got {name!r}")
-        parts = {"train": _as_index_array(train, f"split {name!r} train"),
-                 "test": _as_index_array(test, f"split {name!r} test")}
+        parts = {"train": index_array(train, f"split {name!r} train"),
+                 "test": index_array(test, f"split {name!r} test")}
         if val is not None:
-            parts["val"] = _as_index_array(val, f"split {name!r} val")
+            parts["val"] = index_array(val, f"split {name!r} val")
         for part, idx in parts.items():
             if idx.size and idx.min() < 0:
                 raise ValueError(f"split {name!r} {part} has a negative index {idx.min()}")
-        _check_split_parts(name, parts, self.num_samples, "add_split")
+        check_split_parts(name, parts, self.num_samples, "add_split")
         self._splits[name] = {k: np.sort(x).tolist() for k, x in parts.items()}
 
     # -- finishing ------------------------------------------------------------------------------
@@ -335,7 +348,7 @@ class StoreWriter:
             if self.num_samples is not None and n != self.num_samples:
                 raise ValueError(f"{n} samples were added to {self.path}, num_samples={self.num_samples}")
             for name, parts in self._splits.items():
-                _check_split_parts(name, {k: np.asarray(x, dtype=np.int64) for k, x in parts.items()}, n,
+                check_split_parts(name, {k: np.asarray(x, dtype=np.int64) for k, x in parts.items()}, n,
                                    f"store {self.path}")
             self._vertices.close()
             for _, rows in self._labels.values():
@@ -364,9 +377,10 @@ class StoreWriter:
                 "num_samples": n,
                 "num_vertices": self.num_vertices,
                 "num_faces": int(self.faces.shape[0]),
-                "identities": _first_appearance(self._identity),
-                "expressions": _first_appearance(self._expression),
+                "identities": first_appearance(self._identity),
+                "expressions": first_appearance(self._expression),
                 "labels": {k: cols for k, (cols, _) in self._labels.items()},
+                **({"label_aliases": self._label_aliases} if self._label_aliases else {}),
                 "region_names": self._region_names,
                 "landmark_names": self._landmark_names,
             }

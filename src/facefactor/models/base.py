@@ -25,6 +25,8 @@ import torch
 from torch import Tensor, nn
 
 from facefactor._atomic import atomic_path
+from facefactor._jsonfile import read_json
+from facefactor.nn.normalize import denormalize, normalize
 
 __all__ = [
     "Codes",
@@ -172,10 +174,25 @@ class FaceModel(nn.Module):
     name: ClassVar[str] = "base"
     ALL_CAPABILITIES: ClassVar[frozenset[str]] = frozenset({"reconstruct", "disentangle", "sample", "parts"})
     capabilities: ClassVar[frozenset[str]] = frozenset({"reconstruct"})
+    #: Names of the (center, scale) buffers of a model that works on normalised inputs
+    #: (``normalize`` / ``denormalize``); None for one that does not.
+    normalization: ClassVar[tuple[str, str] | None] = None
 
     def __init__(self, config: dict[str, Any]):
         super().__init__()
         self.config = dict(config)
+
+    def normalize(self, x: Tensor) -> Tensor:
+        """``(x - center) / scale`` with the buffers named by ``normalization`` (dtype of ``x``)."""
+        if self.normalization is None:
+            raise CapabilityError(f"model {self.name!r} has no input normalisation")
+        return normalize(x, getattr(self, self.normalization[0]), getattr(self, self.normalization[1]))
+
+    def denormalize(self, x: Tensor) -> Tensor:
+        """Inverse of :meth:`normalize`."""
+        if self.normalization is None:
+            raise CapabilityError(f"model {self.name!r} has no input normalisation")
+        return denormalize(x, getattr(self, self.normalization[0]), getattr(self, self.normalization[1]))
 
     # -- the interface -------------------------------------------------------------------------
     def encode(self, verts: Tensor) -> Codes:
@@ -275,12 +292,7 @@ def _read_model_json(meta_path: Path) -> dict[str, Any]:
     size = meta_path.stat().st_size
     if size > MAX_MODEL_JSON_BYTES:
         raise ValueError(f"{meta_path}: {size} bytes, over the limit of {MAX_MODEL_JSON_BYTES} for a model.json")
-    try:
-        doc = json.loads(meta_path.read_bytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{meta_path}: not valid JSON ({err})") from None
-    except RecursionError:
-        raise ValueError(f"{meta_path}: not valid JSON (nested too deeply)") from None
+    doc = read_json(meta_path)
     if not isinstance(doc, dict):
         raise ValueError(f"{meta_path}: expected a JSON object, got a JSON {type(doc).__name__}")
     if doc.get("format_version") != MODEL_FORMAT_VERSION:

@@ -36,6 +36,7 @@ import torch
 from torch import Tensor, nn
 
 from facefactor._atomic import atomic_path
+from facefactor._jsonfile import read_json
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -214,12 +215,7 @@ def _checkpoint_json(meta: Path) -> dict[str, Any]:
     size = meta.stat().st_size
     if size > MAX_CHECKPOINT_JSON_BYTES:
         raise ValueError(f"{meta}: {size} bytes, over the limit of {MAX_CHECKPOINT_JSON_BYTES} for a checkpoint")
-    try:
-        doc = json.loads(meta.read_bytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{meta}: not valid JSON ({err})") from None
-    except RecursionError:
-        raise ValueError(f"{meta}: not valid JSON (nested too deeply)") from None
+    doc = read_json(meta)
     if not isinstance(doc, dict) or doc.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{meta}: not a {CHECKPOINT_FORMAT} checkpoint")
     if not isinstance(doc.get("token"), str):
