@@ -32,7 +32,8 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import facefactor
-from facefactor._atomic import atomic_path
+from facefactor._atomic import OWNER_MARKER, atomic_path, check_replaceable, write_owner
+from facefactor._lock import output_lock
 from facefactor._jsonfile import read_json
 from facefactor.config import config_to_dict, resolve_config, save_config
 from facefactor.train import seed_everything
@@ -53,12 +54,14 @@ def _is_run_dir(path: Path) -> bool:
     return False
 
 
-def prepare_run_dir(out_dir: str | os.PathLike, overwrite: bool = False) -> Path:
+def prepare_run_dir(out_dir: str | os.PathLike, overwrite: bool = False,
+                    protect: Sequence[str | os.PathLike] = ()) -> Path:
     """Create ``out_dir`` for a new run.
 
     A missing or empty directory is used as is, and so is a run directory without a model (an
     interrupted run). A run directory holding a model is an error unless ``overwrite``, which
-    deletes it first. A non-empty directory that is not a facefactor run is never touched.
+    deletes it first, if it holds nothing but what facefactor wrote and is not one of ``protect``
+    (the store) nor above one. A non-empty directory that is not a facefactor run is never touched.
 
     Raises:
         FileExistsError: as above; NotADirectoryError: ``out_dir`` is a file.
@@ -74,8 +77,11 @@ def prepare_run_dir(out_dir: str | os.PathLike, overwrite: bool = False) -> Path
         if not is_run and any(out.iterdir()):
             raise FileExistsError(f"{out} exists, is not empty and is not a facefactor run directory")
         if is_run and overwrite:
+            check_replaceable(out, "run", tuple(protect))  # nothing but what facefactor wrote there
             shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
+    if not (out / OWNER_MARKER).exists():
+        write_owner(out, "run")
     return out
 
 
@@ -83,7 +89,8 @@ def train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.Path
               config_yaml: str | os.PathLike | None = None, overrides: Sequence[str] = (),
               split: str | None = None, part: str = "train", seed: int | None = None,
               overwrite: bool = False) -> Path:
-    """Train ``method`` on a store and save it into a run directory.
+    """Train ``method`` on a store and save it into a run directory, holding the run's lock
+    (:func:`facefactor._lock.output_lock`: a second ``train`` into the same RUN fails at once).
 
     Args:
         method: a registered model name (facefactor.models.available_models()).
@@ -101,8 +108,16 @@ def train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.Path
         The run directory.
 
     Raises:
-        ValueError: unknown method or config key, bad split; FileExistsError: see prepare_run_dir.
+        ValueError: unknown method or config key, bad split; FileExistsError: see prepare_run_dir;
+        OutputLockedError: another process is training into ``out_dir``.
     """
+    with output_lock(out_dir):
+        return _train_run(method, store_path, out_dir, config_yaml, overrides, split, part, seed, overwrite)
+
+
+def _train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.PathLike,
+               config_yaml: str | os.PathLike | None, overrides: Sequence[str], split: str | None, part: str,
+               seed: int | None, overwrite: bool) -> Path:
     from facefactor.data import Store
     from facefactor.models import get_model_class
 
@@ -118,7 +133,7 @@ def train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.Path
 
     store = Store.open(store_path)
     split_name, indices = store.resolve(split, part)
-    run_dir = prepare_run_dir(out_dir, overwrite)
+    run_dir = prepare_run_dir(out_dir, overwrite, protect=(store_path,))
 
     from facefactor.bench_results import git_revision
 

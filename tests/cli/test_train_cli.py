@@ -122,9 +122,19 @@ def test_existing_run_needs_overwrite(store: Path, tmp_path: Path, capsys) -> No
     assert main(args) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "already holds a trained model" in err and "--overwrite" in err
-    (run / "stale.txt").write_text("old")
+    # --overwrite replaces only what facefactor wrote: a file of the user's stops it
+    (run / "notes.txt").write_text("mine")
+    assert main(args[:-1] + ["--overwrite", "latent=4"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "refusing to overwrite" in err and "did not write there (notes.txt)" in err
+    assert (run / "notes.txt").read_text() == "mine" and load_model(run).config["latent"] == 3
+    (run / "notes.txt").unlink()
     assert main(args[:-1] + ["--overwrite", "latent=4"]) == 0
-    assert load_model(run).config["latent"] == 4 and not (run / "stale.txt").exists()
+    assert load_model(run).config["latent"] == 4
+    # nor the store, nor a folder above it
+    assert main(["train", "pca", str(store), "--out", str(store.parent), "--overwrite", "latent=3"]) == 1
+    assert "refusing to overwrite" in capsys.readouterr().err or store.exists()
+    assert store.exists()
 
 
 def test_bad_config_key_is_one_line_error(store: Path, tmp_path: Path, capsys) -> None:

@@ -81,7 +81,9 @@ def test_export_flat_indices_and_split(manifest_csv, tmp_path, capsys):
     assert main(["data", "import", "manifest", str(manifest_csv), str(out), "--quiet"]) == 0
     assert main(["data", "export", str(out), str(tmp_path / "flat"), "--indices", "1", "3-4"]) == 0
     files = sorted(p.name for p in (tmp_path / "flat").iterdir())
-    assert files == ["000001.obj", "000003.obj", "000004.obj", "manifest.csv"]
+    assert files == [".facefactor.json", "000001.obj", "000003.obj", "000004.obj", "manifest.csv"]
+    owner = json.loads((tmp_path / "flat" / ".facefactor.json").read_text())
+    assert owner["kind"] == "export" and owner["entries"] == files[1:]
     assert main(["data", "import", "manifest", str(tmp_path / "flat"), str(tmp_path / "sub"), "--quiet"]) == 0
     store, sub = Store.open(out), Store.open(tmp_path / "sub")
     np.testing.assert_array_equal(sub.vertices, store.vertices[[1, 3, 4]])

@@ -241,9 +241,10 @@ def test_killed_writer_leaves_recognisable_directory(tmp_path):
     """)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert proc.returncode == 9, proc.stderr
-    leftovers = [p for p in tmp_path.iterdir()]
+    leftovers = sorted(p for p in tmp_path.iterdir() if p.name != ".out.lock")
     assert len(leftovers) == 1 and leftovers[0].name.startswith(".out.partial-")
     assert (leftovers[0] / PARTIAL_MARKER).exists()
+    assert '"pid": ' in (tmp_path / ".out.lock").read_text()  # the killed writer's lock, now stale
     with pytest.raises(FileNotFoundError, match=r"no dataset store at .*out \(\.out\.partial-.* unfinished store"):
         Store.open(tmp_path / "out")
     with pytest.raises(ValueError, match="unfinished dataset store: its writer did not finish"):

@@ -664,7 +664,8 @@ def import_meshes(entries: Sequence[ImportEntry], out: str | os.PathLike, *, nam
         align_template: align to this mesh instead (same vertex count, same units as the entries).
         workers: processes reading meshes (1: read here; 0: one per CPU).
         skip_mismatched: leave out meshes whose topology differs from the first instead of failing.
-        overwrite: replace an existing store at ``out``.
+        overwrite: replace an existing store at ``out`` (only a store facefactor wrote, holding
+            nothing else, and neither a source folder nor above one).
         progress: print progress to stderr every few seconds.
         log: where notes (skipped meshes) go; default stderr.
         splits: computes ``{name: Split}`` from the entries actually imported (store order).
@@ -723,7 +724,9 @@ def import_meshes(entries: Sequence[ImportEntry], out: str | os.PathLike, *, nam
     report = _Progress(len(entries), f"import {importer}", progress)
     kept: list[ImportEntry] = []
     mismatched: list[tuple[ImportEntry, _Loaded]] = []
-    with StoreWriter(out, name=name, faces=ctx.faces, num_vertices=nv, overwrite=overwrite) as writer:
+    protect = ([source] if source is not None else []) + [e.path for e in entries]  # never replace a source
+    with StoreWriter(out, name=name, faces=ctx.faces, num_vertices=nv, overwrite=overwrite,
+                     protect=protect) as writer:
         for k, (entry, loaded) in enumerate(zip(entries, _ordered_loads([e.path for e in entries], ctx, workers))):
             if loaded.vertices is None:
                 mismatched.append((entry, loaded))

@@ -12,6 +12,7 @@ from typing import Sequence
 import numpy as np
 
 from facefactor._atomic import atomic_dir
+from facefactor._lock import output_lock
 from facefactor.data.store import Store
 
 __all__ = ["EXPORT_LAYOUTS", "export_store"]
@@ -73,13 +74,8 @@ def export_store(store: Store | str | os.PathLike, out: str | os.PathLike, *, fo
     if np.unique(idx).size != idx.size:
         raise ValueError("indices lists a sample more than once")
     paths = _export_paths(store, idx, layout, fmt)
-    if overwrite and out.exists():
-        if not out.is_dir():
-            raise ValueError(f"refusing to overwrite {out}: not a directory")
-        if (out / "meta.json").exists():
-            raise ValueError(f"refusing to overwrite {out}: it is a dataset store, not an export")
     s = store.samples
-    with atomic_dir(out, overwrite=overwrite) as tmp:
+    with output_lock(out), atomic_dir(out, overwrite=overwrite, kind="export", protect=(store.path,)) as tmp:
         buf = _io.StringIO()
         writer = csv.writer(buf, lineterminator="\n")
         writer.writerow(["path", "identity", "expression", "intensity", "is_neutral"])

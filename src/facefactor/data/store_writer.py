@@ -21,7 +21,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 import facefactor
-from facefactor._atomic import PARTIAL_MARKER, atomic_dir
+from facefactor._atomic import atomic_dir, check_replaceable
+from facefactor._lock import output_lock
 from facefactor.data._checks import index_array, check_split_parts, first_appearance
 from facefactor.data.store import FORMAT_VERSION, SAMPLE_COLUMNS
 
@@ -106,17 +107,23 @@ class StoreWriter:
         num_vertices: V, the vertex count of every sample.
         num_samples: the number of samples that will be added, checked at close; None to accept
             any number (the store grows as samples come).
-        overwrite: replace an existing store at ``path`` (a path that is not a store is never replaced).
+        overwrite: replace an existing store at ``path``: only a store facefactor wrote that holds
+            nothing else (:func:`facefactor._atomic.check_replaceable`).
         labels: ``{name: [column names]}`` of per-sample numeric labels every :meth:`add` must give.
+        protect: paths the store must not be nor hold (the source of an import).
+
+    While it is open the writer holds the store's lock (:func:`facefactor._lock.output_lock`).
 
     Raises:
         FileExistsError: ``path`` exists and not ``overwrite``.
-        ValueError: bad faces; ``path`` exists but is not a dataset store.
+        OutputLockedError: another process is writing ``path`` (a FileExistsError).
+        ValueError: bad faces; ``path`` exists but may not be replaced.
     """
 
     def __init__(self, path: str | os.PathLike, *, name: str, faces: np.ndarray, num_vertices: int,
                  num_samples: int | None = None, overwrite: bool = False,
-                 labels: Mapping[str, Sequence[str]] | None = None) -> None:
+                 labels: Mapping[str, Sequence[str]] | None = None,
+                 protect: Sequence[str | os.PathLike] = ()) -> None:
         self.path = Path(path)
         if not isinstance(num_vertices, (int, np.integer)) or num_vertices <= 0:
             raise ValueError(f"num_vertices must be a positive integer, got {num_vertices!r}")
@@ -135,7 +142,7 @@ class StoreWriter:
         self.num_samples = None if num_samples is None else int(num_samples)
         self.name = str(name)
         if self.path.exists() and overwrite:
-            _check_replaceable(self.path)
+            check_replaceable(self.path, "store", tuple(protect))
         self.meta: dict[str, Any] = {"provenance": {}}
         self._identity: list[str] = []
         self._expression: list[str] = []
@@ -148,7 +155,13 @@ class StoreWriter:
         self._regions: np.ndarray | None = None
         self._region_names: list[str] | None = None
         self._stack = contextlib.ExitStack()
-        self._tmp = self._stack.enter_context(atomic_dir(self.path, overwrite=overwrite))
+        try:  # one writer per store: a second one fails here, naming the first
+            self._stack.enter_context(output_lock(self.path))
+            self._tmp = self._stack.enter_context(atomic_dir(self.path, overwrite=overwrite, kind="store",
+                                                             protect=tuple(protect)))
+        except BaseException:
+            self._stack.close()
+            raise
         self._closed = False
         try:
             self._vertices = _RowFile(self._tmp / "vertices.npy", (self.num_vertices, 3), np.float32)
@@ -413,15 +426,6 @@ class StoreWriter:
                 rows.discard()
         # Hand the exception to atomic_dir so that it removes the temporary directory.
         self._stack.__exit__(type(err), err, err.__traceback__)
-
-
-def _check_replaceable(path: Path) -> None:
-    """Refuse to overwrite anything but a store (or an unfinished one, or an empty directory)."""
-    if not path.is_dir():
-        raise ValueError(f"refusing to overwrite {path}: it is not a dataset store (not a directory)")
-    if (path / "meta.json").exists() or (path / PARTIAL_MARKER).exists() or not any(path.iterdir()):
-        return
-    raise ValueError(f"refusing to overwrite {path}: it is not a dataset store (no meta.json)")
 
 
 def _json_default(obj: Any) -> Any:
