@@ -70,7 +70,8 @@ def prepare_run_dir(out_dir: str | os.PathLike, overwrite: bool = False,
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"run directory {out} exists and is not a directory")
     if out.is_dir():
-        has_model = (out / "model.json").exists() or (out / "model.safetensors").exists()
+        # a model is both files (saved weights first): weights alone are an interrupted save
+        has_model = (out / "model.json").exists()
         is_run = _is_run_dir(out)
         if has_model and not overwrite:
             raise FileExistsError(f"{out} already holds a trained model (pass --overwrite to replace the run)")
