@@ -182,3 +182,21 @@ def test_nan_vertices_in_a_damaged_store_are_located(manifest_csv, tmp_path, cap
                                          r"\(alice/frown\) at vertex 7, sample 4 \(bob/smile\) at vertex 0"):
         damaged.check_finite()
     damaged.check_finite([0, 1, 3])  # the sound samples
+
+
+def test_eval_of_a_damaged_store_blames_the_store(tmp_path, capsys):
+    from facefactor.data.synth import SynthConfig, synthesize
+    from facefactor.workflow import train_run
+
+    store = synthesize(SynthConfig(preset="fw", source="procedural", ids=3, resolution=24), tmp_path / "s",
+                       progress=lambda m: None)
+    run = train_run("pca", store, tmp_path / "run", overrides=["latent=3"])
+    mm = np.load(store / "vertices.npy", mmap_mode="r+")
+    mm[len(mm) - 1, 3, 1] = np.nan
+    mm.flush()
+    del mm
+    capsys.readouterr()
+    assert main(["eval", str(run), str(store), "--part", "all", "--no-generation"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "1 sample(s) have non-finite vertices (NaN or inf): sample" in err
+    assert "at vertex 3" in err and "pred" not in err

@@ -60,7 +60,7 @@ def _run_digest(path: Path) -> dict:
     from facefactor.models import load_model
 
     model = load_model(path)
-    return {k: v.numpy().tobytes() for k, v in model.state_dict().items()}
+    return {k: (str(v.numpy().dtype), v.shape, v.numpy().tobytes()) for k, v in model.state_dict().items()}
 
 
 def _valid_or_absent(out: Path, digest, reference) -> str:
@@ -77,7 +77,9 @@ def _valid_or_absent(out: Path, digest, reference) -> str:
     return "complete"
 
 
-def _crash_trials(tmp_path: Path, name: str, argv_for, digest, capsys) -> dict:
+def _crash_trials(tmp_path: Path, name: str, argv_for, digest, capsys, seeds=SEEDS) -> dict:
+    """Kill ``argv_for(out)`` once per seed and re-run it; returns the counts (asserting as it goes).
+    ``capsys``: anything with ``readouterr().err`` (pytest's, or bench/crash.py's)."""
     ref_out = tmp_path / f"{name}-ref"
     assert main(argv_for(ref_out)) == 0
     reference = digest(ref_out)
@@ -87,7 +89,7 @@ def _crash_trials(tmp_path: Path, name: str, argv_for, digest, capsys) -> dict:
     assert digest(tmp_path / f"{name}-timed") == reference
     trace = []
     counts = {"killed": 0, "finished_before_kill": 0, "rerun_identical": 0, "rerun_refused": 0}
-    for seed in SEEDS:
+    for seed in seeds:
         out = tmp_path / f"{name}-{seed}"
         delay = random.Random(f"{name}:{seed}").uniform(0.0, 1.1 * duration)
         code = _killed(argv_for(out), delay)
@@ -97,6 +99,7 @@ def _crash_trials(tmp_path: Path, name: str, argv_for, digest, capsys) -> dict:
         capsys.readouterr()
         again = main(argv_for(out))
         err = capsys.readouterr().err
+        resumed = False
         if again == 0:
             counts["rerun_identical"] += 1
         else:
@@ -104,7 +107,18 @@ def _crash_trials(tmp_path: Path, name: str, argv_for, digest, capsys) -> dict:
             assert len(lines) == 1 and ("already" in lines[0] or "resume=true" in lines[0]), err
             assert state == "complete" or "resume=true" in lines[0], (state, err)
             counts["rerun_refused"] += 1
-        assert digest(out) == reference, f"seed {seed}: the output differs from the uninterrupted run's"
+            if "resume=true" in lines[0]:  # a killed training run with a checkpoint: continue it
+                assert main(argv_for(out) + ["resume=true"]) == 0
+                counts["resumed"] = counts.get("resumed", 0) + 1
+                resumed = True
+        if resumed:  # the same arithmetic in another order of sessions: equal to float rounding
+            got = digest(out)
+            assert got.keys() == reference.keys()
+            for k in reference:
+                a, b = (np.frombuffer(x[2], np.dtype(x[0])) for x in (got[k], reference[k]))
+                np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=k)
+        else:
+            assert digest(out) == reference, f"seed {seed}: the output differs from the uninterrupted run's"
         leftovers = [p.name for p in out.parent.iterdir() if p.name.startswith(f".{out.name}.")]
         assert not leftovers, leftovers
     print(f"\ncrash {name}: {counts} (uninterrupted {duration:.2f} s; delay, exit code: {trace})")

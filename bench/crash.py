@@ -1,0 +1,87 @@
+"""The crash test of tests/data/test_crash.py with more seeds: SIGKILL at random moments of
+``data synth``, ``data import`` and ``train`` (pca, and a neural method that checkpoints), then the
+same command again; counts how often the kill landed, the re-run produced the identical output,
+or the re-run was refused with one line (and that nothing half-written was taken for valid).
+
+Usage::
+
+    python bench/crash.py --seeds 20
+
+Prints the counts per command and writes bench/results/crash.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests" / "data"))
+
+import test_crash as crash  # noqa: E402
+
+
+class _Capture:
+    """``readouterr().err`` over what ``main`` printed to stderr since the last call."""
+
+    def __init__(self) -> None:
+        self.buf = io.StringIO()
+
+    def readouterr(self):
+        text, self.buf = self.buf.getvalue(), io.StringIO()
+        return type("R", (), {"err": text, "out": ""})()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--neural", default="coma", help="a neural method for the train command ('' to skip)")
+    args = parser.parse_args()
+    import torch
+
+    from facefactor.cli.main import main as cli
+    from facefactor.data.synth import SynthConfig, synthesize
+
+    torch.set_num_threads(1)
+    seeds = tuple(range(100, 100 + args.seeds))
+    cap = _Capture()
+    results = {}
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="facefactor-crash-") as d, contextlib.redirect_stderr(cap.buf):
+        root = Path(d)
+        store = synthesize(SynthConfig(preset="fw", source="procedural", ids=3, resolution=24), root / "store",
+                           progress=lambda m: None)
+        assert cli(["data", "export", str(store), str(root / "exported")]) == 0
+        commands = {
+            "synth": lambda out: ["data", "synth", "fw", str(out), "--source", "procedural", "--ids", "2",
+                                  "--resolution", "24"],
+            "import": lambda out: ["data", "import", "manifest", str(root / "exported" / "manifest.csv"), str(out),
+                                   "--quiet"],
+            "train pca": lambda out: ["train", "pca", str(store), "--out", str(out), "latent=3"],
+        }
+        digests = {"synth": crash._store_digest, "import": crash._store_digest, "train pca": crash._run_digest}
+        if args.neural:
+            commands[f"train {args.neural}"] = lambda out: ["train", args.neural, str(store), "--out", str(out),
+                                                            "epochs=2"]
+            digests[f"train {args.neural}"] = crash._run_digest
+        for name, argv in commands.items():
+            sub = root / name.replace(" ", "-")
+            sub.mkdir()
+            results[name] = crash._crash_trials(sub, name.replace(" ", "-"), argv, digests[name], cap, seeds)
+            sys.__stdout__.write(f"{name:14s} {json.dumps(results[name])}\n")
+    wall = time.perf_counter() - t0
+    out = ROOT / "bench" / "results" / "crash.json"
+    out.write_text(json.dumps({"command": " ".join(sys.argv), "seeds": len(seeds), "results": results,
+                               "wall_s": round(wall, 1)}, indent=1) + "\n")
+    print(f"wall {wall:.1f} s; wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
