@@ -142,7 +142,7 @@ def test_crash_synth(tmp_path, capsys):
 
 def test_crash_import(tmp_path, tiny_store, capsys):
     exported = tmp_path / "exported"
-    assert main(["data", "export", str(tiny_store), str(exported)]) == 0
+    assert main(["data", "export", str(tiny_store), str(exported), "--indices", "0-29"]) == 0
     argv = lambda out: ["data", "import", "manifest", str(exported / "manifest.csv"), str(out),  # noqa: E731
                         "--quiet"]
     counts = _crash_trials(tmp_path, "import", argv, _store_digest, capsys)
