@@ -34,7 +34,9 @@ class _Capture:
         self.buf = io.StringIO()
 
     def readouterr(self):
-        text, self.buf = self.buf.getvalue(), io.StringIO()
+        text = self.buf.getvalue()
+        self.buf.seek(0)
+        self.buf.truncate(0)
         return type("R", (), {"err": text, "out": ""})()
 
 
@@ -42,6 +44,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--neural", default="coma", help="a neural method for the train command ('' to skip)")
+    parser.add_argument("--only", nargs="*", default=None, help="commands to run (default: all)")
     args = parser.parse_args()
     import torch
 
@@ -68,12 +71,15 @@ def main() -> int:
         digests = {"synth": crash._store_digest, "import": crash._store_digest, "train pca": crash._run_digest}
         if args.neural:
             commands[f"train {args.neural}"] = lambda out: ["train", args.neural, str(store), "--out", str(out),
-                                                            "epochs=2"]
+                                                            "epochs=3"]
             digests[f"train {args.neural}"] = crash._run_digest
         for name, argv in commands.items():
+            if args.only and name not in args.only:
+                continue
             sub = root / name.replace(" ", "-")
             sub.mkdir()
-            results[name] = crash._crash_trials(sub, name.replace(" ", "-"), argv, digests[name], cap, seeds)
+            results[name] = crash._crash_trials(sub, name.replace(" ", "-"), argv, digests[name], cap, seeds,
+                                                exact=not name.startswith(f"train {args.neural}"))
             sys.__stdout__.write(f"{name:14s} {json.dumps(results[name])}\n")
     wall = time.perf_counter() - t0
     out = ROOT / "bench" / "results" / "crash.json"

@@ -63,7 +63,7 @@ def _run_digest(path: Path) -> dict:
     return {k: (str(v.numpy().dtype), v.shape, v.numpy().tobytes()) for k, v in model.state_dict().items()}
 
 
-def _valid_or_absent(out: Path, digest, reference) -> str:
+def _valid_or_absent(out: Path, digest, reference, same) -> str:
     """Right after a kill: the output is absent (or an unfinished run without a model), or whole."""
     if not out.exists():
         return "absent"
@@ -73,20 +73,33 @@ def _valid_or_absent(out: Path, digest, reference) -> str:
         assert digest is _run_digest, f"{out} exists but is not a valid store: {err}"
         assert not (out / "model.json").exists() or not (out / "model.safetensors").exists(), err
         return "unfinished run"
-    assert got == reference, f"{out} was taken for complete but differs from the uninterrupted output"
+    assert same(got, reference), f"{out} was taken for complete but differs from the uninterrupted output"
     return "complete"
 
 
-def _crash_trials(tmp_path: Path, name: str, argv_for, digest, capsys, seeds=SEEDS) -> dict:
+def _close(got: dict, reference: dict) -> bool:
+    """Equal to float rounding (a run digest: ``{name: (dtype, shape, bytes)}``)."""
+    if got.keys() != reference.keys():
+        return False
+    for k in reference:
+        a, b = (np.frombuffer(x[2], np.dtype(x[0])) for x in (got[k], reference[k]))
+        if a.shape != b.shape or not np.allclose(a, b, rtol=1e-5, atol=1e-6):
+            return False
+    return True
+
+
+def _crash_trials(tmp_path: Path, name: str, argv_for, digest, capsys, seeds=SEEDS, exact: bool = True) -> dict:
     """Kill ``argv_for(out)`` once per seed and re-run it; returns the counts (asserting as it goes).
-    ``capsys``: anything with ``readouterr().err`` (pytest's, or bench/crash.py's)."""
+    ``capsys``: anything with ``readouterr().err`` (pytest's, or bench/crash.py's); ``exact``:
+    outputs must be bit-identical (else equal to float rounding: a neural run)."""
+    same = (lambda a, b: a == b) if exact else _close
     ref_out = tmp_path / f"{name}-ref"
     assert main(argv_for(ref_out)) == 0
     reference = digest(ref_out)
     t0 = time.perf_counter()  # the time of a forked run (warm imports), to draw the kill moments from
     assert _killed(argv_for(tmp_path / f"{name}-timed"), 600.0) == 0
     duration = time.perf_counter() - t0
-    assert digest(tmp_path / f"{name}-timed") == reference
+    assert same(digest(tmp_path / f"{name}-timed"), reference)
     trace = []
     counts = {"killed": 0, "finished_before_kill": 0, "rerun_identical": 0, "rerun_refused": 0}
     for seed in seeds:
@@ -95,7 +108,7 @@ def _crash_trials(tmp_path: Path, name: str, argv_for, digest, capsys, seeds=SEE
         code = _killed(argv_for(out), delay)
         trace.append((round(delay, 3), code))
         counts["killed" if code == -signal.SIGKILL else "finished_before_kill"] += 1
-        state = _valid_or_absent(out, digest, reference)
+        state = _valid_or_absent(out, digest, reference, same)
         capsys.readouterr()
         again = main(argv_for(out))
         err = capsys.readouterr().err
@@ -112,13 +125,9 @@ def _crash_trials(tmp_path: Path, name: str, argv_for, digest, capsys, seeds=SEE
                 counts["resumed"] = counts.get("resumed", 0) + 1
                 resumed = True
         if resumed:  # the same arithmetic in another order of sessions: equal to float rounding
-            got = digest(out)
-            assert got.keys() == reference.keys()
-            for k in reference:
-                a, b = (np.frombuffer(x[2], np.dtype(x[0])) for x in (got[k], reference[k]))
-                np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=k)
+            assert _close(digest(out), reference), f"seed {seed}: the resumed run differs beyond rounding"
         else:
-            assert digest(out) == reference, f"seed {seed}: the output differs from the uninterrupted run's"
+            assert same(digest(out), reference), f"seed {seed}: the output differs from the uninterrupted run's"
         leftovers = [p.name for p in out.parent.iterdir() if p.name.startswith(f".{out.name}.")]
         assert not leftovers, leftovers
     print(f"\ncrash {name}: {counts} (uninterrupted {duration:.2f} s; delay, exit code: {trace})")
