@@ -32,9 +32,9 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import facefactor
-from facefactor._atomic import OWNER_MARKER, atomic_path, check_replaceable, write_owner
+from facefactor._atomic import OWNER_MARKER, check_replaceable, write_owner
+from facefactor._jsonfile import read_json, write_json
 from facefactor._lock import output_lock
-from facefactor._jsonfile import read_json
 from facefactor.config import config_to_dict, resolve_config, save_config
 from facefactor.train import seed_everything
 
@@ -175,8 +175,7 @@ def _train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.Pat
         "config": config_to_dict(config),
         "finished": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
-    with atomic_path(run_dir / "train_summary.json") as tmp:
-        tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    write_json(run_dir / "train_summary.json", summary, default=str)
     return run_dir
 
 

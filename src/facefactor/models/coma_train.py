@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from torch import Tensor
 
+from facefactor._batching import batches
 from facefactor.models.coma_losses import coma_loss
 
 if TYPE_CHECKING:
@@ -20,12 +21,7 @@ __all__ = ["normalization_stats", "train_coma"]
 _HOLDOUT_STREAM = 0xC0FA
 
 def train_coma(cls: Any, store: Any, train_indices: Any, config: ComaConfig, run_dir: Path) -> "Coma":
-    """Train on the store's samples ``train_indices`` with the shared :class:`Trainer`.
-
-    ``run_dir`` receives ``log.csv``, ``steps.csv`` and ``checkpoints/``; ``resume=true``
-    continues a killed run. With ``val_fraction > 0`` the best model on the held-out samples
-    is returned, else the last one.
-    """
+    """The training of :meth:`facefactor.models.coma.Coma.train_model` (``cls`` the model class)."""
     from facefactor.models._checks import as_index_array
     from facefactor.train import Stage, holdout, restore_best, run_stages, seed_everything
 
@@ -65,11 +61,11 @@ def normalization_stats(vertices: Any, indices: Any, chunk: int = 1024) -> tuple
     if idx.size == 0:
         raise ValueError("normalization_stats: no samples")
     total = np.zeros(vertices.shape[1:], dtype=np.float64)
-    for start in range(0, idx.size, chunk):
-        total += np.asarray(vertices[np.sort(idx[start:start + chunk])], dtype=np.float64).sum(0)
+    for block in batches(idx, chunk):
+        total += np.asarray(vertices[np.sort(block)], dtype=np.float64).sum(0)
     mean = total / idx.size
     sq = np.zeros_like(total)
-    for start in range(0, idx.size, chunk):
-        block = np.asarray(vertices[np.sort(idx[start:start + chunk])], dtype=np.float64) - mean
+    for block in batches(idx, chunk):
+        block = np.asarray(vertices[np.sort(block)], dtype=np.float64) - mean
         sq += (block * block).sum(0)
     return mean, np.sqrt(sq / idx.size)
