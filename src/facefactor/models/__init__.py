@@ -13,7 +13,7 @@ from facefactor.models.base import (
     load_model,
     register_model,
 )
-from facefactor.models import bilinear, coma, dr_vae, linear, pca, sae_cgan, vae_gan  # noqa: F401 (registers)
+from facefactor.models import bilinear, coma, dr_vae, linear, parts_sdf, pca, sae_cgan, vae_gan  # noqa: F401 (registers)
 
 __all__ = [
     "MODEL_FORMAT_VERSION",

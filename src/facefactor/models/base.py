@@ -166,10 +166,14 @@ class FaceModel(nn.Module):
         "disentangle": identity and expression codes, ``identity_mesh`` and ``expression_mesh``.
         "sample": ``sample(n)`` draws codes from the model's prior.
         "parts": per-part codes.
+        "implicit": a signed distance field, not meshes of a fixed topology: ``sdf(points, codes)``
+            and ``extract_mesh(codes, resolution)`` (marching cubes) instead of ``decode``; codes
+            of a new face by auto-decoding (parts-sdf).
     """
 
     name: ClassVar[str] = "base"
-    ALL_CAPABILITIES: ClassVar[frozenset[str]] = frozenset({"reconstruct", "disentangle", "sample", "parts"})
+    ALL_CAPABILITIES: ClassVar[frozenset[str]] = frozenset({"reconstruct", "disentangle", "sample", "parts",
+                                                            "implicit"})
     capabilities: ClassVar[frozenset[str]] = frozenset({"reconstruct"})
 
     def __init__(self, config: dict[str, Any]):

@@ -1,0 +1,441 @@
+"""Data and training of the parts-based implicit face model (Gu 2024, ch. 4): the SDF samples of
+training faces, their auto-decoder codes, the shared trainer, and fitting codes to new faces.
+
+The training data is a :class:`SdfFaceSet`: per face, SDF samples (points, signed distances,
+normals where known), the face's 68 Multi-PIE landmarks and those of its neutral, and which row of
+each code table it uses. Code sharing is what teaches the parts apart (§4.1.4): every scan has its
+own expression code; nose, eyes, mouth and rest codes belong to the subject that gave that part,
+so a part-swapped composite ``{nose_a, eyes_a, mouth_a, rem_b}`` uses a's nose, eyes and mouth
+codes and b's rest code (the ImFace-like variant: one identity code per distinct face; the
+DeepSDF-like variant: one code per face).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from facefactor._atomic import atomic_path
+from facefactor.models.base import Codes
+from facefactor.models.parts_sdf import FitConfig, LossConfig, PartsSdf, PartsSdfConfig
+from facefactor.models.parts_sdf_losses import parts_sdf_loss
+
+__all__ = ["SdfFaceSet", "SdfFaceDataset", "mesh_sdf_samples", "faces_from_store", "train_on_faces",
+           "train_parts_sdf", "fit_codes", "fit_codes_to_mesh", "save_codes", "load_codes", "PART_CODE_NAMES"]
+
+PART_CODE_NAMES = ("nose", "eyes", "mouth", "rest")
+
+
+@dataclass
+class SdfFaceSet:
+    """SDF samples of F faces, concatenated (the internal training interface).
+
+    Attributes:
+        points: (N, 3) float32 sample positions, mm.
+        sdf: (N,) float32 signed distances, mm (0 on the surface, negative inside).
+        normals: (N, 3) float32 unit normals where ``surface``, else anything.
+        surface: (N,) bool: the sample lies on the surface (its normal is known).
+        offsets: (F + 1,) int64: face f's samples are ``offsets[f]:offsets[f + 1]``.
+        donors: (F, 4) int64: the subject that gave each face's nose, eyes, mouth and rest.
+        scan: (F,) int64: the row of each face's expression code (one per scan).
+        landmarks: (F, 68, 3) float32 Multi-PIE landmarks of each face (mm), or None.
+        landmarks_neutral: (F, 68, 3) float32 landmarks of each face's neutral, or None.
+        names: (F,) names for reports.
+    """
+
+    points: np.ndarray
+    sdf: np.ndarray
+    normals: np.ndarray
+    surface: np.ndarray
+    offsets: np.ndarray
+    donors: np.ndarray
+    scan: np.ndarray
+    landmarks: np.ndarray | None = None
+    landmarks_neutral: np.ndarray | None = None
+    names: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        n = self.points.shape[0]
+        if self.points.shape != (n, 3) or self.normals.shape != (n, 3):
+            raise ValueError(f"SDF samples: expected points and normals of shape (N, 3), got {self.points.shape} "
+                             f"and {self.normals.shape}")
+        if self.sdf.shape != (n,) or self.surface.shape != (n,):
+            raise ValueError(f"SDF samples: expected sdf and surface of shape ({n},), got {self.sdf.shape} and "
+                             f"{self.surface.shape}")
+        off = np.asarray(self.offsets, dtype=np.int64)
+        if off.ndim != 1 or off.size < 2 or off[0] != 0 or off[-1] != n or np.any(np.diff(off) < 1):
+            raise ValueError(f"SDF samples: offsets must rise from 0 to {n} with at least one sample per face")
+        self.offsets = off
+        F = off.size - 1
+        if self.donors.shape != (F, 4) or self.scan.shape != (F,):
+            raise ValueError(f"SDF samples: expected donors (F, 4) and scan (F,) for F={F} faces, got "
+                             f"{self.donors.shape} and {self.scan.shape}")
+        for name in ("landmarks", "landmarks_neutral"):
+            value = getattr(self, name)
+            if value is not None and value.shape != (F, 68, 3):
+                raise ValueError(f"SDF samples: expected {name} of shape ({F}, 68, 3), got {value.shape}")
+        if not self.names:
+            self.names = [f"face_{i}" for i in range(F)]
+
+    @property
+    def num_faces(self) -> int:
+        return int(self.offsets.size - 1)
+
+    def code_rows(self, variant: str) -> dict[str, np.ndarray]:
+        """Per code name, the (F,) row of each face in that code's table (rows 0..R-1)."""
+        if variant == "deepsdf":
+            return {"latent": np.arange(self.num_faces)}
+        rows = {"expression": _dense(self.scan)}
+        if variant == "parts":
+            for k, name in enumerate(PART_CODE_NAMES):
+                rows[name] = _dense(self.donors[:, k])
+        else:  # imface: one identity per distinct combination of donors
+            rows["identity"] = _dense(np.unique(self.donors, axis=0, return_inverse=True)[1].reshape(-1))
+        return rows
+
+
+def _dense(values: np.ndarray) -> np.ndarray:
+    return np.unique(np.asarray(values), return_inverse=True)[1].reshape(-1).astype(np.int64)
+
+
+# -- SDF samples of a mesh ----------------------------------------------------------------
+def mesh_sdf_samples(verts: np.ndarray, faces: np.ndarray, n_surface: int, n_near: int, n_uniform: int, *,
+                     center: np.ndarray, radius: float, near_sigma: float = 2.0, dense: int = 200_000,
+                     seed: Any = 0) -> dict[str, np.ndarray]:
+    """SDF samples of a (possibly open) face mesh, mm.
+
+    Surface points with their triangle normals (sdf 0); near-surface points (surface points plus
+    Gaussian offsets of ``near_sigma`` mm) and uniform points in the ball (``center``, ``radius``)
+    with the distance to the nearest of ``dense`` surface samples, signed by that sample's normal
+    (outside where ``(p - q) . n > 0``). On an open surface this is the generalised sign of the
+    nearest triangle side (about the sample spacing off the exact distance); a watertight mesh
+    gives the true SDF.
+
+    Returns:
+        ``points`` (N, 3), ``sdf`` (N,), ``normals`` (N, 3), ``surface`` (N,) bool, float32.
+    """
+    from scipy.spatial import cKDTree
+
+    from facefactor.geometry.sampling import barycentric_interpolate, sample_surface
+
+    rng = np.random.default_rng(seed)
+    v = np.asarray(verts, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    tri = v[f]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+
+    def surf(n: int) -> tuple[np.ndarray, np.ndarray]:
+        fi, bary = sample_surface(v, f, n, seed=rng)
+        return barycentric_interpolate(v, f, fi, bary), fn[fi]
+
+    sp, sn = surf(n_surface)
+    dp, dn = surf(dense)
+    tree = cKDTree(dp)
+    near = surf(n_near)[0] + rng.normal(scale=near_sigma, size=(n_near, 3)) if n_near else np.zeros((0, 3))
+    u = rng.normal(size=(n_uniform, 3))
+    u *= (radius * rng.random(n_uniform) ** (1 / 3) / np.maximum(np.linalg.norm(u, axis=1), 1e-12))[:, None]
+    off = np.concatenate([near, u + np.asarray(center, dtype=np.float64)])
+    dist, idx = tree.query(off)
+    sign = np.where(np.einsum("ij,ij->i", off - dp[idx], dn[idx]) >= 0, 1.0, -1.0)
+    points = np.concatenate([sp, off]).astype(np.float32)
+    sdf = np.concatenate([np.zeros(len(sp)), sign * dist]).astype(np.float32)
+    normals = np.concatenate([sn, np.zeros_like(off)]).astype(np.float32)
+    surface = np.concatenate([np.ones(len(sp), bool), np.zeros(len(off), bool)])
+    return {"points": points, "sdf": sdf, "normals": normals, "surface": surface}
+
+
+def _concat_samples(items: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    out = {k: np.concatenate([it[k] for it in items]) for k in ("points", "sdf", "normals", "surface")}
+    out["offsets"] = np.concatenate([[0], np.cumsum([len(it["sdf"]) for it in items])]).astype(np.int64)
+    return out
+
+
+def _bounding_ball(points: np.ndarray, margin: float = 1.05) -> tuple[np.ndarray, float]:
+    center = 0.5 * (points.min(0) + points.max(0))
+    return center, float(np.linalg.norm(points - center, axis=1).max() * margin)
+
+
+def faces_from_store(store: Any, indices: Sequence[int], config: PartsSdfConfig, *, seed: int = 0
+                     ) -> tuple[SdfFaceSet, np.ndarray, float]:
+    """SDF samples of a registered mesh store's samples ``indices`` (§4.2.1 without part swaps).
+
+    Every scan gets its own expression code; its parts' codes are its subject's. The store needs
+    68 landmarks for the landmark losses (without them those terms are off).
+
+    Returns:
+        ``(face set, center (3,), radius)``: the ball the uniform samples fill.
+    """
+    indices = np.asarray(indices, dtype=np.int64)
+    if indices.size == 0:
+        raise ValueError("parts-sdf: no training samples")
+    cfg = config.data
+    verts = np.asarray(store.vertices[indices], dtype=np.float64)
+    center, radius = _bounding_ball(verts.reshape(-1, 3))
+    identities = np.asarray(store.samples.identity)[indices]
+    subjects = _dense(identities)
+    lm_ids = getattr(store, "landmarks", None)
+    lm = lmn = None
+    if lm_ids is not None and len(lm_ids) == 68:
+        lm = verts[:, np.asarray(lm_ids)]
+        lmn = np.empty_like(lm)
+        for k, name in enumerate(identities):
+            row = store.neutral_index(str(name))
+            src = store.vertices[row] if row is not None else verts[k]
+            lmn[k] = np.asarray(src, dtype=np.float64)[np.asarray(lm_ids)]
+    items = [mesh_sdf_samples(verts[k], store.faces, cfg.n_surface, cfg.n_near, cfg.n_uniform, center=center,
+                              radius=radius, near_sigma=cfg.near_sigma, seed=(seed, int(i)))
+             for k, i in enumerate(indices)]
+    cat = _concat_samples(items)
+    names = [f"{identities[k]}/{store.samples.expression[i]}" for k, i in enumerate(indices)]
+    face_set = SdfFaceSet(cat["points"], cat["sdf"], cat["normals"], cat["surface"], cat["offsets"],
+                          donors=np.repeat(subjects[:, None], 4, axis=1), scan=np.arange(indices.size),
+                          landmarks=None if lm is None else lm.astype(np.float32),
+                          landmarks_neutral=None if lmn is None else lmn.astype(np.float32), names=names)
+    return face_set, center, radius
+
+
+# -- the dataset the trainer iterates ------------------------------------------------------
+class SdfFaceDataset(torch.utils.data.Dataset):
+    """Item f: ``points_per_face`` random SDF samples of face f (a ``surface_fraction`` share on
+    the surface), its code rows and landmarks (in the order of ``landmark_ids``)."""
+
+    def __init__(self, faces: SdfFaceSet, rows: Mapping[str, np.ndarray], points_per_face: int,
+                 surface_fraction: float, landmark_ids: Sequence[int] | None):
+        self.faces = faces
+        self.rows = {k: torch.as_tensor(v) for k, v in rows.items()}
+        self.n = int(points_per_face)
+        self.frac = float(surface_fraction)
+        self.points = torch.from_numpy(np.ascontiguousarray(faces.points, dtype=np.float32))
+        self.sdf = torch.from_numpy(np.ascontiguousarray(faces.sdf, dtype=np.float32))
+        self.normals = torch.from_numpy(np.ascontiguousarray(faces.normals, dtype=np.float32))
+        self.surface = torch.from_numpy(np.ascontiguousarray(faces.surface))
+        self.lm = self.lmn = None
+        if landmark_ids is not None and faces.landmarks is not None and faces.landmarks_neutral is not None:
+            ids = list(landmark_ids)
+            self.lm = torch.from_numpy(np.ascontiguousarray(faces.landmarks[:, ids], dtype=np.float32))
+            self.lmn = torch.from_numpy(np.ascontiguousarray(faces.landmarks_neutral[:, ids], dtype=np.float32))
+        # per face, its surface and off-surface sample indices
+        self._surf: list[Tensor] = []
+        self._off: list[Tensor] = []
+        for f in range(faces.num_faces):
+            a, b = int(faces.offsets[f]), int(faces.offsets[f + 1])
+            s = torch.from_numpy(faces.surface[a:b])
+            ar = torch.arange(a, b)
+            self._surf.append(ar[s])
+            self._off.append(ar[~s])
+
+    def __len__(self) -> int:
+        return self.faces.num_faces
+
+    def _draw(self, pool: Tensor, n: int) -> Tensor:
+        return pool[torch.randint(len(pool), (n,))]
+
+    def __getitem__(self, f: int) -> dict[str, Any]:
+        surf, off = self._surf[f], self._off[f]
+        n_s = self.n if len(off) == 0 else (0 if len(surf) == 0 else int(round(self.n * self.frac)))
+        idx = torch.cat([self._draw(surf, n_s), self._draw(off, self.n - n_s) if self.n > n_s else surf[:0]])
+        item: dict[str, Any] = {"points": self.points[idx], "sdf": self.sdf[idx], "normals": self.normals[idx],
+                                "surface": self.surface[idx], "code_index": {k: v[f] for k, v in self.rows.items()}}
+        if self.lm is not None:
+            item.update(landmarks=self.lm[f], landmarks_neutral=self.lmn[f], has_landmarks=torch.tensor(True))
+        return item
+
+
+class _AutoDecoder(nn.Module):
+    """The model and the training codes (one embedding table per code name), trained together."""
+
+    def __init__(self, model: PartsSdf, rows: Mapping[str, np.ndarray], init_std: float, seed: int):
+        super().__init__()
+        self.model = model
+        gen = torch.Generator().manual_seed(seed)
+        self.codes = nn.ParameterDict({
+            name: nn.Parameter(torch.randn(int(np.max(r)) + 1, model.code_sizes[name], generator=gen) * init_std)
+            for name, r in rows.items()})
+
+    def batch_codes(self, index: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        return {name: self.codes[name][index[name]] for name in self.model.code_sizes}
+
+    def face_codes(self, rows: Mapping[str, np.ndarray]) -> dict[str, Tensor]:
+        return {name: self.codes[name].detach()[torch.as_tensor(rows[name])] for name in self.model.code_sizes}
+
+
+# -- training -----------------------------------------------------------------------------
+def _template_landmarks(faces: SdfFaceSet, ids: Sequence[int]) -> np.ndarray | None:
+    if faces.landmarks_neutral is None:
+        return None
+    return faces.landmarks_neutral[:, list(ids)].astype(np.float64).mean(0)
+
+
+def train_on_faces(faces: SdfFaceSet, config: PartsSdfConfig, run_dir: str | os.PathLike, *,
+                   center: np.ndarray | None = None, radius: float | None = None
+                   ) -> tuple[PartsSdf, dict[str, Tensor]]:
+    """Train a parts-sdf model and its auto-decoder codes on ``faces``.
+
+    Args:
+        faces: the training faces' SDF samples.
+        config: the run's config.
+        run_dir: where the trainer writes logs and checkpoints.
+        center, radius: the normalisation ball (default: the samples' bounding ball).
+
+    Returns:
+        ``(model, codes)``: the trained model (CPU, eval) and each training face's codes (name ->
+        (F, L)).
+    """
+    config.validate()
+    if center is None or radius is None:
+        c, r = _bounding_ball(faces.points[faces.surface] if faces.surface.any() else faces.points)
+        center = c if center is None else center
+        radius = r if radius is None else radius
+    net = config.network
+    model_cfg: dict[str, Any] = {"network": _asdict(net), "center": [float(v) for v in center],
+                                 "scale": float(radius)}
+    probe = PartsSdf(model_cfg)
+    tl = _template_landmarks(faces, probe.landmark_ids)
+    if tl is not None:
+        model_cfg["template_landmarks"] = ((tl - center) / radius).tolist()
+    model = PartsSdf(model_cfg)
+    rows = faces.code_rows(net.variant)
+    auto = _AutoDecoder(model, rows, config.code_init_std, config.seed)
+    data = SdfFaceDataset(faces, rows, config.data.points_per_face, config.data.surface_fraction,
+                          model.landmark_ids if tl is not None else None)
+    weights: LossConfig = config.loss
+
+    def loss_fn(module: nn.Module, batch: Mapping[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
+        codes = module.batch_codes(batch["code_index"])  # type: ignore[operator]
+        return parts_sdf_loss(module.model, codes, batch, weights)  # type: ignore[union-attr]
+
+    from facefactor.train.trainer import Trainer, make_optimizer, make_scheduler
+
+    opt = make_optimizer(model.parameters(), config.optimizer)
+    opt.add_param_group({"params": list(auto.codes.parameters()), "lr": config.code_lr})
+    sched = make_scheduler(opt, config.optimizer, config.train.epochs)
+    trainer = Trainer(auto, data, config.train, run_dir, loss_fn=loss_fn, optimizers=opt, schedulers=sched)
+    trainer.fit()
+    auto.cpu().eval()
+    codes = auto.face_codes(rows)
+    model.set_code_prior({k: v for k, v in auto.codes.items()})
+    return model.eval(), codes
+
+
+def _asdict(obj: Any) -> dict[str, Any]:
+    import dataclasses
+
+    return dataclasses.asdict(obj)
+
+
+def train_parts_sdf(store: Any, train_indices: Any, config: PartsSdfConfig, run_dir: str | os.PathLike) -> PartsSdf:
+    """``facefactor train parts-sdf``: SDF samples of the store's training meshes, training, and
+    the training codes written to ``RUN/train_codes.safetensors`` (for ``facefactor decode``)."""
+    if config.data.swaps > 0:
+        raise ValueError("parts-sdf: data.swaps > 0 needs the part-swapping data (facefactor data swap), which "
+                         "this build does not have yet; train with data.swaps=0")
+    faces, center, radius = faces_from_store(store, train_indices, config, seed=config.seed)
+    model, codes = train_on_faces(faces, config, run_dir, center=center, radius=radius)
+    save_codes(Path(run_dir) / "train_codes.safetensors", model.dict_to_codes(codes), faces.names)
+    return model
+
+
+# -- codes of new faces (eq. 4.12) and code files -----------------------------------------
+def fit_codes(model: PartsSdf, points: Any, sdf: Any, normals: Any, surface: Any, config: FitConfig | None = None,
+              *, reg: float | None = None, loss: LossConfig | None = None, seed: int = 0,
+              init: Codes | None = None) -> tuple[Codes, list[float]]:
+    """Auto-decode one face: its codes by minimising L_rec + lambda_reg L_reg with the network
+    frozen (eq. 4.12).
+
+    Args:
+        model: a trained model.
+        points: (N, 3) mm SDF samples of the face; sdf (N,) mm; normals (N, 3); surface (N,) bool.
+        config: steps, learning rate, samples per step.
+        reg: lambda_reg (default ``config.reg``, else the training default 1e6).
+        loss: the other weights (default :class:`LossConfig`).
+        seed: the sampling generator's seed.
+        init: starting codes (default the prior mean).
+
+    Returns:
+        ``(codes (batch 1), loss per step)``.
+    """
+    config = config or FitConfig()
+    loss = loss or LossConfig()
+    weights = LossConfig(**{**_asdict(loss), "reg": reg if reg is not None else
+                            (config.reg if config.reg is not None else loss.reg)})
+    pts = torch.as_tensor(np.asarray(points), dtype=torch.float32)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+        raise ValueError(f"fit_codes: expected points of shape (N, 3), N >= 1, got {tuple(pts.shape)}")
+    s = torch.as_tensor(np.asarray(sdf), dtype=torch.float32)
+    nrm = torch.as_tensor(np.asarray(normals), dtype=torch.float32)
+    srf = torch.as_tensor(np.asarray(surface), dtype=torch.bool)
+    if s.shape != (len(pts),) or nrm.shape != pts.shape or srf.shape != (len(pts),):
+        raise ValueError(f"fit_codes: sdf, normals and surface must match {len(pts)} points, got {tuple(s.shape)}, "
+                         f"{tuple(nrm.shape)}, {tuple(srf.shape)}")
+    dev = model.center.device
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    start = init.to(dev) if init is not None else model.dict_to_codes(
+        {k: model.get_buffer(f"code_mean_{k}")[None].clone() for k in model.code_sizes})
+    z = {k: v.detach().clone().requires_grad_(True) for k, v in model.codes_to_dict(start).items()}
+    opt = torch.optim.Adam(list(z.values()), lr=config.lr)
+    gen = torch.Generator().manual_seed(seed)
+    history: list[float] = []
+    try:
+        for _ in range(config.steps):
+            idx = torch.randint(len(pts), (min(config.points, len(pts)),), generator=gen)
+            batch = {"points": pts[idx][None].to(dev), "sdf": s[idx][None].to(dev),
+                     "normals": nrm[idx][None].to(dev), "surface": srf[idx][None].to(dev)}
+            value, _ = parts_sdf_loss(model, z, batch, weights, with_landmarks=False)
+            opt.zero_grad(set_to_none=True)
+            value.backward()
+            opt.step()
+            history.append(float(value.detach()))
+    finally:
+        for p in model.parameters():
+            p.requires_grad_(True)
+    return model.dict_to_codes({k: v.detach() for k, v in z.items()}), history
+
+
+def fit_codes_to_mesh(model: PartsSdf, verts: Any, faces: Any, config: FitConfig | None = None, *,
+                      n_surface: int = 20000, n_near: int = 5000, n_uniform: int = 5000, seed: int = 0,
+                      **kwargs: Any) -> tuple[Codes, list[float]]:
+    """:func:`fit_codes` on SDF samples of a mesh (mm) drawn by :func:`mesh_sdf_samples` in the
+    model's ball."""
+    center = model.center.double().cpu().numpy()
+    s = mesh_sdf_samples(np.asarray(verts), np.asarray(faces), n_surface, n_near, n_uniform, center=center,
+                         radius=float(model.scale), seed=seed)
+    return fit_codes(model, s["points"], s["sdf"], s["normals"], s["surface"], config, seed=seed, **kwargs)
+
+
+def save_codes(path: str | os.PathLike, codes: Codes, names: Sequence[str] | None = None) -> Path:
+    """Write codes (rows = faces) as safetensors; face names in the metadata."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    tensors = {k: v.detach().cpu().contiguous().float() for k, v in codes.tensors().items()}
+    meta = {"format": "facefactor-codes", "names": json.dumps(list(names) if names is not None else [])}
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
+    return path
+
+
+def load_codes(path: str | os.PathLike) -> tuple[Codes, list[str]]:
+    """Codes and face names written by :func:`save_codes`."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"codes file {path} does not exist")
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            meta = fh.metadata() or {}
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+    except Exception as err:  # safetensors raises its own error types
+        raise ValueError(f"{path}: not a safetensors codes file ({err})") from None
+    names = json.loads(meta.get("names", "[]"))
+    return Codes.from_tensors(tensors), list(names)
