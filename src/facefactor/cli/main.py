@@ -23,6 +23,7 @@ _COMMAND_MODULES = (
     "facefactor.cli.metrics",
     "facefactor.cli.train",
     "facefactor.cli.eval",
+    "facefactor.cli.decode",
     "facefactor.cli.apps",
     "facefactor.cli.demo",
     "facefactor.cli.report",
