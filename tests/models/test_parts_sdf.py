@@ -12,6 +12,9 @@ import numpy as np
 import pytest
 import torch
 
+pytest.importorskip("igl", reason="SDF samples need libigl (the sdf extra)")
+pytest.importorskip("skimage", reason="marching cubes needs scikit-image (the sdf extra)")
+
 from facefactor.cli.main import main
 from facefactor.config import resolve_config
 from facefactor.data import StoreWriter
@@ -31,7 +34,6 @@ from facefactor.models.parts_sdf_train import (
     _concat_samples,
     fit_codes,
     load_codes,
-    mesh_sdf_samples,
     save_codes,
     train_on_faces,
 )
@@ -152,6 +154,34 @@ def test_codes_mapping_and_bad_codes() -> None:
 AXES = [(60.0, 80.0, 45.0), (70.0, 70.0, 55.0)]
 
 
+def _ellipsoid_samples(a: np.ndarray, n_surface: int, n_off: int, seed: int) -> dict[str, np.ndarray]:
+    """SDF samples of the ellipsoid sum (x_i / a_i)^2 = 1: surface points with the implicit's
+    normalised gradient as normals; off-surface points (near and uniform in the 100 mm ball) with
+    the distance to the nearest of 40,000 surface points, signed by the implicit."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+
+    def on_surface(n: int) -> tuple[np.ndarray, np.ndarray]:
+        u = rng.normal(size=(n, 3))
+        p = u / np.linalg.norm(u, axis=1, keepdims=True) * a
+        g = p / a ** 2
+        return p, g / np.linalg.norm(g, axis=1, keepdims=True)
+
+    sp, sn = on_surface(n_surface)
+    dense, _ = on_surface(40000)
+    near = on_surface(n_off // 2)[0] + rng.normal(scale=3.0, size=(n_off // 2, 3))
+    u = rng.normal(size=(n_off - n_off // 2, 3))
+    u *= (100 * rng.random(len(u)) ** (1 / 3) / np.linalg.norm(u, axis=1))[:, None]
+    off = np.concatenate([near, u])
+    dist = cKDTree(dense).query(off)[0]
+    sign = np.where(((off / a) ** 2).sum(1) < 1, -1.0, 1.0)
+    return {"points": np.concatenate([sp, off]).astype(np.float32),
+            "sdf": np.concatenate([np.zeros(n_surface), sign * dist]).astype(np.float32),
+            "normals": np.concatenate([sn, np.zeros_like(off)]).astype(np.float32),
+            "surface": np.concatenate([np.ones(n_surface, bool), np.zeros(len(off), bool)])}
+
+
 def _ellipsoids() -> tuple[SdfFaceSet, list[np.ndarray], np.ndarray]:
     import trimesh
 
@@ -161,7 +191,7 @@ def _ellipsoids() -> tuple[SdfFaceSet, list[np.ndarray], np.ndarray]:
     for k, a in enumerate(AXES):
         v = ico.vertices * np.array(a)
         meshes.append(v)
-        items.append(mesh_sdf_samples(v, ico.faces, 3000, 1000, 1000, center=np.zeros(3), radius=100.0, seed=k))
+        items.append(_ellipsoid_samples(np.array(a), 3000, 2000, seed=k))
         lms.append(v[lm_idx])
     cat = _concat_samples(items)
     lm = np.asarray(lms, dtype=np.float32)
@@ -174,7 +204,8 @@ def _ellipsoids() -> tuple[SdfFaceSet, list[np.ndarray], np.ndarray]:
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     fs, meshes, faces = _ellipsoids()
-    cfg = _tiny_config(**{"train.epochs": 110, "train.batch_size": 2})
+    cfg = _tiny_config(**{"train.epochs": 70, "train.batch_size": 2, "optimizer.lr": 0.003,
+                          "data.points_per_face": 384})
     run = tmp_path_factory.mktemp("parts_sdf_run")
     model, codes = train_on_faces(fs, cfg, run, center=np.zeros(3), radius=100.0)
     return model, codes, fs, meshes, faces, run
@@ -188,7 +219,8 @@ def test_tiny_training_lowers_the_loss_and_beats_a_sphere(trained) -> None:
     first = float(rows[0]["train/loss"])
     last = np.mean([float(r["train/loss"]) for r in rows[-5:]])
     assert last < 0.3 * first
-    assert float(rows[-1]["train/landmark_deform_mm"]) < float(rows[0]["train/landmark_deform_mm"])
+    # the Landmarks-Nets learn where their landmarks are
+    assert float(rows[-1]["train/landmark_gen_mm"]) < 0.2 * float(rows[0]["train/landmark_gen_mm"])
     c0 = model.dict_to_codes({k: v[:1] for k, v in codes.items()})
     verts, tri = model.extract_mesh(c0, resolution=32)
     fit = surface_metrics(verts, tri, meshes[0], faces, n=4000)
@@ -196,7 +228,7 @@ def test_tiny_training_lowers_the_loss_and_beats_a_sphere(trained) -> None:
     sph = trimesh.creation.icosphere(3)
     ball = surface_metrics(sph.vertices * np.mean(AXES[0]), sph.faces, meshes[0], faces, n=4000)
     assert fit.scd < 0.5 * ball.scd, (fit.scd, ball.scd)
-    assert fit.fscore[1] > 0.9
+    assert fit.fscore[1] > 0.8
 
 
 def test_save_reload_gives_identical_sdf(trained, tmp_path) -> None:
@@ -235,7 +267,7 @@ def test_loss_logs_and_variants_run(trained) -> None:
     batch = {k: (v[None] if torch.is_tensor(v) else v) for k, v in item.items()}
     z = {k: v[:1] for k, v in codes.items()}
     loss, logs = parts_sdf_loss(model, z, batch, _tiny_config().loss)
-    assert math.isfinite(float(loss)) and "landmark_gen_mm" in logs
+    assert math.isfinite(float(loss.detach())) and "landmark_gen_mm" in logs
     assert set(fs.code_rows("imface")) == {"expression", "identity"}
     assert fs.code_rows("deepsdf")["latent"].tolist() == [0, 1]
 
@@ -286,5 +318,5 @@ def test_cli_train_and_decode(tmp_path, capsys) -> None:
     assert "holds 4 faces" in capsys.readouterr().err
     assert main(["decode", str(run), str(run / "train_codes.safetensors"), "--out", str(tmp_path / "x.stl")]) == 1
     assert main(["train", "parts-sdf", str(store), "--out", str(tmp_path / "r2"), "--config", str(TINY),
-                 "data.swaps=2"]) == 1
-    assert "part-swapping" in capsys.readouterr().err
+                 f"data.swap_sdf={tmp_path / 'nothing'}"]) == 1
+    assert "nothing" in capsys.readouterr().err

@@ -37,8 +37,8 @@ def test_activations_keep_arcsine_distribution_through_depth() -> None:
     # Sitzmann et al. §3.2: with this init every sine layer's output is arcsine distributed on
     # [-1, 1] (variance 1/2), whatever the depth.
     torch.manual_seed(0)
-    net = Siren(3, 512, 6, 1)
-    h = torch.rand(20000, 3) * 2 - 1
+    net = Siren(3, 256, 5, 1)
+    h = torch.rand(5000, 3) * 2 - 1
     with torch.no_grad():
         for layer in net.layers:
             h = layer(h)

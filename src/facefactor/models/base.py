@@ -210,6 +210,14 @@ class FaceModel(nn.Module):
     Config: ClassVar[type | None] = None
 
     @classmethod
+    def open_training_store(cls, path: str | os.PathLike) -> Any:
+        """What ``facefactor train METHOD STORE`` trains on: the dataset store at ``path`` (implicit
+        models also take SDF sample directories)."""
+        from facefactor.data import Store
+
+        return Store.open(path)
+
+    @classmethod
     def train_model(cls: type[M], store: Any, train_indices: Any, config: Any, run_dir: Path) -> M:
         """Fit or train a model of this class on ``store`` samples ``train_indices``.
 

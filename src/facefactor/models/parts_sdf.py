@@ -186,17 +186,18 @@ class DataConfig:
         points_per_face: SDF samples drawn per face and step (half surface, half off-surface
             when the face has them).
         surface_fraction: share of the drawn samples that lie on the surface.
-        swaps: part-swapped composite faces added to the training set (§4.1.4; 0: none).
-        swap_blend: "laplacian" or "affine" (Table 4.7) when the swap code is available.
-        n_surface, n_uniform, n_near: SDF samples made per face when training from a mesh store
-            (surface points with normals; uniform points in the unit ball; near-surface points).
-        near_sigma: standard deviation (mm) of the near-surface offsets.
+        swap_sdf: SDF samples of a store of part-swapped composites (``facefactor data swap``,
+            then ``facefactor data sdf``; §4.1.4) added to the training faces; "" for none. The
+            blend (Laplacian or affine only, Table 4.7) is the swap store's.
+        n_surface, n_near, n_uniform: SDF samples used per face (the first ones of an SDF store;
+            drawn when training from a mesh store): surface points with normals, near-surface and
+            uniform points with signed distances.
+        near_sigma: standard deviation (mm) of the near-surface offsets (mesh stores only).
     """
 
     points_per_face: int = 4096
     surface_fraction: float = 0.5
-    swaps: int = 0
-    swap_blend: str = "laplacian"
+    swap_sdf: str = ""
     n_surface: int = 20000
     n_uniform: int = 5000
     n_near: int = 5000
@@ -266,8 +267,6 @@ class PartsSdfConfig:
             raise ValueError(f"config data.surface_fraction: expected a value in (0, 1], got {self.data.surface_fraction}")
         if self.data.points_per_face < 1:
             raise ValueError(f"config data.points_per_face: expected >= 1, got {self.data.points_per_face}")
-        if self.data.swap_blend not in ("laplacian", "affine"):
-            raise ValueError(f"config data.swap_blend: expected 'laplacian' or 'affine', got {self.data.swap_blend!r}")
         if not self.code_lr > 0:
             raise ValueError(f"config code_lr: expected > 0, got {self.code_lr}")
 
@@ -493,6 +492,10 @@ class PartsSdf(FaceModel):
                      bound: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """The zero level set of one face by marching cubes (scikit-image).
 
+        The field is evaluated on a grid over the cube ``[-bound, bound]^3`` (normalised units)
+        and cut to the unit ball the training samples filled (``max(Phi, |x| - 1)``: nothing was
+        fitted outside it, where a SIREN's field is arbitrary).
+
         Args:
             codes: one face's codes (batch 1).
             resolution: grid cells per axis over the cube ``[-bound, bound]^3`` (normalised).
@@ -521,6 +524,8 @@ class PartsSdf(FaceModel):
         values = torch.empty(grid.shape[0], device=dev)
         for at in range(0, grid.shape[0], chunk):
             values[at:at + chunk] = self.trace(grid[None, at:at + chunk], z).sdf[0]
+        # the model is fitted inside the unit ball of the data only: outside it the face is empty
+        values = torch.maximum(values, grid.norm(dim=-1) - 1.0)
         vol = values.reshape(n, n, n).double().cpu().numpy()
         if not (vol.min() < 0 < vol.max()):
             raise ValueError(f"no surface: the SDF on the grid lies in [{vol.min():.4g}, {vol.max():.4g}]")
@@ -553,6 +558,13 @@ class PartsSdf(FaceModel):
     def num_vertices(self) -> int:
         """0: an implicit model has no fixed topology (meshes come from :meth:`extract_mesh`)."""
         return 0
+
+    @classmethod
+    def open_training_store(cls, path: Any) -> Any:
+        """An SDF sample directory (with its mesh store) or a mesh store."""
+        from facefactor.models.parts_sdf_train import SdfTrainingStore
+
+        return SdfTrainingStore.open(path)
 
     @classmethod
     def train_model(cls, store: Any, train_indices: Any, config: Any, run_dir: Any) -> "PartsSdf":

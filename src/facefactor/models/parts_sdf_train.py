@@ -27,7 +27,7 @@ from facefactor.models.base import Codes
 from facefactor.models.parts_sdf import FitConfig, LossConfig, PartsSdf, PartsSdfConfig
 from facefactor.models.parts_sdf_losses import parts_sdf_loss
 
-__all__ = ["SdfFaceSet", "SdfFaceDataset", "mesh_sdf_samples", "faces_from_store", "train_on_faces",
+__all__ = ["SdfFaceSet", "SdfFaceDataset", "SdfTrainingStore", "TEMPLATE_DONOR", "mesh_sdf_samples", "faces_from_store", "train_on_faces",
            "train_parts_sdf", "fit_codes", "fit_codes_to_mesh", "save_codes", "load_codes", "PART_CODE_NAMES"]
 
 PART_CODE_NAMES = ("nose", "eyes", "mouth", "rest")
@@ -105,51 +105,35 @@ def _dense(values: np.ndarray) -> np.ndarray:
     return np.unique(np.asarray(values), return_inverse=True)[1].reshape(-1).astype(np.int64)
 
 
-# -- SDF samples of a mesh ----------------------------------------------------------------
-def mesh_sdf_samples(verts: np.ndarray, faces: np.ndarray, n_surface: int, n_near: int, n_uniform: int, *,
-                     center: np.ndarray, radius: float, near_sigma: float = 2.0, dense: int = 200_000,
-                     seed: Any = 0) -> dict[str, np.ndarray]:
-    """SDF samples of a (possibly open) face mesh, mm.
+# -- SDF samples --------------------------------------------------------------------------
+def _flat(surface_points: Any, surface_normals: Any, near_points: Any, near_sdf: Any, uniform_points: Any,
+          uniform_sdf: Any) -> dict[str, np.ndarray]:
+    sp = np.asarray(surface_points, dtype=np.float32)
+    off = np.concatenate([np.asarray(near_points, dtype=np.float32).reshape(-1, 3),
+                          np.asarray(uniform_points, dtype=np.float32).reshape(-1, 3)])
+    osdf = np.concatenate([np.asarray(near_sdf, dtype=np.float32).reshape(-1),
+                           np.asarray(uniform_sdf, dtype=np.float32).reshape(-1)])
+    return {"points": np.concatenate([sp, off]),
+            "sdf": np.concatenate([np.zeros(len(sp), np.float32), osdf]),
+            "normals": np.concatenate([np.asarray(surface_normals, dtype=np.float32), np.zeros_like(off)]),
+            "surface": np.concatenate([np.ones(len(sp), bool), np.zeros(len(off), bool)])}
 
-    Surface points with their triangle normals (sdf 0); near-surface points (surface points plus
-    Gaussian offsets of ``near_sigma`` mm) and uniform points in the ball (``center``, ``radius``)
-    with the distance to the nearest of ``dense`` surface samples, signed by that sample's normal
-    (outside where ``(p - q) . n > 0``). On an open surface this is the generalised sign of the
-    nearest triangle side (about the sample spacing off the exact distance); a watertight mesh
-    gives the true SDF.
+
+def mesh_sdf_samples(verts: np.ndarray, faces: np.ndarray, n_surface: int, n_near: int, n_uniform: int, *,
+                     center: np.ndarray, radius: float, near_sigma: float = 2.0, seed: Any = 0) -> dict[str, np.ndarray]:
+    """SDF samples of a face mesh, mm (:func:`facefactor.geometry.sdf.sample_sdf`: the open face
+    closed by lids, signs by winding number), flattened.
 
     Returns:
-        ``points`` (N, 3), ``sdf`` (N,), ``normals`` (N, 3), ``surface`` (N,) bool, float32.
+        ``points`` (N, 3), ``sdf`` (N,), ``normals`` (N, 3), ``surface`` (N,) bool, float32: the
+        surface samples first.
     """
-    from scipy.spatial import cKDTree
+    from facefactor.geometry.sdf import sample_sdf
 
-    from facefactor.geometry.sampling import barycentric_interpolate, sample_surface
-
-    rng = np.random.default_rng(seed)
-    v = np.asarray(verts, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    tri = v[f]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-
-    def surf(n: int) -> tuple[np.ndarray, np.ndarray]:
-        fi, bary = sample_surface(v, f, n, seed=rng)
-        return barycentric_interpolate(v, f, fi, bary), fn[fi]
-
-    sp, sn = surf(n_surface)
-    dp, dn = surf(dense)
-    tree = cKDTree(dp)
-    near = surf(n_near)[0] + rng.normal(scale=near_sigma, size=(n_near, 3)) if n_near else np.zeros((0, 3))
-    u = rng.normal(size=(n_uniform, 3))
-    u *= (radius * rng.random(n_uniform) ** (1 / 3) / np.maximum(np.linalg.norm(u, axis=1), 1e-12))[:, None]
-    off = np.concatenate([near, u + np.asarray(center, dtype=np.float64)])
-    dist, idx = tree.query(off)
-    sign = np.where(np.einsum("ij,ij->i", off - dp[idx], dn[idx]) >= 0, 1.0, -1.0)
-    points = np.concatenate([sp, off]).astype(np.float32)
-    sdf = np.concatenate([np.zeros(len(sp)), sign * dist]).astype(np.float32)
-    normals = np.concatenate([sn, np.zeros_like(off)]).astype(np.float32)
-    surface = np.concatenate([np.ones(len(sp), bool), np.zeros(len(off), bool)])
-    return {"points": points, "sdf": sdf, "normals": normals, "surface": surface}
+    s = sample_sdf(np.asarray(verts, dtype=np.float64), np.asarray(faces), surface=int(n_surface), near=int(n_near),
+                   uniform=int(n_uniform), center=np.asarray(center, dtype=np.float64), radius=float(radius),
+                   near_sigma=(float(near_sigma),), seed=seed)
+    return _flat(s.surface_points, s.surface_normals, s.near_points, s.near_sdf, s.uniform_points, s.uniform_sdf)
 
 
 def _concat_samples(items: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -163,42 +147,147 @@ def _bounding_ball(points: np.ndarray, margin: float = 1.05) -> tuple[np.ndarray
     return center, float(np.linalg.norm(points - center, axis=1).max() * margin)
 
 
-def faces_from_store(store: Any, indices: Sequence[int], config: PartsSdfConfig, *, seed: int = 0
-                     ) -> tuple[SdfFaceSet, np.ndarray, float]:
-    """SDF samples of a registered mesh store's samples ``indices`` (§4.2.1 without part swaps).
+class SdfTrainingStore:
+    """A mesh store with the SDF samples of (some of) its meshes: what ``facefactor train
+    parts-sdf`` opens. Attribute access falls through to the mesh :class:`~facefactor.data.Store`
+    (splits, samples, landmarks); ``sdf`` is the :class:`~facefactor.data.sdf_store.SDFStore` or
+    None (a bare mesh store: samples are drawn when training), ``sdf_row`` maps a mesh store
+    sample to its SDF row."""
 
-    Every scan gets its own expression code; its parts' codes are its subject's. The store needs
-    68 landmarks for the landmark losses (without them those terms are off).
+    def __init__(self, mesh_store: Any, sdf: Any = None):
+        self.mesh = mesh_store
+        self.sdf = sdf
+        self.sdf_row = {} if sdf is None else {int(i): r for r, i in enumerate(np.asarray(sdf.indices))}
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.__dict__["mesh"], name)
+
+    def __len__(self) -> int:
+        return len(self.mesh)
+
+    @classmethod
+    def open(cls, path: str | os.PathLike) -> "SdfTrainingStore":
+        """An SDF sample directory (``facefactor data sdf STORE OUT``; its mesh store is found from
+        its meta.json) or a mesh store."""
+        from facefactor.data import Store
+
+        path = Path(path)
+        meta = path / "meta.json"
+        if meta.is_file():
+            try:
+                doc = json.loads(meta.read_text())
+            except (OSError, ValueError):
+                doc = {}
+            if isinstance(doc, dict) and str(doc.get("format", "")).startswith("facefactor.sdf/"):
+                from facefactor.data.sdf_store import SDFStore
+
+                sdf = SDFStore.open(path)
+                mesh_path = Path(doc.get("store", {}).get("path", ""))
+                if not (mesh_path / "meta.json").is_file():
+                    raise FileNotFoundError(f"{path}: its mesh store {mesh_path} is missing (SDF samples need the "
+                                            f"store they were drawn from, for splits and landmarks)")
+                return cls(Store.open(mesh_path), sdf)
+        return cls(Store.open(path))
+
+
+#: Code row of the template's parts in the sequential swap targets (§4.1.4, Fig. 4.4 rows 2-4).
+TEMPLATE_DONOR = "__template__"
+_SEQ = {"seq_nose": 1, "seq_eyes": 2, "seq_mouth": 3}
+
+
+def _donors(identity: str, expression: str) -> list[str]:
+    """Who gave the nose, eyes, mouth and rest of a face: a composite ``"a+b"`` (facefactor data
+    swap) has a's nose, eyes and mouth and b's rest; its sequential targets ``seq_nose`` /
+    ``seq_eyes`` / ``seq_mouth`` the template's first 1 / 2 / 3 parts."""
+    if "+" not in identity:
+        return [identity] * 4
+    a, b = identity.split("+", 1)
+    out = [a, a, a, b]
+    for k in range(_SEQ.get(expression, 0)):
+        out[k] = TEMPLATE_DONOR
+    return out
+
+
+def _face_samples(store: SdfTrainingStore, i: int, cfg: Any, center: np.ndarray, radius: float,
+                  seed: int) -> dict[str, np.ndarray]:
+    if store.sdf is None:
+        return mesh_sdf_samples(np.asarray(store.vertices[i], dtype=np.float64), store.faces, cfg.n_surface,
+                                cfg.n_near, cfg.n_uniform, center=center, radius=radius, near_sigma=cfg.near_sigma,
+                                seed=np.random.default_rng([seed, int(i)]))
+    r = store.sdf_row.get(int(i))
+    if r is None:
+        raise ValueError(f"sample {i} of store {store.path} has no SDF samples in {store.sdf.path}")
+    sd = store.sdf
+    # the stored samples are independent draws: the first n of each kind are a random subset
+    return _flat(sd.surface_points[r, :cfg.n_surface], sd.surface_normals[r, :cfg.n_surface],
+                 sd.near_points[r, :cfg.n_near], sd.near_sdf[r, :cfg.n_near],
+                 sd.uniform_points[r, :cfg.n_uniform], sd.uniform_sdf[r, :cfg.n_uniform])
+
+
+def faces_from_store(store: Any, indices: Sequence[int], config: PartsSdfConfig, *, seed: int = 0,
+                     swaps: Any = None) -> tuple[SdfFaceSet, np.ndarray, float]:
+    """The training faces: samples ``indices`` of ``store`` (an :class:`SdfTrainingStore` or a
+    mesh store) and, with ``swaps`` (another one, of part-swapped composites), all of its faces.
+
+    Every face gets its own expression code; its parts' codes are those of the subjects that gave
+    them (:func:`_donors`). The stores need 68 landmarks for the landmark losses (without them
+    those terms are off).
 
     Returns:
-        ``(face set, center (3,), radius)``: the ball the uniform samples fill.
+        ``(face set, center (3,), radius)``: the ball of the samples (the SDF store's, else the
+        meshes' bounding ball).
+
+    Raises:
+        ValueError: no samples; a composite made from a subject outside ``indices``.
     """
+    if not isinstance(store, SdfTrainingStore):
+        store = SdfTrainingStore(store)
     indices = np.asarray(indices, dtype=np.int64)
     if indices.size == 0:
         raise ValueError("parts-sdf: no training samples")
     cfg = config.data
-    verts = np.asarray(store.vertices[indices], dtype=np.float64)
-    center, radius = _bounding_ball(verts.reshape(-1, 3))
-    identities = np.asarray(store.samples.identity)[indices]
-    subjects = _dense(identities)
-    lm_ids = getattr(store, "landmarks", None)
-    lm = lmn = None
-    if lm_ids is not None and len(lm_ids) == 68:
-        lm = verts[:, np.asarray(lm_ids)]
-        lmn = np.empty_like(lm)
-        for k, name in enumerate(identities):
-            row = store.neutral_index(str(name))
-            src = store.vertices[row] if row is not None else verts[k]
-            lmn[k] = np.asarray(src, dtype=np.float64)[np.asarray(lm_ids)]
-    items = [mesh_sdf_samples(verts[k], store.faces, cfg.n_surface, cfg.n_near, cfg.n_uniform, center=center,
-                              radius=radius, near_sigma=cfg.near_sigma, seed=(seed, int(i)))
-             for k, i in enumerate(indices)]
+    if store.sdf is not None:
+        ball = store.sdf.meta["ball"]
+        center, radius = np.asarray(ball["center"], dtype=np.float64), float(ball["radius"])
+    else:
+        center, radius = _bounding_ball(np.asarray(store.vertices[indices], dtype=np.float64).reshape(-1, 3))
+    parts: list[tuple[SdfTrainingStore, np.ndarray]] = [(store, indices)]
+    if swaps is not None:
+        if not isinstance(swaps, SdfTrainingStore):
+            swaps = SdfTrainingStore(swaps)
+        swap_idx = (np.asarray(swaps.sdf.indices, dtype=np.int64) if swaps.sdf is not None
+                    else np.arange(len(swaps), dtype=np.int64))
+        known = {str(x) for x in np.asarray(store.samples.identity)[indices]}
+        for i in swap_idx:
+            ident = str(swaps.samples.identity[i])
+            for d in _donors(ident, str(swaps.samples.expression[i])):
+                if d != TEMPLATE_DONOR and d not in known:
+                    raise ValueError(f"swap store {swaps.path}: composite {ident!r} uses subject {d!r}, which is "
+                                     f"not among the training identities (swap only training faces)")
+        parts.append((swaps, swap_idx))
+    items, donors, names, lms, lmns = [], [], [], [], []
+    for src, idx in parts:
+        lm_ids = getattr(src, "landmarks", None)
+        have_lm = lm_ids is not None and len(lm_ids) == 68
+        ident = np.asarray(src.samples.identity)
+        expr = np.asarray(src.samples.expression)
+        for i in idx:
+            items.append(_face_samples(src, int(i), cfg, center, radius, seed))
+            donors.append(_donors(str(ident[i]), str(expr[i])))
+            names.append(f"{ident[i]}/{expr[i]}")
+            if have_lm:
+                ids = np.asarray(lm_ids)
+                lms.append(np.asarray(src.vertices[i], dtype=np.float64)[ids])
+                row = src.neutral_index(str(ident[i])) if "+" not in str(ident[i]) else None
+                lmns.append(np.asarray(src.vertices[row], dtype=np.float64)[ids] if row is not None else lms[-1])
+    have = len(lms) == len(items)
     cat = _concat_samples(items)
-    names = [f"{identities[k]}/{store.samples.expression[i]}" for k, i in enumerate(indices)]
+    table = {d: k for k, d in enumerate(sorted({d for row in donors for d in row}))}
+    donor_ids = np.asarray([[table[d] for d in row] for row in donors], dtype=np.int64)
     face_set = SdfFaceSet(cat["points"], cat["sdf"], cat["normals"], cat["surface"], cat["offsets"],
-                          donors=np.repeat(subjects[:, None], 4, axis=1), scan=np.arange(indices.size),
-                          landmarks=None if lm is None else lm.astype(np.float32),
-                          landmarks_neutral=None if lmn is None else lmn.astype(np.float32), names=names)
+                          donors=donor_ids, scan=np.arange(len(items)),
+                          landmarks=np.asarray(lms, dtype=np.float32) if have else None,
+                          landmarks_neutral=np.asarray(lmns, dtype=np.float32) if have else None, names=names)
     return face_set, center, radius
 
 
@@ -294,6 +383,7 @@ def train_on_faces(faces: SdfFaceSet, config: PartsSdfConfig, run_dir: str | os.
         c, r = _bounding_ball(faces.points[faces.surface] if faces.surface.any() else faces.points)
         center = c if center is None else center
         radius = r if radius is None else radius
+    torch.manual_seed(config.seed)
     net = config.network
     model_cfg: dict[str, Any] = {"network": _asdict(net), "center": [float(v) for v in center],
                                  "scale": float(radius)}
@@ -332,12 +422,11 @@ def _asdict(obj: Any) -> dict[str, Any]:
 
 
 def train_parts_sdf(store: Any, train_indices: Any, config: PartsSdfConfig, run_dir: str | os.PathLike) -> PartsSdf:
-    """``facefactor train parts-sdf``: SDF samples of the store's training meshes, training, and
-    the training codes written to ``RUN/train_codes.safetensors`` (for ``facefactor decode``)."""
-    if config.data.swaps > 0:
-        raise ValueError("parts-sdf: data.swaps > 0 needs the part-swapping data (facefactor data swap), which "
-                         "this build does not have yet; train with data.swaps=0")
-    faces, center, radius = faces_from_store(store, train_indices, config, seed=config.seed)
+    """``facefactor train parts-sdf``: the SDF samples of the store's training meshes (and of the
+    part-swapped composites of ``data.swap_sdf``), training, and the training codes written to
+    ``RUN/train_codes.safetensors`` (for ``facefactor decode``)."""
+    swaps = SdfTrainingStore.open(config.data.swap_sdf) if config.data.swap_sdf else None
+    faces, center, radius = faces_from_store(store, train_indices, config, seed=config.seed, swaps=swaps)
     model, codes = train_on_faces(faces, config, run_dir, center=center, radius=radius)
     save_codes(Path(run_dir) / "train_codes.safetensors", model.dict_to_codes(codes), faces.names)
     return model

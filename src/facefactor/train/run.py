@@ -141,7 +141,6 @@ def train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.Path
     Raises:
         ValueError: unknown method or config key, bad split; FileExistsError: see prepare_run_dir.
     """
-    from facefactor.data import Store
     from facefactor.models import get_model_class
 
     cls = get_model_class(method)
@@ -154,7 +153,7 @@ def train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.Path
     config = resolve_config(cls.Config, config_yaml, overrides)
     run_seed = int(getattr(config, "seed", seed if seed is not None else 0))
 
-    store = Store.open(store_path)
+    store = cls.open_training_store(store_path)
     split_name, indices = resolve_split(store, split, part)
     run_dir = prepare_run_dir(out_dir, overwrite)
 
