@@ -289,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resolution", type=int, default=96)
     ap.add_argument("--samples", type=int, default=20000, help="surface samples per mesh for SCD / F-score")
     ap.add_argument("--fit-steps", type=int, default=None)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tag", default="", help="suffix of the results files")
     ap.add_argument("overrides", nargs="*", help="config overrides for every variant")

@@ -1,8 +1,10 @@
 # parts-sdf, CPU profile (bench/bench_parts_sdf.py on the project's 2-core machine): the thesis's
 # layout at a quarter of its widths. Latents 32 (expression), 12 (nose, eyes, mouth), 28 (rest);
 # Deform-Nets as wide as their code with three sine layers; SDFNet 64 x 3; Landmarks-Nets 64-64;
-# Weights-Nets 32-32. 20,000 surface + 5,000 near + 3,000 uniform samples per face, 2,048 drawn
-# per face and step, batch 8. Loss weights as the thesis except lambda_reg (1e6 pins codes of
+# Weights-Nets 32-32. 20,000 surface + 5,000 near + 3,000 uniform samples per face, 1,024 drawn
+# per face and step (half on the surface), batch 8 faces, 40 epochs. On the project machine (2
+# cores shared with other jobs, one torch thread: two threads were 20x slower there under load)
+# an epoch of 112 faces (80 scans + 32 swaps) took about 10 s, so a run about 7 minutes. Loss weights as the thesis except lambda_reg (1e6 pins codes of
 # so short a run at zero; 1e3 here).
 network:
   variant: parts
@@ -22,13 +24,13 @@ network:
 loss:
   reg: 1000.0
 data:
-  points_per_face: 2048
+  points_per_face: 1024
   surface_fraction: 0.5
   n_surface: 20000
   n_near: 5000
   n_uniform: 3000
 train:
-  epochs: 60
+  epochs: 40
   batch_size: 8
   progress: false
   tensorboard: false
@@ -39,10 +41,10 @@ optimizer:
   lr: 0.001
   schedule: step
   gamma: 0.7
-  step_size: 20
+  step_size: 15
 code_lr: 0.005
 fit:
-  steps: 150
+  steps: 100
   lr: 0.01
-  points: 4096
+  points: 2048
   reg: 1000.0
