@@ -320,3 +320,44 @@ def test_cli_train_and_decode(tmp_path, capsys) -> None:
     assert main(["train", "parts-sdf", str(store), "--out", str(tmp_path / "r2"), "--config", str(TINY),
                  f"data.swap_sdf={tmp_path / 'nothing'}"]) == 1
     assert "nothing" in capsys.readouterr().err
+
+
+def test_donors_of_composites_and_sequential_targets() -> None:
+    from facefactor.models.parts_sdf_train import TEMPLATE_DONOR as T
+    from facefactor.models.parts_sdf_train import _donors
+
+    assert _donors("x", "2_smile") == ["x"] * 4
+    assert _donors("a+b", "swap") == ["a", "a", "a", "b"]
+    assert _donors("a+b", "seq_nose") == [T, "a", "a", "b"]
+    assert _donors("a+b", "seq_mouth") == [T, T, T, "b"]
+
+
+def test_training_faces_from_an_sdf_store_and_a_swap_store(tmp_path) -> None:
+    from facefactor.data import Store
+    from facefactor.data.sdf_store import SDFConfig, write_sdf_store
+    from facefactor.models.parts_sdf_train import SdfTrainingStore, faces_from_store
+
+    store_path = _store(tmp_path / "store")
+    write_sdf_store(Store.open(store_path), tmp_path / "s.sdf", SDFConfig(surface=300, near=100, uniform=50))
+    st = SdfTrainingStore.open(tmp_path / "s.sdf")
+    assert st.sdf is not None and len(st) == 6 and "default" in st.splits
+    cfg = _tiny_config(**{"data.n_surface": 200, "data.n_near": 100, "data.n_uniform": 50})
+    fs, center, radius = faces_from_store(st, [0, 1, 2, 3], cfg)
+    assert fs.num_faces == 4 and np.diff(fs.offsets).tolist() == [350] * 4
+    assert int(fs.surface[:350].sum()) == 200
+    assert np.allclose(center, st.sdf.meta["ball"]["center"]) and radius == st.sdf.meta["ball"]["radius"]
+    # identities id0, id1 train: codes per subject, one expression code per scan
+    rows = fs.code_rows("parts")
+    assert rows["nose"].tolist() == [0, 0, 1, 1] and rows["expression"].tolist() == [0, 1, 2, 3]
+    # composites of a non-training subject are refused
+    src = Store.open(store_path)
+    with StoreWriter(tmp_path / "swap", name="swap", faces=src.faces, num_vertices=src.num_vertices) as w:
+        w.add(np.asarray(src.vertices[0]), identity="id0+id2", expression="swap", is_neutral=True)
+    with pytest.raises(ValueError, match="not among the training identities"):
+        faces_from_store(st, [0, 1, 2, 3], cfg, swaps=SdfTrainingStore.open(tmp_path / "swap"))
+    # the CLI trains on the SDF directory
+    run = tmp_path / "run"
+    assert main(["train", "parts-sdf", str(tmp_path / "s.sdf"), "--out", str(run), "--config", str(TINY),
+                 "train.epochs=1", "data.n_surface=200", "data.n_near=100", "data.n_uniform=50"]) == 0
+    _, names = load_codes(run / "train_codes.safetensors")
+    assert names == ["id0/e0", "id0/e1", "id1/e0", "id1/e1"]
