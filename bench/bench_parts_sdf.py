@@ -220,7 +220,13 @@ def eval_linear(data: dict[str, Any], work: Path, faces: np.ndarray, scorer: Fac
 
     run = work / "run-linear"
     if not (run / "model.json").is_file():
-        train_run("linear", data["store"], run, overwrite=True)
+        store = scorer.store
+        train = np.asarray(store.split("default").train)
+        n_ids = len(set(np.asarray(store.samples.identity)[train].tolist()))
+        # latent sizes capped by what the few training identities / expressions allow
+        n_exp = len(set(np.asarray(store.samples.expression)[train].tolist()))
+        train_run("linear", data["store"], run, overwrite=True,
+                  overrides=[f"latent_id={max(1, min(50, n_ids - 1))}", f"latent_exp={max(1, min(25, n_exp - 1))}"])
     model = load_model(run)
     t0 = time.perf_counter()
     verts = torch.as_tensor(np.asarray(scorer.store.vertices[faces]), dtype=torch.float32)
@@ -320,6 +326,14 @@ def main(argv: list[str] | None = None) -> int:
     rows, eval_s = eval_linear(data, args.work, faces, scorer)
     per_face["linear"] = rows
     table.append({"model": "linear (id+exp, registered input)", "train_s": None, "eval_s": round(eval_s, 1),
+                  **{f"scd_{p}": round(_mean(rows, f"scd_{p}"), 3) for p in ("full",) + PARTS},
+                  **{f"f1_{p}": round(_mean(rows, f"f1_{p}"), 3) for p in ("full",) + PARTS},
+                  "f5_full": round(_mean(rows, "f5_full"), 3), "lid_share": round(_mean(rows, "lid_share"), 3)})
+    # the sampling floor: the registered face against an independent sampling of itself
+    rows = [{"face": int(i), **scorer.score(np.asarray(store.vertices[i], float), scorer.faces,
+                                            np.asarray(store.vertices[i], float))} for i in faces]
+    per_face["floor"] = rows
+    table.append({"model": "floor (ground truth resampled)", "train_s": None, "eval_s": None,
                   **{f"scd_{p}": round(_mean(rows, f"scd_{p}"), 3) for p in ("full",) + PARTS},
                   **{f"f1_{p}": round(_mean(rows, f"f1_{p}"), 3) for p in ("full",) + PARTS},
                   "f5_full": round(_mean(rows, "f5_full"), 3), "lid_share": round(_mean(rows, "lid_share"), 3)})
