@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     # Fig. 4.16: random parts (codes from the fitted prior), expression of face a
     gen = torch.Generator().manual_seed(0)
     rand = model.sample(args.steps, generator=gen)
-    seq = [ca.with_(parts={**ca.parts, p: rand.parts[p][k:k + 1] for p in PARTS}) for k in range(args.steps)]
+    seq = [ca.with_(parts={p: rand.parts[p][k:k + 1] for p in PARTS}) for k in range(args.steps)]
     save_png(args.out / "parts_sdf_random.png", _row(model, seq, args.resolution, args.size))
     # Fig. 4.17: -3 sigma .. +3 sigma along each part's first principal component
     rows = []
