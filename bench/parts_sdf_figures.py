@@ -33,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resolution", type=int, default=64)
     ap.add_argument("--size", type=int, default=160)
     ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--figures", default="interpolation,random,pc1", help="which pictures")
     args = ap.parse_args(argv)
     torch.set_num_threads(2)
     from facefactor.models import load_model
@@ -45,30 +46,34 @@ def main(argv: list[str] | None = None) -> int:
     a, b = (neutral + [0, 1])[:2]
     ca, cb = codes[a:a + 1], codes[b:b + 1]
     args.out.mkdir(parents=True, exist_ok=True)
+    which = set(args.figures.split(","))
     # Fig. 4.15: one part at a time from face a to face b
     rows = []
-    for p in PARTS:
+    for p in PARTS if "interpolation" in which else ():
         seq = []
         for t in np.linspace(0, 1, args.steps):
             z = ca.parts[p] * (1 - t) + cb.parts[p] * t
             seq.append(ca.with_(parts={**ca.parts, p: z}))
         rows.append(_row(model, seq, args.resolution, args.size))
-    save_png(args.out / "parts_sdf_interpolation.png", np.concatenate(rows, axis=0))
+    if rows:
+        save_png(args.out / "parts_sdf_interpolation.png", np.concatenate(rows, axis=0))
     # Fig. 4.16: random parts (codes from the fitted prior), expression of face a
     gen = torch.Generator().manual_seed(0)
     rand = model.sample(args.steps, generator=gen)
     seq = [ca.with_(parts={p: rand.parts[p][k:k + 1] for p in PARTS}) for k in range(args.steps)]
-    save_png(args.out / "parts_sdf_random.png", _row(model, seq, args.resolution, args.size))
+    if "random" in which:
+        save_png(args.out / "parts_sdf_random.png", _row(model, seq, args.resolution, args.size))
     # Fig. 4.17: -3 sigma .. +3 sigma along each part's first principal component
     rows = []
-    for p in PARTS:
+    for p in PARTS if "pc1" in which else ():
         z = codes.parts[p]
         _, s, vt = torch.linalg.svd(z - z.mean(0), full_matrices=False)
         sd = float(s[0]) / max(1.0, (len(z) - 1) ** 0.5)
         seq = [ca.with_(parts={**ca.parts, p: z.mean(0, keepdim=True) + t * sd * vt[0][None]})
                for t in np.linspace(-3, 3, args.steps)]
         rows.append(_row(model, seq, args.resolution, args.size))
-    save_png(args.out / "parts_sdf_pc1.png", np.concatenate(rows, axis=0))
+    if rows:
+        save_png(args.out / "parts_sdf_pc1.png", np.concatenate(rows, axis=0))
     print(f"wrote {args.out}/parts_sdf_{{interpolation,random,pc1}}.png (faces {names[a]} -> {names[b]})")
     return 0
 
