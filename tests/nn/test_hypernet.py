@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from facefactor.nn.hypernet import HyperNet, HyperSiren
-from facefactor.nn.siren import siren_forward, siren_layer_sizes
+from facefactor.nn.siren import siren_layer_sizes
 
 
 @pytest.fixture(autouse=True)
