@@ -119,7 +119,6 @@ def train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.Path
 def _train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.PathLike,
                config_yaml: str | os.PathLike | None, overrides: Sequence[str], split: str | None, part: str,
                seed: int | None, overwrite: bool) -> Path:
-    from facefactor.data import Store
     from facefactor.models import get_model_class
 
     cls = get_model_class(method)
@@ -132,7 +131,7 @@ def _train_run(method: str, store_path: str | os.PathLike, out_dir: str | os.Pat
     config = resolve_config(cls.Config, config_yaml, overrides)
     run_seed = int(getattr(config, "seed", seed if seed is not None else 0))
 
-    store = Store.open(store_path)
+    store = cls.open_training_store(store_path)
     split_name, indices = store.resolve(split, part)
     run_dir = prepare_run_dir(out_dir, overwrite, protect=(store_path,))
 

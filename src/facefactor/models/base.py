@@ -169,10 +169,14 @@ class FaceModel(nn.Module):
         "disentangle": identity and expression codes, ``identity_mesh`` and ``expression_mesh``.
         "sample": ``sample(n)`` draws codes from the model's prior.
         "parts": per-part codes.
+        "implicit": a signed distance field, not meshes of a fixed topology: ``sdf(points, codes)``
+            and ``extract_mesh(codes, resolution)`` (marching cubes) instead of ``decode``; codes
+            of a new face by auto-decoding (parts-sdf).
     """
 
     name: ClassVar[str] = "base"
-    ALL_CAPABILITIES: ClassVar[frozenset[str]] = frozenset({"reconstruct", "disentangle", "sample", "parts"})
+    ALL_CAPABILITIES: ClassVar[frozenset[str]] = frozenset({"reconstruct", "disentangle", "sample", "parts",
+                                                            "implicit"})
     capabilities: ClassVar[frozenset[str]] = frozenset({"reconstruct"})
     #: Names of the (center, scale) buffers of a model that works on normalised inputs
     #: (``normalize`` / ``denormalize``); None for one that does not.
@@ -222,6 +226,14 @@ class FaceModel(nn.Module):
     #: The dataclass of this method's training config (defaults in code; YAML and key=value
     #: overrides on top, see facefactor.config). ``facefactor train METHOD`` resolves it.
     Config: ClassVar[type | None] = None
+
+    @classmethod
+    def open_training_store(cls, path: str | os.PathLike) -> Any:
+        """What ``facefactor train METHOD STORE`` trains on: the dataset store at ``path`` (implicit
+        models also take SDF sample directories)."""
+        from facefactor.data import Store
+
+        return Store.open(path)
 
     @classmethod
     def train_model(cls: type[M], store: Any, train_indices: Any, config: Any, run_dir: Path) -> M:
