@@ -24,6 +24,7 @@ _COMMAND_MODULES = (
     "facefactor.cli.train",
     "facefactor.cli.eval",
     "facefactor.cli.apps",
+    "facefactor.cli.fit",
     "facefactor.cli.demo",
     "facefactor.cli.report",
     "facefactor.cli.serve",

@@ -1,0 +1,297 @@
+"""Non-rigid ICP: a template mesh deformed onto a scan (Amberg, Romdhani and Vetter, CVPR 2007).
+
+Every template vertex ``v_i`` gets its own affine transform ``X_i`` (4, 3), so the deformed vertex
+is ``[v_i^T, 1] X_i``. For a stiffness ``alpha`` the transforms minimise (Amberg et al. 2007, eq. 5-8)
+
+    E(X) = alpha^2 ||(M kron G) X||^2 + ||W (D X - U)||^2 + beta^2 ||D_L X - U_L||^2
+
+with ``M`` the (E, V) node-arc incidence matrix of the template's edges, ``G = diag(1, 1, 1,
+gamma)`` weighing the rotation-and-skew part against the translation, ``D`` the (V, 4V) sparse
+matrix of the template's homogeneous vertices, ``U`` (V, 3) the vertices' current closest points on
+the scan and ``W`` their weights, and the optional landmark term pinning vertices ``L`` to
+positions ``U_L``. Each ``alpha`` of a decreasing schedule alternates closest points (a
+``cKDTree`` on the scan's points, or the exact closest point on the scan's triangles) with the
+sparse linear least-squares solve of ``X`` (normal equations by SciPy's conjugate gradients,
+warm-started from the previous solve) until the vertices
+stop moving; stiff stages first fit the face's pose and shape globally, soft stages the detail.
+
+Holes and outliers (Amberg et al. §3.3): a correspondence gets weight 0 when the closest scan point
+is farther than ``max_distance``, when the normals disagree by more than ``max_angle``, or, for a
+scan mesh, when the closest point lies on the scan's border; those vertices then follow the
+stiffness term alone and are reported as unmatched (:attr:`NonrigidResult.matched`) instead of being
+passed off as measured.
+
+The solve runs on coordinates centred on the template and divided by its RMS radius, so the
+stiffness schedule does not depend on the units; results are returned in the input units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
+
+from .deformation import vertex_normals
+from .sampling import MeshProjector, _check_faces, _check_points
+from .topology import boundary_edges, edges
+
+__all__ = ["NonrigidResult", "nonrigid_icp", "point_normals", "DEFAULT_STIFFNESS"]
+
+#: The stiffness schedule (alpha per stage, unit-free: coordinates are divided by the template's
+#: RMS radius before the solve). Amberg et al. 2007 use a decreasing sequence of this kind.
+DEFAULT_STIFFNESS: tuple[float, ...] = (50.0, 20.0, 8.0, 3.0, 1.5, 0.8)
+
+
+@dataclass(frozen=True)
+class NonrigidResult:
+    """Output of :func:`nonrigid_icp`.
+
+    Attributes:
+        vertices: (V, 3) float64 the deformed template, in the input units.
+        matched: (V,) bool, vertices with a scan correspondence accepted in the last iteration;
+            the others (holes, parts the scan does not show) were moved only by the stiffness term.
+        distances: (V,) float64 distance from each deformed vertex to its closest scan point.
+        transforms: (V, 4, 3) float64 per-vertex affine transforms in the normalised frame.
+        iterations: total correspondence updates over all stages.
+        stages: number of stiffness stages run.
+    """
+
+    vertices: np.ndarray
+    matched: np.ndarray
+    distances: np.ndarray
+    transforms: np.ndarray
+    iterations: int
+    stages: int
+
+
+def point_normals(points: Any, k: int = 12) -> np.ndarray:
+    """Unoriented unit normals of a point cloud from the PCA of each point's ``k`` neighbours.
+
+    Args:
+        points: (P, 3) float points.
+        k: neighbours per point (including itself).
+
+    Returns:
+        (P, 3) float64 unit normals (the direction of least spread; the sign is arbitrary).
+    """
+    p = _check_points(points, "points")
+    kk = int(min(max(k, 3), p.shape[0]))
+    _, nbr = cKDTree(p).query(p, k=kk)
+    q = p[np.asarray(nbr).reshape(p.shape[0], kk)]  # (P, k, 3)
+    q = q - q.mean(axis=1, keepdims=True)
+    cov = np.einsum("pki,pkj->pij", q, q)
+    _, vec = np.linalg.eigh(cov)
+    return vec[:, :, 0]
+
+
+def _incidence(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    e = edges(faces).T  # (E, 2)
+    m = e.shape[0]
+    rows = np.repeat(np.arange(m), 2)
+    cols = e.reshape(-1)
+    vals = np.tile([-1.0, 1.0], m)
+    return sp.csr_matrix((vals, (rows, cols)), shape=(m, n))
+
+
+def _homogeneous(v: np.ndarray, rows: np.ndarray | None = None) -> sp.csr_matrix:
+    """(R, 4V) sparse matrix whose row r holds [v_i, 1] at columns 4i..4i+3 (i = rows[r])."""
+    n = v.shape[0]
+    idx = np.arange(n) if rows is None else np.asarray(rows, dtype=np.int64)
+    r = idx.shape[0]
+    vals = np.concatenate([v[idx], np.ones((r, 1))], axis=1).reshape(-1)
+    cols = (4 * idx[:, None] + np.arange(4)).reshape(-1)
+    return sp.csr_matrix((vals, (np.repeat(np.arange(r), 4), cols)), shape=(r, 4 * n))
+
+
+class _Target:
+    """Closest points and their normals on the scan (a mesh or a point cloud)."""
+
+    def __init__(self, points: np.ndarray, faces: np.ndarray | None, normal_k: int):
+        self.points = points
+        self.faces = faces
+        if faces is not None:
+            self.projector = MeshProjector(points, faces)
+            be = boundary_edges(faces)
+            self._border = {tuple(sorted(map(int, e))) for e in be}
+        else:
+            self.tree = cKDTree(points)
+            self.normals = point_normals(points, normal_k)
+
+    def closest(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(closest points (V, 3), unit normals there (V, 3), on-border flags (V,))."""
+        if self.faces is None:
+            _, j = self.tree.query(x)
+            return self.points[j], self.normals[j], np.zeros(x.shape[0], dtype=bool)
+        m = self.projector.project(x, exact=False)
+        n = self.projector.face_normals[m.face_index]
+        border = np.zeros(x.shape[0], dtype=bool)
+        if self._border:
+            tri = self.faces[m.face_index]  # (V, 3)
+            for k in range(3):  # edge opposite vertex k lies on the border and bary_k ~ 0
+                a, b = tri[:, (k + 1) % 3], tri[:, (k + 2) % 3]
+                on_edge = m.bary[:, k] < 1e-6
+                if on_edge.any():
+                    idx = np.flatnonzero(on_edge)
+                    hit = np.fromiter(((min(a[i], b[i]), max(a[i], b[i])) in self._border for i in idx),
+                                      dtype=bool, count=idx.size)
+                    border[idx[hit]] = True
+        return m.points, n, border
+
+
+def _solve(lhs: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray, iters: int, rtol: float = 1e-7
+           ) -> np.ndarray:
+    """Solve the SPD normal equations ``lhs X = rhs`` (4V, 3) by Jacobi-preconditioned conjugate
+    gradients, the three columns at once, warm-started from the previous transforms ``x0``.
+
+    (Reductions are element-wise sums, not BLAS dot products, whose threads oversubscribe a
+    loaded machine.)
+    """
+    inv_diag = 1.0 / lhs.diagonal()[:, None]
+    x = x0.copy()
+    r = rhs - lhs @ x
+    z = r * inv_diag
+    p = z.copy()
+    rz = (r * z).sum(0)
+    stop = rtol * np.sqrt((rhs * rhs).sum(0)) + 1e-300
+    for _ in range(iters):
+        if np.all(np.sqrt((r * r).sum(0)) <= stop):
+            break
+        ap = lhs @ p
+        alpha = rz / np.maximum((p * ap).sum(0), 1e-300)
+        x += alpha * p
+        r -= alpha * ap
+        z = r * inv_diag
+        rz_new = (r * z).sum(0)
+        p = z + (rz_new / np.maximum(rz, 1e-300)) * p
+        rz = rz_new
+    return x
+
+
+def nonrigid_icp(verts: Any, faces: Any, target: Any, target_faces: Any = None, *,
+                 stiffness: Sequence[float] = DEFAULT_STIFFNESS, gamma: float = 1.0,
+                 landmarks: Any = None, landmark_targets: Any = None, landmark_weight: float = 1.0,
+                 max_distance: float | None = 10.0, max_angle: float = 60.0,
+                 max_iters: int = 8, tol: float = 1e-3, reject_border: bool = True,
+                 normal_k: int = 12, cg_iters: int = 300) -> NonrigidResult:
+    """Deform a template onto a scan by non-rigid ICP (Amberg et al. 2007); see the module docstring.
+
+    The template should already be roughly aligned with the scan (similarity alignment from
+    landmarks, rigid ICP, or a model fit: :func:`facefactor.apps.fit.fit`).
+
+    Args:
+        verts: (V, 3) float template vertices, in the scan's units.
+        faces: (F, 3) int template triangles.
+        target: (P, 3) float scan points (or scan mesh vertices).
+        target_faces: (F', 3) int scan triangles, or None for a point cloud.
+        stiffness: decreasing alpha per stage (unit-free).
+        gamma: weight of the translation column in the stiffness term.
+        landmarks: (L,) int template vertex indices, or None.
+        landmark_targets: (L, 3) float their positions on the scan (NaN rows are skipped).
+        landmark_weight: beta at the first stage; it falls with alpha (beta_k = weight * alpha_k /
+            alpha_0), so landmarks guide the stiff stages and let the data decide the soft ones.
+        max_distance: reject correspondences farther than this (input units); None: no limit.
+        max_angle: reject correspondences whose normals differ by more than this (degrees;
+            the sign of the scan normal is ignored, so scans of either orientation work).
+        max_iters: correspondence updates per stage at most.
+        tol: a stage ends when the vertices move less than ``tol`` (normalised units, RMS).
+        reject_border: for a scan mesh, reject closest points on its border.
+        normal_k: neighbours for point-cloud normals.
+        cg_iters: conjugate-gradient iterations per solve at most.
+
+    Returns:
+        NonrigidResult.
+
+    Raises:
+        ValueError: bad shapes, non-finite values, an empty or increasing stiffness schedule,
+            landmarks without targets (or of different lengths), or no correspondence accepted.
+    """
+    v0 = _check_points(verts, "verts")
+    f = _check_faces(faces, v0.shape[0])
+    tp = _check_points(target, "target")
+    tf = None if target_faces is None else _check_faces(target_faces, tp.shape[0], "target_faces")
+    alphas = [float(a) for a in stiffness]
+    if not alphas or any(not np.isfinite(a) or a <= 0 for a in alphas):
+        raise ValueError(f"stiffness: expected a non-empty schedule of positive numbers, got {alphas}")
+    if any(b > a for a, b in zip(alphas, alphas[1:])):
+        raise ValueError(f"stiffness: expected a non-increasing schedule, got {alphas}")
+    if max_iters < 1:
+        raise ValueError(f"max_iters: expected >= 1, got {max_iters}")
+    if max_distance is not None and not (np.isfinite(max_distance) and max_distance > 0):
+        raise ValueError(f"max_distance: expected a positive number or None, got {max_distance!r}")
+    lm_idx = lm_pos = None
+    if landmarks is not None or landmark_targets is not None:
+        if landmarks is None or landmark_targets is None:
+            raise ValueError("landmarks and landmark_targets: give both or neither")
+        lm_idx = np.asarray(landmarks, dtype=np.int64).reshape(-1)
+        lm_pos = np.asarray(landmark_targets, dtype=np.float64)
+        if lm_pos.shape != (lm_idx.shape[0], 3):
+            raise ValueError(f"landmark_targets: expected shape ({lm_idx.shape[0]}, 3), got {lm_pos.shape}")
+        if lm_idx.size and (lm_idx.min() < 0 or lm_idx.max() >= v0.shape[0]):
+            raise ValueError(f"landmarks: vertex indices must lie in [0, {v0.shape[0]})")
+        keep = np.all(np.isfinite(lm_pos), axis=1)
+        lm_idx, lm_pos = lm_idx[keep], lm_pos[keep]
+        if lm_idx.size == 0:
+            lm_idx = lm_pos = None
+
+    # Normalised frame: centred on the template, unit RMS radius.
+    centre = v0.mean(axis=0)
+    scale = float(np.sqrt(((v0 - centre) ** 2).sum(1).mean())) or 1.0
+    v = (v0 - centre) / scale
+    tgt = _Target((tp - centre) / scale, tf, normal_k)
+    if lm_pos is not None:
+        lm_pos = (lm_pos - centre) / scale
+    dmax = np.inf if max_distance is None else float(max_distance) / scale
+    cos_max = float(np.cos(np.deg2rad(max_angle)))
+
+    n = v.shape[0]
+    mg = sp.kron(_incidence(f, n), sp.diags([1.0, 1.0, 1.0, float(gamma)])).tocsr()
+    stiff = (mg.T @ mg).tocsc()
+    d = _homogeneous(v).tocsr()
+    dl = _homogeneous(v, lm_idx) if lm_idx is not None else None
+    x = np.tile(np.vstack([np.eye(3), np.zeros((1, 3))]), (n, 1))  # (4V, 3) identity transforms
+    cur = v.copy()
+    w = np.zeros(n)
+    dist = np.zeros(n)
+    total = 0
+    for k, alpha in enumerate(alphas):
+        beta = landmark_weight * alpha / alphas[0]
+        for _ in range(max_iters):
+            total += 1
+            u, un, border = tgt.closest(cur)
+            dist = np.linalg.norm(u - cur, axis=1)
+            vn = vertex_normals(cur, f)
+            ok = dist <= dmax
+            ok &= np.abs(np.einsum("ij,ij->i", vn, un)) >= cos_max
+            if reject_border:
+                ok &= ~border
+            w = ok.astype(np.float64)
+            if not ok.any() and lm_idx is None:
+                raise ValueError(
+                    f"nonrigid_icp: no correspondence accepted at stage {k + 1} (every template vertex is "
+                    f"farther than max_distance={max_distance} from the scan, or its normal disagrees); "
+                    "align the template with the scan first")
+            wd = sp.diags(w) @ d
+            lhs = alpha**2 * stiff + (wd.T @ wd)
+            rhs = wd.T @ (w[:, None] * u)
+            if dl is not None:
+                lhs = lhs + beta**2 * (dl.T @ dl)
+                rhs = rhs + beta**2 * (dl.T @ lm_pos)
+            lhs = (lhs + 1e-10 * sp.identity(4 * n)).tocsr()
+            x_new = _solve(lhs, np.asarray(rhs), x, cg_iters)
+            new = d @ x_new
+            move = float(np.sqrt(((new - cur) ** 2).sum(1).mean()))
+            x, cur = x_new, new
+            if move < tol:
+                break
+    u, un, border = tgt.closest(cur)
+    dist = np.linalg.norm(u - cur, axis=1)
+    vn = vertex_normals(cur, f)
+    matched = (dist <= dmax) & (np.abs(np.einsum("ij,ij->i", vn, un)) >= cos_max)
+    if reject_border:
+        matched &= ~border
+    return NonrigidResult(cur * scale + centre, matched, dist * scale, x.reshape(n, 4, 3), total,
+                          len(alphas))
