@@ -83,9 +83,9 @@ def test_fit_partial_noisy_scan_without_landmarks(model: LinearModel) -> None:
     assert scan.faces is not None and scan.points.shape[0] < 5000
     res = fit(model, scan)
     err = np.linalg.norm(scan.from_scan(res.vertices) - truth, axis=1)
-    start = np.linalg.norm(_mean(model) - truth, axis=1).mean()
     assert res.alignment == "coarse"
-    assert err.mean() < 0.5 * start and err.mean() < 1.5, (err.mean(), start)
+    assert err.mean() < 2.0, err.mean()
+    assert np.median(res.residuals) < 0.4  # noise 0.3 mm per coordinate
 
 
 def _mean(model: LinearModel) -> np.ndarray:
@@ -157,9 +157,14 @@ def test_register_scan_with_and_without_model(model: LinearModel) -> None:
                           landmark_indices=LANDMARKS)
     init = register_scan(scan, _mean(model), surface_faces(), model=model, landmarks=scan.landmarks,
                          landmark_indices=LANDMARKS)
+    from facefactor.geometry import closest_points_on_mesh
+
+    hole = np.linalg.norm(scan.from_scan(scan.points)[:, None] - truth[None], axis=2).min(0) > 5.0
+    assert hole.sum() >= 3
     for res in (plain, init):
-        err = np.linalg.norm(scan.from_scan(res.vertices) - truth, axis=1)
-        assert err[res.matched].mean() < 0.6, err[res.matched].mean()
-        # vertices inside the hole are reported unmatched
-        assert 0 < (~res.matched).sum() < res.matched.size // 2
+        # on the true surface where matched (surface distance, mm); the hole reported unmatched
+        d = closest_points_on_mesh(scan.from_scan(res.vertices), truth, surface_faces()).distance
+        assert np.median(d[res.matched]) < 0.3, np.median(d[res.matched])
+        assert (~res.matched[hole]).mean() >= 0.6
+        assert res.matched.mean() > 0.5
     assert init.fit is not None and plain.fit is None

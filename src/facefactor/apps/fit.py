@@ -78,8 +78,10 @@ class FitConfig:
         fit_rotation: optimise the rotation with the codes.
         rotation_step, scale_step: Adam's step in these parameters is ``lr`` times this (radians,
             log-scale), translation in mm.
-        pose_iters: translation and scale are refined during the first ``pose_iters``
-            iterations, then fixed (rotation stays free, Tewari et al. §3.4).
+        pose_iters: the translation is refined during the first ``pose_iters`` iterations, then
+            fixed; scale_iters: the same for the scale. Tewari et al. (§3.4) fix both after the
+            first iteration and keep optimising the rotation; fixing the translation that early
+            left 0.2 mm of error on noiseless scans in our tests, so it stays free by default.
         seed: seeds the subsets and the prior's samples.
     """
 
@@ -96,15 +98,17 @@ class FitConfig:
     huber: float = 1.0
     min_reject: float = 2.0
     max_reject: float = 10.0
-    icp_iters: int = 20
+    icp_iters: int = 10
     icp_points: int = 1500
     two_sided: bool = True
     model_to_scan: str = "plane"
     scan_to_model: str = "plane"
     fit_rotation: bool = True
     rotation_step: float = 0.01
+    jacobian_step: float = 0.01
     scale_step: float = 0.01
     pose_iters: int = 1000
+    scale_iters: int = 2
     seed: int = 0
 
     def validate(self) -> None:
@@ -157,55 +161,6 @@ def _rotation(w: Tensor) -> Tensor:
     return torch.eye(3, dtype=w.dtype, device=w.device) + a * k + b * (k @ k)
 
 
-def _gauss_newton_step(residuals_of: Any, theta: Tensor, free: Tensor, huber: float,
-                       prior_weight: float, n_code: int) -> tuple[Tensor, float]:
-    """One Gauss-Newton step of the robust energy by iteratively reweighted least squares.
-
-    ``residuals_of(theta)`` returns groups ``(r (R,), weight, robust)``; the energy is
-    ``sum_g weight_g mean(rho(r_g)) + prior_weight |z|^2`` with ``rho`` Huber for robust groups
-    and ``r^2 / 2`` otherwise. The residuals' Jacobian comes from forward-mode differentiation
-    (``torch.func.jacfwd``) through the model's decoder and the pose; Huber weights
-    ``min(1, delta / |r|)``; the normal equations (with a tiny Levenberg damping) are solved in
-    float64. Returns the new parameters and the energy before the step.
-    """
-    idx = torch.nonzero(free).reshape(-1)
-
-    def flat(x: Tensor) -> tuple[Tensor, ...]:
-        return tuple(r for r, _, _ in residuals_of(theta.index_put((idx,), x)))
-
-    jac = torch.func.jacfwd(flat)(theta[idx])
-    with torch.no_grad():
-        groups = residuals_of(theta)
-    n = idx.shape[0]
-    h = torch.zeros(n, n, dtype=torch.float64, device=theta.device)
-    g = torch.zeros(n, dtype=torch.float64, device=theta.device)
-    energy = 0.0
-    for (r, weight, robust), j in zip(groups, jac):
-        if r.numel() == 0:
-            continue
-        r, j = r.double(), j.double().reshape(r.shape[0], n)
-        a = r.abs()
-        if robust:
-            w = torch.clamp(huber / a.clamp_min(1e-12), max=1.0)
-            energy += weight * float(torch.where(a < huber, 0.5 * a * a, huber * (a - 0.5 * huber)).mean())
-        else:
-            w = torch.ones_like(r)
-            energy += weight * float((0.5 * a * a).mean())
-        w = w * (weight / r.numel())
-        h = h + j.T @ (w[:, None] * j)
-        g = g + j.T @ (w * r)
-    th = theta.double()
-    code_free = (idx < n_code).double()
-    energy += prior_weight * float((th[:n_code] ** 2).sum())
-    h = h + 2 * prior_weight * torch.diag(code_free)
-    g = g + 2 * prior_weight * th[idx] * code_free
-    h = h + 1e-9 * (1 + float(h.diagonal().mean())) * torch.eye(n, dtype=h.dtype, device=h.device)
-    step = torch.linalg.solve(h, -g)
-    out = theta.clone()
-    out[idx] = (th[idx] + step).to(theta.dtype)
-    return out, energy
-
-
 @dataclass
 class CodePrior:
     """A Gaussian prior per code tensor: ``c = mean + z @ factor.T``, z ~ N(0, I).
@@ -227,6 +182,13 @@ class CodePrior:
         f = self.factor[name].double()
         rhs = (code.to(f) - self.mean[name].double())[:, None]
         return torch.linalg.lstsq(f, rhs, driver="gelsd").solution[:, 0].to(self.mean[name].dtype)
+
+    def codes_batch(self, z: dict[str, Tensor]) -> Codes:
+        """Codes of a batch: z name -> (B, L)."""
+        b = next(iter(z.values())).shape[0]
+        out = {k: self.mean[k] + z[k] @ self.factor[k].T for k in self.mean}
+        out.update({k: v.expand(b, *v.shape[1:]) for k, v in self.fixed.items()})
+        return Codes.from_tensors(out)
 
     def codes(self, z: dict[str, Tensor]) -> Codes:
         out = {k: (self.mean[k] + z[k] @ self.factor[k].T)[None] for k in self.mean}
@@ -326,9 +288,13 @@ class FitResult:
 
 
 def as_scan(scan: Any) -> Scan:
-    """A Scan from a Scan, a Mesh (``vertices``/``faces``), an (P, 3) array or a tensor."""
+    """A Scan from a Scan, a RawScan (``points``/``faces``), a Mesh (``vertices``/``faces``), an (P, 3)
+    array or a tensor."""
     if isinstance(scan, Scan):
         return scan
+    if hasattr(scan, "points") and hasattr(scan, "faces"):  # e.g. facefactor.data.scans.RawScan
+        f = None if scan.faces is None else np.asarray(scan.faces, dtype=np.int64)
+        return Scan(np.asarray(scan.points, dtype=np.float64), f)
     if hasattr(scan, "vertices") and hasattr(scan, "faces"):
         return Scan(np.asarray(scan.vertices, dtype=np.float64), np.asarray(scan.faces, dtype=np.int64))
     if isinstance(scan, Tensor):
@@ -343,7 +309,8 @@ def as_scan(scan: Any) -> Scan:
 
 def _coarse_start(pts: np.ndarray, mean: np.ndarray, faces: np.ndarray, iters: int,
                   units: float | None) -> tuple[float, np.ndarray, np.ndarray]:
-    """Best of a few similarity starts (scan -> model frame) under a short Tukey ICP."""
+    """Best of a few similarity starts (scan -> model frame) under a short Tukey ICP: the scan's own
+    orientation, or one of its principal frames if that fits clearly (30 %) better."""
     pc, mc = pts.mean(0), mean.mean(0)
     spread_p = np.sqrt(((pts - pc) ** 2).sum(1).mean())
     spread_m = np.sqrt(((mean - mc) ** 2).sum(1).mean())
@@ -361,8 +328,11 @@ def _coarse_start(pts: np.ndarray, mean: np.ndarray, faces: np.ndarray, iters: i
                       scale=True)
         else:
             res = icp(s0 * pts, mean, faces, init=(r, mc - s0 * r @ pc), max_iters=iters, loss="tukey")
-        score = float(np.median(res.distances))
-        if best is None or score < best[0]:
+        score = float(np.median(res.distances)) / (res.s if units is None else s0)  # scan units: no shrinking
+        if best is None:  # the scan's own orientation first: the others must be clearly better
+            best = (score, res)
+            score_identity = score
+        elif score < best[0] and score < 0.7 * score_identity:
             best = (score, res)
     res = best[1]
     return (res.s if units is None else s0), res.R, res.t
@@ -422,6 +392,9 @@ def align_scan(points: Any, verts: Any, faces: Any, *, landmarks: Any = None, la
     if units is None:
         res = icp(pts, mean_face, faces, init=(s0, r0, t0), max_iters=icp_iters, loss="tukey", scale=True)
         s_out = float(res.s)
+        if not 0.8 < s_out / s0 < 1.25:  # similarity ICP shrinking a partial scan: keep the start's scale
+            res = icp(s0 * pts, mean_face, faces, init=(r0, t0), max_iters=icp_iters, loss="tukey")
+            s_out = float(s0)
     else:
         res = icp(float(units) * pts, mean_face, faces, init=(r0, t0), max_iters=icp_iters, loss="tukey")
         s_out = float(units)
@@ -524,9 +497,14 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
         zs = dict(zip(names, torch.split(th[:n_code], sizes)))
         return zs, th[n_code:n_code + 3], th[n_code + 3:n_code + 6], th[n_code + 6]
 
+    base = {"R": torch.eye(3, dtype=dtype, device=device)}  # Gauss-Newton composes rotations here
+
+    def rotation(w: Tensor) -> Tensor:
+        return _rotation(w) @ base["R"]
+
     def transform(th: Tensor) -> tuple[Tensor, Tensor]:
         _, w, tr, ls = unpack(th)
-        rot = _rotation(w)
+        rot = rotation(w)
         return torch.exp(ls) * (pts_t @ rot.T) + centre_t + tr, rot
 
     corr: dict[str, Any] = {}
@@ -553,7 +531,7 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
         if cfg.two_sided:
             # model vertices taken back to the scan's frame, nearest of all scan points
             w, tr, ls = (x.detach().cpu().to(torch.float64).numpy() for x in unpack(th)[1:])
-            rot = _rotation(torch.as_tensor(w)).numpy()
+            rot = rotation(torch.as_tensor(w, dtype=dtype)).cpu().to(torch.float64).numpy()
             s_tot = float(np.exp(ls)) * s_a
             back = ((vn - centre - tr) @ rot / float(np.exp(ls)) + centre - t_a) @ r_a / s_a
             dist_m, j_m = dense_tree.query(back)
@@ -586,7 +564,7 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
                 out.append(((verts[vk] - pm).reshape(-1), 1.0, True))
         if lm_t is not None:
             _, w, tr, ls = unpack(th)
-            ql = torch.exp(ls) * (lm_t @ _rotation(w).T) + centre_t + tr
+            ql = torch.exp(ls) * (lm_t @ rotation(w).T) + centre_t + tr
             out.append(((ql - verts[lm_idx_t]).reshape(-1), cfg.landmark_weight, False))
         return out
 
@@ -611,11 +589,103 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
         free = torch.ones(n_code + 7, dtype=torch.bool, device=device)
         if not cfg.fit_rotation:
             free[n_code:n_code + 3] = False
-        if it >= cfg.pose_iters:  # translation and scale fixed from here on
-            free[n_code + 3:] = False
+        if it >= cfg.pose_iters:  # translation fixed from here on
+            free[n_code + 3:n_code + 6] = False
+        if it >= cfg.scale_iters:  # the scale fixed from here on (Tewari et al. §3.4)
+            free[n_code + 6] = False
         if not fit_scale:
             free[n_code + 6] = False
         return free
+
+    def gauss_newton_step(th: Tensor, free: Tensor, prior_weight: float) -> tuple[Tensor, float]:
+        """One Gauss-Newton step of the Huber energy (iteratively reweighted least squares).
+
+        The decoder's Jacobian d verts / d z (3V, L) comes from central differences of step
+        ``jacobian_step`` (whitened units) in one batched decode, exact for linear decoders; the pose enters as an increment ``q' = e^ds exp([dw]x) (q - c - t)
+        + c + t + dt`` with analytic derivatives, composed into the pose after the solve. The
+        normal equations (with the prior and a tiny Levenberg damping) are solved in float64.
+        Returns the new parameters and the energy before the step.
+        """
+        zf = th[:n_code]
+
+        def dec(z: Tensor) -> Tensor:
+            return model.decode(prior.codes(dict(zip(names, torch.split(z, sizes)))))[0].reshape(-1)
+
+        with torch.no_grad():
+            # central differences in one batched decode (exact for linear decoders)
+            hstep = cfg.jacobian_step
+            eye = torch.eye(n_code, dtype=dtype, device=device) * hstep
+            zz = torch.cat([zf + eye, zf - eye])
+            codes_b = prior.codes_batch(dict(zip(names, torch.split(zz, sizes, dim=1))))
+            dv = model.decode(codes_b).to(torch.float64).reshape(2, n_code, -1)
+            jv = ((dv[0] - dv[1]) / (2 * hstep)).T.reshape(-1, 3, n_code)  # (V, 3, L)
+            verts = dec(zf).to(torch.float64).reshape(-1, 3)
+            q, rot = transform(th)
+            q, rot = q.to(torch.float64), rot.to(torch.float64)
+            _, _, tr, ls = unpack(th)
+            c = centre_t.to(torch.float64) + tr.to(torch.float64)
+        groups = []  # (residuals (K,), jacobian (K, n_code + 7), weight, robust)
+        keep, j, n = corr["s"]
+        n = n.to(torch.float64)
+        u = q[keep] - c
+        r = ((q[keep] - verts[j]) * n).sum(1)
+        jac = torch.cat([-(n[:, :, None] * jv[j]).sum(1), torch.cross(u, n, dim=1), n, (n * u).sum(1, keepdim=True)], 1)
+        groups.append((r, jac, 1.0, True))
+        if corr["m"] is not None:
+            vk, jm, nv = corr["m"]
+            nv = nv.to(torch.float64)
+            pm = torch.exp(ls.to(torch.float64)) * (dense_t[jm].to(torch.float64) @ rot.T) + c
+            um = pm - c
+            r = ((verts[vk] - pm) * nv).sum(1)
+            jac = torch.cat([(nv[:, :, None] * jv[vk]).sum(1), -torch.cross(um, nv, dim=1), -nv,
+                             -(nv * um).sum(1, keepdim=True)], 1)
+            groups.append((r, jac, 1.0, True))
+        if lm_t is not None:
+            ul = torch.exp(ls.to(torch.float64)) * (lm_t.to(torch.float64) @ rot.T)  # (L, 3)
+            r = (ul + c - verts[lm_idx_t]).reshape(-1)
+            zero = torch.zeros_like(ul[:, 0])
+            skew = torch.stack([torch.stack([zero, ul[:, 2], -ul[:, 1]], -1),
+                                torch.stack([-ul[:, 2], zero, ul[:, 0]], -1),
+                                torch.stack([ul[:, 1], -ul[:, 0], zero], -1)], 1)  # d(dw x u)/d dw = -[u]x
+            eye = torch.eye(3, dtype=torch.float64).expand(ul.shape[0], 3, 3)
+            jac = torch.cat([-jv[lm_idx_t], skew, eye, ul[:, :, None]], 2).reshape(-1, n_code + 7)
+            groups.append((r, jac, cfg.landmark_weight, False))
+        idx = torch.nonzero(free).reshape(-1)
+        m = idx.shape[0]
+        h = torch.zeros(m, m, dtype=torch.float64)
+        g = torch.zeros(m, dtype=torch.float64)
+        energy = 0.0
+        for r, jac, weight, robust in groups:
+            if r.numel() == 0:
+                continue
+            jac = jac[:, idx]
+            a = r.abs()
+            if robust:
+                w = torch.clamp(cfg.huber / a.clamp_min(1e-12), max=1.0)
+                energy += weight * float(torch.where(a < cfg.huber, 0.5 * a * a,
+                                                     cfg.huber * (a - 0.5 * cfg.huber)).mean())
+            else:
+                w = torch.ones_like(r)
+                energy += weight * float((0.5 * a * a).mean())
+            w = w * (weight / r.numel())
+            h = h + jac.T @ (w[:, None] * jac)
+            g = g + jac.T @ (w * r)
+        thd = th.to(torch.float64)
+        code_free = (idx < n_code).to(torch.float64)
+        energy += prior_weight * float((thd[:n_code] ** 2).sum())
+        h = h + 2 * prior_weight * torch.diag(code_free)
+        g = g + 2 * prior_weight * thd[idx] * code_free
+        h = h + 1e-9 * (1 + float(h.diagonal().mean())) * torch.eye(m, dtype=torch.float64)
+        delta = torch.zeros(n_code + 7, dtype=torch.float64)
+        delta[idx] = torch.linalg.solve(h, -g)
+        out = thd.clone()
+        out[:n_code] += delta[:n_code]
+        out[n_code + 3:n_code + 6] += delta[n_code + 3:n_code + 6]
+        out[n_code + 6] += delta[n_code + 6]
+        # compose the rotation increment; the scale increment acts about c + t like the rotation
+        base["R"] = (_rotation(delta[n_code:n_code + 3]) @ rot).to(dtype)
+        out[n_code:n_code + 3] = 0.0
+        return out.to(th.dtype), energy
 
     losses: list[float] = []
     reject = cfg.max_reject
@@ -634,13 +704,12 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
     else:
         for it in range(cfg.iterations):
             reject = update(theta)
-            theta, loss = _gauss_newton_step(residuals_of, theta, free_mask(it), cfg.huber,
-                                             prior_at(it, cfg.iterations), n_code)
+            theta, loss = gauss_newton_step(theta, free_mask(it), prior_at(it, cfg.iterations))
             losses.append(loss)
 
     with torch.no_grad():
         zs, w, tr, ls = unpack(theta)
-        rot = _rotation(w).cpu().to(torch.float64).numpy()
+        rot = rotation(w).cpu().to(torch.float64).numpy()
         tr = tr.cpu().to(torch.float64).numpy()
         s_f = float(torch.exp(ls))
         codes = prior.codes(zs)

@@ -115,7 +115,7 @@ class _Target:
         self.faces = faces
         if faces is not None:
             self.projector = MeshProjector(points, faces)
-            be = boundary_edges(faces)
+            be = boundary_edges(faces).T  # (E, 2)
             self._border = {tuple(sorted(map(int, e))) for e in be}
         else:
             self.tree = cKDTree(points)
