@@ -24,7 +24,12 @@ def test_translation_is_recovered_exactly() -> None:
     target = v + np.array([0.0, 0.0, 1.0])
     res = nonrigid_icp(v, f, target, f, stiffness=(10.0, 1.0), max_iters=20, tol=1e-9)
     np.testing.assert_allclose(res.vertices, target, atol=1e-3)
-    assert res.matched.all()
+    from facefactor.geometry import boundary_vertices
+
+    border = np.zeros(len(v), dtype=bool)
+    border[boundary_vertices(f, len(v))] = True
+    # the template's border lands on the scan's border: rejected there (Amberg et al. §3.3)
+    assert res.matched[~border].all() and res.matched[border].mean() < 0.5
 
 
 def test_bump_on_point_cloud_and_hole_unmatched() -> None:
