@@ -41,6 +41,8 @@ from facefactor.apps.neutralize import neutralize
 from facefactor.apps.recognize import ProbeResult, Recognition, gallery_set, probe_set, recognize
 from facefactor.apps.sample import SAMPLE_FACTORS, sample_codes, sample_faces
 from facefactor.apps.transfer import transfer_codes, transfer_expression
+from facefactor.apps.fit import CodePrior, FitConfig, FitResult, align_scan, as_scan, code_prior, fit
+from facefactor.apps.register import RegistrationResult, register_scan
 
 __all__ = [
     "ALL",
@@ -84,4 +86,14 @@ __all__ = [
     "transfer_codes",
     "transfer_expression",
     "with_factor",
+    # fitting raw scans, registration
+    "CodePrior",
+    "FitConfig",
+    "FitResult",
+    "RegistrationResult",
+    "align_scan",
+    "as_scan",
+    "code_prior",
+    "fit",
+    "register_scan",
 ]

@@ -1,31 +1,41 @@
 """Fitting a face model to a raw scan or point cloud (Tewari et al. 2021, supplement §3.4).
 
 The scan may be a mesh of any topology or a point cloud, noisy, with holes, partial, in its own
-pose and units. :func:`fit` runs, for any model that decodes codes to vertices:
+pose and units. :func:`fit` runs, for any model that decodes codes to vertices and has a prior:
 
-1. **Similarity alignment** of the scan to the model's mean face: from 3D landmarks where given
-   (Umeyama's closed form against the mean face's landmark vertices), else from a coarse start
-   (centroids matched, the scale from the spread, the best of the identity rotation and the
-   scan's principal frames under a short ICP).
-2. **ICP** (:func:`facefactor.geometry.icp`, Tukey-weighted, point-to-point) of the scan to the
-   mean face: rigid when landmarks fixed the scale, with the scale otherwise.
-3. **Optimisation** of the codes and of a rotation with Adam (step 0.05, as Tewari et al.; the
-   step is cosine-decayed to ``lr_final`` so the last iterations settle), translation and scale
-   staying those of steps 1-2 (Tewari et al. compute them at the first iteration and keep them
-   fixed). The codes are whitened by the model's prior, ``c = mu + F z`` with ``F F^T`` the
-   prior covariance (the model's Gaussian prior buffers where it has them, else the moments of
-   1024 samples of ``model.sample``), and the loss is
+1. **Similarity alignment** of the scan to the model's mean face (:func:`align_scan`): from 3D
+   landmarks where given (Umeyama's closed form against the mean face's landmark vertices), else
+   from a coarse start (centroids, spread, the scan's own orientation or a principal frame that
+   fits clearly better under a short ICP).
+2. **ICP** (:func:`facefactor.geometry.icp`, Tukey-weighted) to the mean face: rigid when landmarks
+   or ``units`` fix the scale, a similarity otherwise.
+3. **Optimisation** of the codes and of a pose refinement ``q = e^ls R (p' - c) + c + t`` of the
+   scan points ``p'`` about their centroid ``c``. The codes are whitened by the model's prior,
+   ``c = mu + F z`` with ``F F^T`` the prior covariance (the model's Gaussian prior buffers where
+   it has them, else the moments of 1024 samples of ``model.sample``). The energy is
 
-       E(z, w) = mean_i rho(|q_i - pi_M(q_i)|) + mean_{j valid} rho(|(v_j - q_nn(j)) . n_nn(j)|)
-                 + lambda |z|^2
+       E(z, pose) = mean_i rho(n_j(i) . (q_i - v_j(i))) + mean_k rho(n_k . (v_k - q_nn(k)))
+                    + w_L mean_l |q_l - v_l|^2 / 2 + lambda |z|^2
 
-   the two-sided robust distance between the scan points ``q = R(w)(p - c) + c`` (model frame)
-   and the decoded surface ``M``: scan-to-model through each point's closest point on ``M``
-   (triangle and barycentric coordinates refreshed every ``update_every`` iterations),
-   model-to-scan point-to-plane to each vertex's nearest scan point, with ``rho`` the Huber
-   function (``huber`` mm). Correspondences farther than the rejection radius (adaptive: 3 robust
-   standard deviations of the scan-to-model distances, within ``[min_reject, max_reject]`` mm)
-   are dropped, so outliers, holes and the parts a partial scan does not show do not pull.
+   the robust two-sided point-to-plane distance between the scan and the decoded vertices ``v``:
+   each scan point to its nearest vertex along that vertex's normal, each vertex to its nearest
+   scan point (of all the scan's points) along the vertex normal, ``rho`` the Huber function
+   (``huber`` mm); plus the landmarks where given and the prior (annealed from ``prior_anneal``
+   times stronger, coarse to fine). Correspondences farther than the rejection radius (3 robust
+   standard deviations of the scan-to-model distances, within ``[min_reject, max_reject]`` mm) are
+   dropped, so outliers, holes and the parts a partial scan does not show do not pull.
+
+   ``optimizer="gauss-newton"`` (default): iteratively reweighted Gauss-Newton with the
+   correspondences refreshed every step; the decoder's Jacobian from central differences in one
+   batched decode (exact for the linear models), the pose's analytic. ``optimizer="adam"``: the
+   optimiser of Tewari et al. (step 0.05, cosine-decayed to ``lr_final``), which needs hundreds of
+   steps and in our tests stopped far short of the Gauss-Newton optimum (docs/benchmarks.md).
+   The scale is refined only in the first ``scale_iters`` iterations and then fixed (Tewari et
+   al. fix translation and scale after the first iteration); the rotation and, by default, the
+   translation stay free.
+
+Tangential sliding of the surface is invisible to a surface distance, so the per-vertex error to
+a true registration can stay above the surface residual; landmarks reduce it.
 
 Distances inside are in the model's millimetres; the fitted face is returned in the scan's frame
 and units (``FitResult.vertices``), with per-point residuals in mm.

@@ -157,3 +157,8 @@ __all__ += [
     "LaplacianEditor",
     "laplacian_edit",
 ]
+
+# --- non-rigid ICP (Amberg et al. 2007) ---
+from .nonrigid import DEFAULT_STIFFNESS, NonrigidResult, nonrigid_icp, point_normals
+
+__all__ += ["DEFAULT_STIFFNESS", "NonrigidResult", "nonrigid_icp", "point_normals"]

@@ -21,6 +21,7 @@ from .obj import OBJ_FLOAT_FORMAT, read_obj, write_obj
 from .off import read_off
 from .ply import read_ply, write_ply
 from .wrl import read_wrl
+from .scan import POINT_SUFFIXES, SCAN_SUFFIXES, Scan, read_landmarks, read_scan
 
 __all__ = [
     "DEFAULT_MAX_BYTES",
@@ -39,4 +40,10 @@ __all__ = [
     "write_mesh",
     "write_obj",
     "write_ply",
+    # raw scans (meshes of any topology, point clouds) and 3D landmarks
+    "POINT_SUFFIXES",
+    "SCAN_SUFFIXES",
+    "Scan",
+    "read_landmarks",
+    "read_scan",
 ]
