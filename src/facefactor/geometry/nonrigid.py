@@ -36,7 +36,7 @@ import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from .deformation import vertex_normals
-from .sampling import MeshProjector, _check_faces, _check_points
+from .sampling import MeshProjector
 from .topology import boundary_edges, edges
 
 __all__ = ["NonrigidResult", "nonrigid_icp", "point_normals", "DEFAULT_STIFFNESS"]
@@ -66,6 +66,26 @@ class NonrigidResult:
     transforms: np.ndarray
     iterations: int
     stages: int
+
+
+def _check_points(x: Any, name: str) -> np.ndarray:
+    p = np.asarray(x.detach().cpu().numpy() if hasattr(x, "detach") else x, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] == 0:
+        raise ValueError(f"{name}: expected points of shape (P, 3) with P >= 1, got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{name}: contains NaN or inf")
+    return p
+
+
+def _check_faces(faces: Any, n: int, name: str = "faces") -> np.ndarray:
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"{name}: expected triangles of shape (F, 3), got {f.shape}")
+    if f.dtype == bool or not np.issubdtype(f.dtype, np.integer):
+        raise TypeError(f"{name}: expected integer indices, got dtype {f.dtype}")
+    if f.size and (f.min() < 0 or f.max() >= n):
+        raise ValueError(f"{name}: vertex indices must lie in [0, {n}), found [{f.min()}, {f.max()}]")
+    return f.astype(np.int64)
 
 
 def point_normals(points: Any, k: int = 12) -> np.ndarray:
