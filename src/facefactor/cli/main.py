@@ -25,6 +25,7 @@ _COMMAND_MODULES = (
     "facefactor.cli.eval",
     "facefactor.cli.decode",
     "facefactor.cli.apps",
+    "facefactor.cli.fit",
     "facefactor.cli.demo",
     "facefactor.cli.report",
     "facefactor.cli.serve",
