@@ -166,6 +166,7 @@ __all__ += [
 from .sdf import SIGN_METHODS, SDFSamples, close_holes, sample_sdf, signed_distance, uniform_ball
 
 __all__ += ["SIGN_METHODS", "SDFSamples", "close_holes", "sample_sdf", "signed_distance", "uniform_ball"]
+
 # --- non-rigid ICP (Amberg et al. 2007) ---
 from .nonrigid import DEFAULT_STIFFNESS, NonrigidResult, nonrigid_icp, point_normals
 
