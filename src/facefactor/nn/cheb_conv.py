@@ -23,6 +23,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from facefactor.nn._checks import batched_features
 from facefactor.nn.pool import FixedSparseMatrix
 
 __all__ = ["ChebConv", "chebyshev_basis"]
@@ -121,11 +122,7 @@ class ChebConv(nn.Module):
                 f"bias={self.bias is not None}")
 
     def forward(self, x: Tensor) -> Tensor:
-        if x.ndim == 2:
-            return self.forward(x.unsqueeze(0)).squeeze(0)
-        if x.ndim != 3 or x.shape[1] != self.num_vertices or x.shape[2] != self.in_channels:
-            raise ValueError(f"expected features of shape (B, {self.num_vertices}, {self.in_channels}), "
-                             f"got {tuple(x.shape)}")
+        x, unbatched = batched_features(x, self.num_vertices, self.in_channels)
         b, v, c = x.shape
         flat = x.transpose(0, 1).reshape(v, b * c)  # (V, B*C_in): free when x is vertex-major
         terms = chebyshev_basis(self.laplacian, flat, self.K)
@@ -133,4 +130,5 @@ class ChebConv(nn.Module):
         out = stacked.reshape(v * b, self.K * c) @ self.weight.reshape(self.K * c, self.out_channels)
         if self.bias is not None:
             out = out + self.bias
-        return out.view(v, b, self.out_channels).transpose(0, 1)  # (B, V, C_out), vertex-major
+        out = out.view(v, b, self.out_channels).transpose(0, 1)  # (B, V, C_out), vertex-major
+        return out[0] if unbatched else out

@@ -20,6 +20,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from facefactor.nn._checks import batched_features
+
 __all__ = ["SpiralConv"]
 
 
@@ -98,12 +100,9 @@ class SpiralConv(nn.Module):
                 f"num_vertices={self.num_vertices}, bias={self.linear.bias is not None}")
 
     def forward(self, x: Tensor) -> Tensor:
-        if x.ndim == 2:
-            return self.forward(x.unsqueeze(0)).squeeze(0)
-        if x.ndim != 3 or x.shape[1] != self.num_vertices or x.shape[2] != self.in_channels:
-            raise ValueError(f"expected features of shape (B, {self.num_vertices}, {self.in_channels}), "
-                             f"got {tuple(x.shape)}")
+        x, unbatched = batched_features(x, self.num_vertices, self.in_channels)
         b, v, c = x.shape
         padded = torch.cat([x, x.new_zeros(b, 1, c)], dim=1)  # (B, V + 1, C_in): row V is padding
         gathered = padded[:, self.indices.reshape(-1)]  # (B, V * S, C_in)
-        return self.linear(gathered.reshape(b, v, self.length * c))
+        out = self.linear(gathered.reshape(b, v, self.length * c))
+        return out[0] if unbatched else out
