@@ -109,7 +109,7 @@ VARIANTS = {
 
 def train_variant(name: str, data: dict[str, Any], work: Path, profile: str, extra: list[str]) -> tuple[Path, float]:
     """Train (or reuse: same profile and overrides) one variant; returns its run and training seconds."""
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     swap = data["swap_affine"] if name == "parts-affine-swaps" else data["swap_laplacian"]
     overrides = VARIANTS[name] + [f"data.swap_sdf={swap}"] + extra
@@ -216,7 +216,7 @@ def eval_variant(run: Path, data: dict[str, Any], faces: np.ndarray, scorer: Fac
 
 def eval_linear(data: dict[str, Any], work: Path, faces: np.ndarray, scorer: FaceScorer) -> tuple[list[dict[str, float]], float]:
     from facefactor.models import load_model
-    from facefactor.train.run import train_run
+    from facefactor.workflow import train_run
 
     run = work / "run-linear"
     if not (run / "model.json").is_file():

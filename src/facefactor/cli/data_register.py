@@ -32,19 +32,12 @@ def _scan_files(root: Path) -> list[Path]:
 
 def _run(args: argparse.Namespace) -> int:
     from facefactor.apps.register import register_scan
-    from facefactor.cli.fit import load_scan_inputs
-    from facefactor.data import Store, StoreWriter
+    from facefactor.cli.fit import load_scan_inputs, open_template
+    from facefactor.data import StoreWriter
 
     if not args.scandir.is_dir():
         raise NotADirectoryError(f"expected a folder of scans, got {args.scandir}")
-    store = Store.open(args.template)
-    model = None
-    if args.model is not None:
-        from facefactor.apps.inputs import check_topology
-        from facefactor.models import load_model
-
-        model = load_model(args.model)
-        check_topology(model, store.num_vertices, store.faces, str(args.template))
+    store, model = open_template(args.template, args.model)
     files = _scan_files(args.scandir)
     template = store.mean_face()
     with StoreWriter(args.out, name=f"registered-{args.scandir.name}", faces=store.faces,

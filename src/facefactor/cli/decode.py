@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from facefactor.io.mesh import write_mesh
+    from facefactor.io import write_mesh
     from facefactor.models import load_model
     from facefactor.models.parts_sdf_train import load_codes
 

@@ -110,19 +110,11 @@ def _run_fit(args: argparse.Namespace) -> int:
 def _run_register(args: argparse.Namespace) -> int:
     from facefactor._atomic import atomic_path
     from facefactor.apps.register import register_scan
-    from facefactor.data import Store
     from facefactor.io import write_mesh
 
     if args.out.exists() and not args.overwrite:
         raise FileExistsError(f"{args.out} already exists (pass --overwrite to replace it)")
-    store = Store.open(args.template)
-    model = None
-    if args.model is not None:
-        from facefactor.apps.inputs import check_topology
-        from facefactor.models import load_model
-
-        model = load_model(args.model)
-        check_topology(model, store.num_vertices, store.faces, str(args.template))
+    store, model = open_template(args.template, args.model)
     indices = store.landmarks
     sc, lm = load_scan_inputs(args.scan, args.landmarks, indices)
     res = register_scan(sc, store.mean_face(), store.faces, model=model, landmarks=lm,
@@ -174,3 +166,19 @@ def register(subparsers: Any) -> None:
                    help="reject correspondences farther than this (default 10 mm)")
     r.add_argument("--overwrite", action="store_true")
     r.set_defaults(func=_run_register)
+
+
+def open_template(template: Path, model_dir: Path | None) -> tuple[Any, Any]:
+    """The template store of a registration and, when given, the model that initialises it
+    (checked to be in the template's topology)."""
+    from facefactor.data import Store
+
+    store = Store.open(template)
+    model = None
+    if model_dir is not None:
+        from facefactor.apps.inputs import check_topology
+        from facefactor.models import load_model
+
+        model = load_model(model_dir)
+        check_topology(model, store.num_vertices, store.faces, str(template))
+    return store, model

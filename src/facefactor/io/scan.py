@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .mesh import MeshFormatError, read_mesh
+from .dispatch import read_mesh
+from .mesh import MeshFormatError
 
 __all__ = ["Scan", "read_scan", "read_landmarks", "SCAN_SUFFIXES", "POINT_SUFFIXES"]
 
