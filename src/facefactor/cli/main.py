@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+import warnings
 
 import facefactor
 
@@ -37,7 +39,8 @@ class _Parser(argparse.ArgumentParser):
     """ArgumentParser whose usage errors are one line and exit code 2."""
 
     def error(self, message: str) -> None:  # noqa: D401 - argparse API
-        self.exit(2, f"facefactor: error: {self.prog}: {message}\n")
+        # ``self.prog`` already starts with "facefactor" (e.g. "facefactor train"): one prefix.
+        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -63,15 +66,29 @@ def _message(err: BaseException) -> str:
     return " ".join(text.split("\n"))
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
+    """``warnings.showwarning`` for the CLI: "facefactor: warning: ..." on one line, no source."""
+    text = " ".join(str(message).split())
+    print(f"facefactor: warning: {text}", file=sys.stderr if file is None else file)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI on ``argv`` and return the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if not args.debug:
+        warnings.showwarning = _one_line_warning
     if getattr(args, "func", None) is None:
         parser.print_help(sys.stderr)
         return 2
     try:
         code = args.func(args)
+    except BrokenPipeError:
+        # The reader went away (``facefactor data info --json | head``): not an error of ours.
+        # Point stdout at devnull so the interpreter's final flush does not fail again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         print("facefactor: interrupted", file=sys.stderr)
         return 130

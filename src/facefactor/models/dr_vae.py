@@ -397,6 +397,38 @@ def feature_normalization(blocks: Sequence[np.ndarray], kind: str = "minmax", bo
 
 # -- the model ---------------------------------------------------------------------------------
 @register_model("dr-vae")
+def _prior_supported_affine_fit(z: Tensor, target: Tensor, prior_mean: Tensor, prior_factor: Tensor,
+                                ridge: float = 1e-6, min_spread: float = 0.1) -> Tensor:
+    """Affine least squares ``target ~ z @ W + b`` restricted to well-sampled code directions.
+
+    Args:
+        z: (n, L) float64 training codes; target: (n, K) float64.
+        prior_mean: (L,), prior_factor: (L, L): the prior ``sample`` draws from
+            (``mean + e @ factor.T``, e ~ N(0, I)).
+        ridge: Tikhonov weight relative to the mean diagonal of the normal matrix.
+        min_spread: directions whose training variance is below ``min_spread`` times the prior's
+            (in the prior's whitened frame) get no weight.
+
+    Returns:
+        (L + 1, K) float64: ``W`` then the constant row ``b``.
+    """
+    n, lat = z.shape
+    p_val, p_vec = torch.linalg.eigh(prior_factor @ prior_factor.T)
+    p_val = p_val.clamp_min(max(float(p_val.max()), 1.0) * 1e-12)
+    whiten = p_vec / p_val.sqrt()  # (L, L): u = (z - mean) @ whiten is N(0, I) under the prior
+    u = (z - prior_mean) @ whiten
+    spread = torch.cov(u.T).reshape(lat, lat) if n > 1 else torch.zeros(lat, lat, dtype=z.dtype)
+    s_val, s_vec = torch.linalg.eigh(spread)
+    proj = whiten @ s_vec[:, s_val >= min_spread]  # (L, k): t = (z - mean) @ proj, the data's directions
+    a = torch.cat([(z - prior_mean) @ proj, torch.ones(n, 1, dtype=z.dtype)], 1)
+    gram = a.T @ a
+    reg = ridge * float(gram.diagonal().mean()) * torch.eye(a.shape[1], dtype=a.dtype)
+    reg[-1, -1] = 0.0  # the constant is not shrunk
+    beta = torch.linalg.solve(gram + reg, a.T @ target)  # (k + 1, K)
+    w = proj @ beta[:-1]  # (L, K)
+    return torch.cat([w, (beta[-1] - prior_mean @ w)[None]], 0)
+
+
 class DRVAE(FaceModel):
     """The DR-VAE decomposition and fusion model; see the module docstring.
 
@@ -665,23 +697,33 @@ class DRVAE(FaceModel):
         return rows, torch.cat(mus_id), torch.cat(mus_exp)
 
     def fit_centroids(self, data: "TrainingData", rows: np.ndarray, zi: Tensor, ze: Tensor,
-                      ridge: float = 1e-6) -> None:
+                      ridge: float = 1e-6, min_spread: float = 0.1) -> None:
         """Fit the affine centroid maps by least squares on training codes (``centroid="regress"``).
+
+        The DR features fix a face up to a translation (§3.1), so the centroid comes from the codes.
+        A plain least-squares fit puts weights of metres per unit on code directions in which the
+        posterior means hardly move (dimensions the KL term has switched off): a prior sample,
+        of unit spread there, then lands a metre away. The fit therefore uses only the directions
+        in which the training codes spread at least ``min_spread`` (as a variance) of what the
+        prior's samples do; the others get zero weight (:func:`_prior_supported_affine_fit`).
 
         Args:
             data: the prepared training data (its real samples' centroids).
             rows, zi, ze: as :meth:`training_codes` returns them.
             ridge: Tikhonov weight relative to the mean diagonal of the normal matrix.
+            min_spread: the smallest ratio of training-code variance to prior variance, along a
+                direction, that the fit may use.
         """
         targets = {k: torch.from_numpy(v[rows]) for k, v in data.centroids.items()}
-        for buf, z, key in ((self.centroid_full, torch.cat([zi, ze], 1), "full"),
-                            (self.centroid_id, zi, "id"), (self.centroid_exp, ze, "exp")):
-            a = torch.cat([z, torch.ones(len(z), 1, dtype=z.dtype)], 1)
-            gram = a.T @ a
-            lam = ridge * float(gram.diagonal().mean())
-            reg = lam * torch.eye(a.shape[1], dtype=a.dtype)
-            reg[-1, -1] = 0.0  # the constant is not shrunk
-            buf.copy_(torch.linalg.solve(gram + reg, a.T @ targets[key]).to(buf.device))
+        prior_id = (self.id_prior_mean.double().cpu(), self.id_prior_factor.double().cpu())
+        prior_exp = (self.exp_prior_mean.double().cpu(), self.exp_prior_factor.double().cpu())
+        prior_full = (torch.cat([prior_id[0], prior_exp[0]]), torch.block_diag(prior_id[1], prior_exp[1]))
+        for buf, z, key, prior in ((self.centroid_full, torch.cat([zi, ze], 1), "full", prior_full),
+                                   (self.centroid_id, zi, "id", prior_id),
+                                   (self.centroid_exp, ze, "exp", prior_exp)):
+            weights = _prior_supported_affine_fit(z.double(), targets[key].double(), *prior,
+                                                  ridge=ridge, min_spread=min_spread)
+            buf.copy_(weights.to(buf.device, buf.dtype))
 
     def fit_prior(self, zi: Tensor, ze: Tensor) -> None:
         """Make ``sample`` draw from full-covariance Gaussians fitted to training codes (n, L)."""
@@ -732,10 +774,10 @@ class DRVAE(FaceModel):
         regress = config.representation == "dr" and config.centroid == "regress"
         if regress or config.prior == "fitted":
             rows, zi, ze = model.training_codes(data, seed=config.seed)
+            if config.prior == "fitted":  # first: the centroid fit reads the prior
+                model.fit_prior(zi, ze)
             if regress:
                 model.fit_centroids(data, rows, zi, ze)
-            if config.prior == "fitted":
-                model.fit_prior(zi, ze)
         doc = {"prepare_s": round(prep_s, 3), "phase_wall_s": {k: round(v, 3) for k, v in timings.items()},
                **data.summary()}
         with atomic_path(run_dir / "dr_vae_data.json") as tmp:
