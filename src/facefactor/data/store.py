@@ -13,54 +13,45 @@ A store is a directory::
     regions.npy       (V,) int16 indices into meta["region_names"] (optional)
     splits.json       {name: {"train": [...], "test": [...], "val": [...]?}} sample indices
 
-:class:`StoreWriter` builds a store in a temporary sibling directory (``facefactor._atomic.atomic_dir``)
-and renames it into place only when it closes without error, streaming vertex rows to disk so it
-never holds more than one added batch in memory. :class:`Store` opens one, checks it thoroughly and
-gives the memory-mapped arrays, the samples table, index look-ups, the mean face (in bounded chunks),
-splits and a torch Dataset view.
+:class:`Store` opens one, checks it thoroughly and gives the memory-mapped arrays, the samples
+table, index look-ups, the mean face (in bounded chunks), splits and a torch Dataset view.
+:class:`~facefactor.data.store_writer.StoreWriter` builds one (``store_writer.py``);
+:func:`~facefactor.data.store_export.export_store` writes one out as mesh files (``store_export.py``).
 """
 
 from __future__ import annotations
 
-import contextlib
 import csv
-import datetime as _dt
-import io as _io
-import json
-import math
 import os
-import re
-import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-import facefactor
-from facefactor._atomic import PARTIAL_MARKER, atomic_dir
+from facefactor._atomic import PARTIAL_MARKER
+from facefactor._jsonfile import read_json
+from facefactor.data._checks import index_array, check_split_parts, first_appearance
 
 __all__ = [
     "FORMAT_VERSION",
     "SampleTable",
+    "SPLIT_PARTS",
     "Split",
     "Store",
-    "StoreWriter",
     "open_store",
-    "export_store",
-    "EXPORT_LAYOUTS",
 ]
 
 #: Version of the on-disk layout written by :class:`StoreWriter` and accepted by :meth:`Store.open`.
 FORMAT_VERSION = 1
 
 SAMPLE_COLUMNS = ("index", "identity", "expression", "intensity", "is_neutral", "source")
-EXPORT_LAYOUTS = ("flat", "facewarehouse", "coma")
+
+#: Which samples of a split :meth:`Store.resolve` gives; "all" ignores the split (every sample).
+SPLIT_PARTS = ("train", "test", "val", "all")
 
 # Bytes of vertex data read at a time by the chunked reductions (mean face, bounding box).
 _CHUNK_BYTES = 32 * 1024 * 1024
-# Total size of the .npy header StoreWriter reserves (magic + version + length + dict), a multiple of 64.
-_NPY_HEADER_BYTES = 256
 
 
 # ----------------------------------------------------------------------------------------------
@@ -119,36 +110,6 @@ class Split:
         if self.val is not None:
             out["val"] = self.val
         return out
-
-
-def _as_index_array(values: Any, what: str) -> np.ndarray:
-    """(K,) int64 array of sample or vertex indices; raises TypeError for non-integers."""
-    arr = np.asarray(values if values is not None else [])
-    if arr.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    if arr.ndim != 1:
-        raise ValueError(f"{what}: expected a 1-D list of indices, got shape {arr.shape}")
-    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer):
-        raise TypeError(f"{what}: expected integer indices, got dtype {arr.dtype}")
-    return arr.astype(np.int64)
-
-
-def _check_split_parts(name: str, parts: Mapping[str, np.ndarray], num_samples: int | None,
-                       where: str) -> None:
-    for part, idx in parts.items():
-        if idx.size and num_samples is not None and (idx.min() < 0 or idx.max() >= num_samples):
-            bad = idx[(idx < 0) | (idx >= num_samples)][0]
-            raise ValueError(f"{where}: split {name!r} {part} index {bad} is out of range for "
-                             f"{num_samples} samples")
-        if np.unique(idx).size != idx.size:
-            raise ValueError(f"{where}: split {name!r} {part} lists a sample more than once")
-    keys = list(parts)
-    for i, a in enumerate(keys):
-        for b in keys[i + 1:]:
-            common = np.intersect1d(parts[a], parts[b])
-            if common.size:
-                raise ValueError(f"{where}: split {name!r} has {common.size} samples in both {a} and "
-                                 f"{b} (first: {int(common[0])})")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -227,11 +188,7 @@ class Store:
         if not meta_path.exists():
             raise ValueError(f"{path} is not a dataset store: it has no meta.json (an unfinished or "
                              "damaged write?)")
-        try:
-            meta = json.loads(meta_path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise ValueError(f"{meta_path}: not valid JSON ({err}); the store is damaged or was not "
-                             "written completely") from None
+        meta = read_json(meta_path, "; the store is damaged or was not written completely")
         if not isinstance(meta, dict):
             raise ValueError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
         version = meta.get("format_version")
@@ -390,7 +347,7 @@ class Store:
         return np.array(out, dtype=np.int64)
 
     def _check_indices(self, indices: Any, what: str = "indices") -> np.ndarray:
-        idx = _as_index_array(indices, what)
+        idx = index_array(indices, what)
         if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
             bad = idx[(idx < -len(self)) | (idx >= len(self))][0]
             raise ValueError(f"{what}: sample index {bad} is out of range for {len(self)} samples")
@@ -448,6 +405,11 @@ class Store:
         self._check_label(name)
         return list(self.meta["labels"][name])
 
+    def label_aliases(self, name: str) -> dict[str, list[str]]:
+        """Named groups of the columns of label ``name`` (``meta["label_aliases"]``; {} without)."""
+        self._check_label(name)
+        return {str(k): [str(c) for c in v] for k, v in self.meta.get("label_aliases", {}).get(name, {}).items()}
+
     def _check_label(self, name: str) -> None:
         if name not in self.meta.get("labels", {}):
             raise ValueError(f"store {self.path} has no label {name!r} (it has: {self.label_names})")
@@ -493,6 +455,40 @@ class Store:
         if name not in self._splits:
             raise ValueError(f"store {self.path} has no split {name!r} (it has: {self.splits})")
         return self._splits[name]
+
+    def default_split(self) -> str | None:
+        """The split used where none is named: "default" if the store has it, else its first split
+        (None for a store without splits)."""
+        if "default" in self._splits:
+            return "default"
+        return next(iter(self._splits), None)
+
+    def resolve(self, split: str | None = None, part: str = "train") -> tuple[str | None, np.ndarray]:
+        """The samples of ``part`` of a split: the one rule training, evaluation and the
+        applications use to turn a (split, part) pair into sample indices.
+
+        Args:
+            split: a split name; None: :meth:`default_split`.
+            part: "train", "test", "val" or "all" (every sample of the store; the split is ignored).
+
+        Returns:
+            ``(the split name used, or None for part "all"; (n,) int64 sample indices)``.
+
+        Raises:
+            ValueError: unknown part, no such split, a store without splits, an empty part.
+        """
+        if part not in SPLIT_PARTS:
+            raise ValueError(f"unknown split part {part!r}; expected one of {', '.join(SPLIT_PARTS)}")
+        if part == "all":
+            return None, np.arange(len(self), dtype=np.int64)
+        if split is None:
+            split = self.default_split()
+            if split is None:
+                raise ValueError(f"store {self.path} has no splits; give --part all to use every sample")
+        idx = getattr(self.split(split), part)
+        if idx is None or len(idx) == 0:
+            raise ValueError(f"split {split!r} of store {self.path} has no {part} samples")
+        return split, np.asarray(idx, dtype=np.int64)
 
     # -- torch ----------------------------------------------------------------------------------
 
@@ -566,12 +562,8 @@ def _read_samples(path: Path, n: int) -> SampleTable:
     return table
 
 
-def _first_appearance(values: Iterable[str]) -> list[str]:
-    return list(dict.fromkeys(values))
-
-
 def _check_vocab(meta_path: Path, key: str, vocab: list[Any], column: np.ndarray) -> None:
-    order = _first_appearance(column.tolist())
+    order = first_appearance(column.tolist())
     if list(vocab) != order:
         raise ValueError(f"{meta_path}: {key} {vocab[:5]}... disagree with samples.csv, whose first-appearance "
                          f"order is {order[:5]}...")
@@ -580,10 +572,7 @@ def _check_vocab(meta_path: Path, key: str, vocab: list[Any], column: np.ndarray
 def _read_splits(path: Path, n: int) -> dict[str, Split]:
     if not path.exists():
         return {}
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from None
+    doc = read_json(path)
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: expected an object {{name: {{train, test, val?}}}}")
     splits = {}
@@ -593,8 +582,8 @@ def _read_splits(path: Path, n: int) -> dict[str, Split]:
         extra = set(parts) - {"train", "test", "val"}
         if extra:
             raise ValueError(f"{path}: split {name!r} has unknown parts {sorted(extra)}")
-        arrays = {k: _as_index_array(parts[k], f"{path}: split {name!r} {k}") for k in parts}
-        _check_split_parts(name, arrays, n, str(path))
+        arrays = {k: index_array(parts[k], f"{path}: split {name!r} {k}") for k in parts}
+        check_split_parts(name, arrays, n, str(path))
         for a in arrays.values():
             a.setflags(write=False)
         splits[name] = Split(name, arrays["train"], arrays["test"], arrays.get("val"))
@@ -669,515 +658,3 @@ def __getattr__(name: str) -> Any:
     if name == "StoreDataset":
         return _dataset_class()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-# ----------------------------------------------------------------------------------------------
-# Writing
-# ----------------------------------------------------------------------------------------------
-
-
-def _npy_header(shape: tuple[int, ...], dtype: np.dtype) -> bytes:
-    """A .npy version 1.0 header of exactly _NPY_HEADER_BYTES bytes for a C-ordered array."""
-    body = "{'descr': %r, 'fortran_order': False, 'shape': %r, }" % (
-        np.lib.format.dtype_to_descr(np.dtype(dtype)), tuple(int(s) for s in shape))
-    size = _NPY_HEADER_BYTES - 10
-    if len(body) + 1 > size:  # pragma: no cover - only for absurd shapes
-        raise ValueError(f"array shape {shape} is too large for the store header")
-    return b"\x93NUMPY\x01\x00" + struct.pack("<H", size) + (body.ljust(size - 1) + "\n").encode("latin1")
-
-
-class _RowFile:
-    """Append rows of fixed shape to a .npy file on disk; the header is written at close."""
-
-    def __init__(self, path: Path, row_shape: tuple[int, ...], dtype: Any) -> None:
-        self.path = path
-        self.row_shape = tuple(row_shape)
-        self.dtype = np.dtype(dtype)
-        self.rows = 0
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(path, "wb")
-        self._fh.write(_npy_header((0,) + self.row_shape, self.dtype))
-
-    def append(self, block: np.ndarray) -> None:
-        block = np.ascontiguousarray(block, dtype=self.dtype)
-        self._fh.write(block.tobytes())
-        self.rows += block.shape[0]
-
-    def close(self) -> None:
-        if self._fh.closed:
-            return
-        self._fh.seek(0)
-        self._fh.write(_npy_header((self.rows,) + self.row_shape, self.dtype))
-        self._fh.close()
-
-    def discard(self) -> None:
-        self._fh.close()
-
-
-def _broadcast(value: Any, b: int, what: str) -> list[Any]:
-    """One value per batch row: a scalar (or str) is repeated, a sequence must have b entries."""
-    if isinstance(value, (str, bytes)) or np.ndim(value) == 0:
-        return [value] * b
-    values = list(value)
-    if len(values) != b:
-        raise ValueError(f"{what}: expected one value per mesh ({b}), got {len(values)}")
-    return values
-
-
-class StoreWriter:
-    """Build a dataset store at ``path`` atomically, one mesh (or batch of meshes) at a time.
-
-    Use as a context manager::
-
-        with StoreWriter(out, name="fw", faces=faces, num_vertices=V) as w:
-            w.add(verts, identity="Tester_1", expression="shape_0", is_neutral=True, source="...")
-            w.add_split("default", train=[...], test=[...])
-            w.meta["provenance"]["importer"] = "facewarehouse"
-
-    Everything is built in a temporary sibling directory holding a ``.facefactor-partial`` marker,
-    then renamed onto ``path`` when the block exits without an exception; on an exception the
-    temporary directory is removed and ``path`` is untouched. Vertex rows are streamed straight to
-    ``vertices.npy`` as they are added, so memory use does not grow with the number of samples.
-
-    Args:
-        path: the store directory to create.
-        name: the dataset's name (meta.json).
-        faces: (F, 3) integer triangles shared by all samples.
-        num_vertices: V, the vertex count of every sample.
-        num_samples: the number of samples that will be added, checked at close; None to accept
-            any number (the store grows as samples come).
-        overwrite: replace an existing store at ``path`` (a path that is not a store is never replaced).
-        labels: ``{name: [column names]}`` of per-sample numeric labels every :meth:`add` must give.
-
-    Raises:
-        FileExistsError: ``path`` exists and not ``overwrite``.
-        ValueError: bad faces; ``path`` exists but is not a dataset store.
-    """
-
-    def __init__(self, path: str | os.PathLike, *, name: str, faces: np.ndarray, num_vertices: int,
-                 num_samples: int | None = None, overwrite: bool = False,
-                 labels: Mapping[str, Sequence[str]] | None = None) -> None:
-        self.path = Path(path)
-        if not isinstance(num_vertices, (int, np.integer)) or num_vertices <= 0:
-            raise ValueError(f"num_vertices must be a positive integer, got {num_vertices!r}")
-        self.num_vertices = int(num_vertices)
-        faces = np.asarray(faces)
-        if faces.ndim != 2 or faces.shape[1] != 3:
-            raise ValueError(f"expected faces of shape (F, 3), got {faces.shape}")
-        if faces.dtype == bool or not np.issubdtype(faces.dtype, np.integer):
-            raise TypeError(f"expected integer faces, got dtype {faces.dtype}")
-        if faces.size and (faces.min() < 0 or faces.max() >= self.num_vertices):
-            raise ValueError(f"face vertex indices must lie in [0, {self.num_vertices}), found "
-                             f"[{faces.min()}, {faces.max()}]")
-        self.faces = faces.astype(np.int64)
-        if num_samples is not None and (not isinstance(num_samples, (int, np.integer)) or num_samples < 0):
-            raise ValueError(f"num_samples must be a non-negative integer or None, got {num_samples!r}")
-        self.num_samples = None if num_samples is None else int(num_samples)
-        self.name = str(name)
-        if self.path.exists() and overwrite:
-            _check_replaceable(self.path)
-        self.meta: dict[str, Any] = {"provenance": {}}
-        self._identity: list[str] = []
-        self._expression: list[str] = []
-        self._intensity: list[float] = []
-        self._neutral: list[bool] = []
-        self._source: list[str] = []
-        self._splits: dict[str, dict[str, list[int]]] = {}
-        self._landmarks: np.ndarray | None = None
-        self._landmark_names: list[str] | None = None
-        self._regions: np.ndarray | None = None
-        self._region_names: list[str] | None = None
-        self._stack = contextlib.ExitStack()
-        self._tmp = self._stack.enter_context(atomic_dir(self.path, overwrite=overwrite))
-        self._closed = False
-        try:
-            self._vertices = _RowFile(self._tmp / "vertices.npy", (self.num_vertices, 3), np.float32)
-            self._labels: dict[str, tuple[list[str], _RowFile]] = {}
-            for label, columns in (labels or {}).items():
-                self.declare_label(label, columns)
-        except BaseException as err:
-            self._abort(err)
-            raise
-
-    # -- context manager ------------------------------------------------------------------------
-
-    def __enter__(self) -> "StoreWriter":
-        return self
-
-    def __exit__(self, exc_type: Any, exc: BaseException | None, tb: Any) -> None:
-        if exc is None:
-            self.close()
-        else:
-            self._abort(exc)
-
-    def __len__(self) -> int:
-        return len(self._identity)
-
-    @property
-    def tmp_path(self) -> Path:
-        """The temporary directory being written (renamed onto ``path`` at close)."""
-        return self._tmp
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise ValueError(f"StoreWriter for {self.path} is closed")
-
-    # -- content --------------------------------------------------------------------------------
-
-    def declare_label(self, name: str, columns: Sequence[str]) -> None:
-        """Declare a per-sample label array ``name`` with K named columns (before any :meth:`add`)."""
-        self._check_open()
-        if len(self):
-            raise ValueError(f"declare label {name!r} before adding samples")
-        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_.-]+", name) or name.startswith("."):
-            raise ValueError(f"label name {name!r} must be letters, digits, '_', '-' or '.'")
-        if name in self._labels:
-            raise ValueError(f"label {name!r} is declared twice")
-        cols = [str(c) for c in columns]
-        if not cols:
-            raise ValueError(f"label {name!r} needs at least one column")
-        self._labels[name] = (cols, _RowFile(self._tmp / "labels" / f"{name}.npy", (len(cols),), np.float32))
-
-    def add(self, vertices: np.ndarray, identity: str | Sequence[str], expression: str | Sequence[str], *,
-            intensity: float | Sequence[float] | None = None, is_neutral: bool | Sequence[bool] = False,
-            source: str | Sequence[str] = "", labels: Mapping[str, np.ndarray] | None = None) -> None:
-        """Append one mesh (V, 3) or a batch (B, V, 3) of meshes, in mm.
-
-        Args:
-            vertices: (V, 3) or (B, V, 3) float vertex positions in mm (stored as float32).
-            identity: identity name, or one per mesh.
-            expression: expression label, or one per mesh.
-            intensity: expression intensity (one or per mesh); default 0 for neutral meshes, 1 otherwise.
-            is_neutral: whether the mesh is its identity's neutral face (one or per mesh).
-            source: free text, usually the file the mesh came from (one or per mesh).
-            labels: ``{name: (K,) or (B, K) values}`` for every declared label.
-
-        Raises:
-            ValueError: wrong shapes, non-finite coordinates, empty names, missing labels.
-        """
-        self._check_open()
-        v = np.asarray(vertices)
-        if v.ndim == 2:
-            v = v[None]
-        if v.ndim != 3 or v.shape[1:] != (self.num_vertices, 3):
-            raise ValueError(f"expected vertices of shape (V, 3) or (B, V, 3) with V={self.num_vertices}, "
-                             f"got {np.shape(vertices)} (sample {len(self)}"
-                             + (f", {source!r})" if isinstance(source, str) and source else ")"))
-        if not np.issubdtype(v.dtype, np.number) or v.dtype == bool:
-            raise TypeError(f"expected float vertices, got dtype {v.dtype}")
-        b = v.shape[0]
-        ids = [str(x) for x in _broadcast(identity, b, "identity")]
-        exprs = [str(x) for x in _broadcast(expression, b, "expression")]
-        neutral = [bool(x) for x in _broadcast(is_neutral, b, "is_neutral")]
-        sources = [str(x) for x in _broadcast(source, b, "source")]
-        if intensity is None:
-            values = [0.0 if n else 1.0 for n in neutral]
-        else:
-            values = [float(x) for x in _broadcast(intensity, b, "intensity")]
-        v32 = v.astype(np.float32)
-        for j in range(b):
-            where = f"sample {len(self) + j}" + (f" ({sources[j]})" if sources[j] else "")
-            if not ids[j]:
-                raise ValueError(f"empty identity name for {where}")
-            if not exprs[j]:
-                raise ValueError(f"empty expression label for {where}")
-            if not math.isfinite(values[j]):
-                raise ValueError(f"intensity {values[j]} is not finite for {where}")
-            if not np.isfinite(v32[j]).all():
-                raise ValueError(f"non-finite vertex coordinates (NaN, inf or beyond float32) in {where}")
-        label_rows = {}
-        given = dict(labels or {})
-        unknown = set(given) - set(self._labels)
-        if unknown:
-            raise ValueError(f"label(s) {sorted(unknown)} were not declared (declared: {sorted(self._labels)})")
-        for name, (cols, _) in self._labels.items():
-            if name not in given:
-                raise ValueError(f"label {name!r} is missing for sample {len(self)}")
-            arr = np.asarray(given[name], dtype=np.float64)
-            if arr.ndim == 1:
-                arr = arr[None]
-            if arr.shape != (b, len(cols)):
-                raise ValueError(f"label {name!r}: expected shape ({len(cols)},) or ({b}, {len(cols)}), "
-                                 f"got {np.shape(given[name])} (sample {len(self)})")
-            if not np.isfinite(arr).all():
-                raise ValueError(f"label {name!r}: non-finite values for sample {len(self)}")
-            label_rows[name] = arr
-        if self.num_samples is not None and len(self) + b > self.num_samples:
-            raise ValueError(f"more samples than the declared num_samples={self.num_samples}")
-        self._vertices.append(v32)
-        for name, arr in label_rows.items():
-            self._labels[name][1].append(arr)
-        self._identity += ids
-        self._expression += exprs
-        self._intensity += values
-        self._neutral += neutral
-        self._source += sources
-
-    def set_landmarks(self, indices: Sequence[int] | np.ndarray, names: Sequence[str] | None = None) -> None:
-        """Store (L,) landmark vertex indices (and optionally their names)."""
-        self._check_open()
-        idx = _as_index_array(indices, "landmarks")
-        if idx.size and (idx.min() < 0 or idx.max() >= self.num_vertices):
-            raise ValueError(f"landmark vertex indices must lie in [0, {self.num_vertices}), found "
-                             f"[{idx.min()}, {idx.max()}]")
-        if names is not None and len(names) != idx.size:
-            raise ValueError(f"{len(names)} landmark names for {idx.size} landmarks")
-        self._landmarks = idx
-        self._landmark_names = None if names is None else [str(x) for x in names]
-
-    def set_regions(self, regions: Sequence[int] | np.ndarray, names: Sequence[str]) -> None:
-        """Store a region id per vertex: (V,) integers indexing ``names`` (e.g. rest, nose, eyes, mouth)."""
-        self._check_open()
-        reg = _as_index_array(regions, "regions")
-        names = [str(x) for x in names]
-        if reg.shape != (self.num_vertices,):
-            raise ValueError(f"expected regions of shape ({self.num_vertices},), got {np.shape(regions)}")
-        if not names or len(set(names)) != len(names) or not all(names):
-            raise ValueError(f"region names must be distinct non-empty strings, got {names}")
-        if len(names) > np.iinfo(np.int16).max:
-            raise ValueError(f"too many regions ({len(names)})")
-        if reg.min() < 0 or reg.max() >= len(names):
-            raise ValueError(f"region ids must lie in [0, {len(names)}) for names {names}, found "
-                             f"[{reg.min()}, {reg.max()}]")
-        self._regions = reg.astype(np.int16)
-        self._region_names = names
-
-    def add_split(self, name: str, train: Sequence[int] | np.ndarray, test: Sequence[int] | np.ndarray,
-                  val: Sequence[int] | np.ndarray | None = None) -> None:
-        """Record a split of sample indices (checked against the final sample count at close)."""
-        self._check_open()
-        if not isinstance(name, str) or not name:
-            raise ValueError(f"split name must be a non-empty string, got {name!r}")
-        parts = {"train": _as_index_array(train, f"split {name!r} train"),
-                 "test": _as_index_array(test, f"split {name!r} test")}
-        if val is not None:
-            parts["val"] = _as_index_array(val, f"split {name!r} val")
-        for part, idx in parts.items():
-            if idx.size and idx.min() < 0:
-                raise ValueError(f"split {name!r} {part} has a negative index {idx.min()}")
-        _check_split_parts(name, parts, self.num_samples, "add_split")
-        self._splits[name] = {k: np.sort(x).tolist() for k, x in parts.items()}
-
-    # -- finishing ------------------------------------------------------------------------------
-
-    def close(self) -> Path:
-        """Finish the store and rename it onto ``path``; returns ``path``.
-
-        Raises:
-            ValueError: no samples; fewer samples than ``num_samples``; a split index out of range.
-        """
-        if self._closed:
-            return self.path
-        try:
-            n = len(self)
-            if n == 0:
-                raise ValueError(f"no samples were added to {self.path}")
-            if self.num_samples is not None and n != self.num_samples:
-                raise ValueError(f"{n} samples were added to {self.path}, num_samples={self.num_samples}")
-            for name, parts in self._splits.items():
-                _check_split_parts(name, {k: np.asarray(x, dtype=np.int64) for k, x in parts.items()}, n,
-                                   f"store {self.path}")
-            self._vertices.close()
-            for _, rows in self._labels.values():
-                rows.close()
-            tmp = self._tmp
-            np.save(tmp / "faces.npy", self.faces)
-            with open(tmp / "samples.csv", "w", newline="", encoding="utf-8") as fh:
-                writer = csv.writer(fh, lineterminator="\n")
-                writer.writerow(SAMPLE_COLUMNS)
-                for i in range(n):
-                    writer.writerow([i, self._identity[i], self._expression[i], repr(self._intensity[i]),
-                                     int(self._neutral[i]), self._source[i]])
-            if self._landmarks is not None:
-                np.save(tmp / "landmarks.npy", self._landmarks)
-            if self._regions is not None:
-                np.save(tmp / "regions.npy", self._regions)
-            if self._splits:
-                (tmp / "splits.json").write_text(json.dumps(self._splits) + "\n", encoding="utf-8")
-            provenance = dict(self.meta.get("provenance") or {})
-            provenance.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
-            provenance.setdefault("facefactor_version", facefactor.__version__)
-            meta: dict[str, Any] = {
-                "format_version": FORMAT_VERSION,
-                "name": self.name,
-                "units": "mm",
-                "num_samples": n,
-                "num_vertices": self.num_vertices,
-                "num_faces": int(self.faces.shape[0]),
-                "identities": _first_appearance(self._identity),
-                "expressions": _first_appearance(self._expression),
-                "labels": {k: cols for k, (cols, _) in self._labels.items()},
-                "region_names": self._region_names,
-                "landmark_names": self._landmark_names,
-            }
-            for key, value in self.meta.items():  # extras never replace the computed fields
-                if key not in meta and key != "provenance":
-                    meta[key] = value
-            meta["provenance"] = provenance
-            # meta.json last: a store without it is never taken for complete.
-            (tmp / "meta.json").write_text(json.dumps(meta, indent=2, default=_json_default) + "\n",
-                                           encoding="utf-8")
-        except BaseException as err:
-            self._abort(err)
-            raise
-        self._closed = True
-        self._stack.close()  # atomic_dir: remove the marker, rename onto path
-        return self.path
-
-    def abort(self) -> None:
-        """Give up: remove the temporary directory; ``path`` is left as it was."""
-        self._abort(RuntimeError("StoreWriter aborted"))
-
-    def _abort(self, err: BaseException) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        with contextlib.suppress(Exception):
-            self._vertices.discard()
-        for _, rows in getattr(self, "_labels", {}).values():
-            with contextlib.suppress(Exception):
-                rows.discard()
-        # Hand the exception to atomic_dir so that it removes the temporary directory.
-        self._stack.__exit__(type(err), err, err.__traceback__)
-
-
-def _check_replaceable(path: Path) -> None:
-    """Refuse to overwrite anything but a store (or an unfinished one, or an empty directory)."""
-    if not path.is_dir():
-        raise ValueError(f"refusing to overwrite {path}: it is not a dataset store (not a directory)")
-    if (path / "meta.json").exists() or (path / PARTIAL_MARKER).exists() or not any(path.iterdir()):
-        return
-    raise ValueError(f"refusing to overwrite {path}: it is not a dataset store (no meta.json)")
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"cannot store {type(obj).__name__} in meta.json")
-
-
-# ----------------------------------------------------------------------------------------------
-# Export
-# ----------------------------------------------------------------------------------------------
-
-_SAFE = re.compile(r"[^A-Za-z0-9._-]")
-
-
-def _safe_component(name: str) -> str:
-    out = _SAFE.sub("_", name)
-    return "_" if out in ("", ".", "..") else out
-
-
-def export_store(store: Store | str | os.PathLike, out: str | os.PathLike, *, format: str = "obj",
-                 layout: str = "flat", indices: Sequence[int] | np.ndarray | None = None,
-                 overwrite: bool = False) -> Path:
-    """Write store samples back out as mesh files, so any other tool can check them.
-
-    Layouts (``<ext>`` is ``obj`` or ``ply``):
-
-    - ``flat``: ``<index:06d>.<ext>``.
-    - ``facewarehouse``: ``Tester_<k>/Blendshape/shape_<j>.<ext>``; identities named ``Tester_<k>``
-      keep their name, others become ``Tester_<position + 1>``; expressions named ``shape_<j>`` keep
-      ``j``, otherwise the neutral sample is ``shape_0`` and the other expressions are numbered from 1
-      in store vocabulary order. Needs one sample per (identity, expression).
-    - ``coma``: ``<identity>/<expression>/<expression>.<frame:06d>.<ext>``, frames numbered from 1
-      in store order within each (identity, expression) sequence.
-
-    Every layout also writes ``manifest.csv`` (``path,identity,expression,intensity,is_neutral``), so
-    ``facefactor data import manifest OUT/manifest.csv`` rebuilds the exported samples exactly.
-    Names are made filesystem-safe (characters outside ``[A-Za-z0-9._-]`` become ``_``). The folder is
-    written atomically (temporary sibling, then renamed).
-
-    Returns:
-        ``out``.
-
-    Raises:
-        ValueError: unknown format or layout; samples that would land on the same file.
-        FileExistsError: ``out`` exists and not ``overwrite``.
-    """
-    from facefactor.io import write_mesh
-
-    store = store if isinstance(store, Store) else Store.open(store)
-    out = Path(out)
-    fmt = str(format).lower().lstrip(".")
-    if fmt not in ("obj", "ply"):
-        raise ValueError(f"unknown export format {format!r} (expected obj or ply)")
-    if layout not in EXPORT_LAYOUTS:
-        raise ValueError(f"unknown export layout {layout!r} (expected one of {', '.join(EXPORT_LAYOUTS)})")
-    idx = np.arange(len(store), dtype=np.int64) if indices is None else store._check_indices(indices, "indices")
-    if idx.size == 0:
-        raise ValueError("nothing to export: indices is empty")
-    if np.unique(idx).size != idx.size:
-        raise ValueError("indices lists a sample more than once")
-    paths = _export_paths(store, idx, layout, fmt)
-    if overwrite and out.exists():
-        if not out.is_dir():
-            raise ValueError(f"refusing to overwrite {out}: not a directory")
-        if (out / "meta.json").exists():
-            raise ValueError(f"refusing to overwrite {out}: it is a dataset store, not an export")
-    s = store.samples
-    with atomic_dir(out, overwrite=overwrite) as tmp:
-        buf = _io.StringIO()
-        writer = csv.writer(buf, lineterminator="\n")
-        writer.writerow(["path", "identity", "expression", "intensity", "is_neutral"])
-        faces = np.asarray(store.faces)
-        for i, rel in zip(idx.tolist(), paths):
-            target = tmp / rel
-            target.parent.mkdir(parents=True, exist_ok=True)
-            write_mesh(target, np.asarray(store.vertices[i], dtype=np.float64), faces)
-            writer.writerow([rel, s.identity[i], s.expression[i], repr(float(s.intensity[i])),
-                             int(s.is_neutral[i])])
-        (tmp / "manifest.csv").write_text(buf.getvalue(), encoding="utf-8")
-    return out
-
-
-def _export_paths(store: Store, idx: np.ndarray, layout: str, fmt: str) -> list[str]:
-    s = store.samples
-    if layout == "flat":
-        paths = [f"{i:06d}.{fmt}" for i in idx.tolist()]
-    elif layout == "facewarehouse":
-        identities = store.identities()
-        id_dir = {}
-        for k, name in enumerate(identities):
-            id_dir[name] = name if re.fullmatch(r"Tester_\d+", name) else f"Tester_{k + 1}"
-        numbered = {}
-        others = []
-        for name in store.expressions():
-            m = re.fullmatch(r"shape_(\d+)", name)
-            if m:
-                numbered[name] = int(m.group(1))
-            else:
-                others.append(name)
-        neutral_names = {str(e) for e, n in zip(s.expression, s.is_neutral) if n and e in others}
-        j = {}
-        nxt = 1
-        for name in others:
-            if name in neutral_names and 0 not in j.values() and 0 not in numbered.values():
-                j[name] = 0
-            else:
-                while nxt in numbered.values():
-                    nxt += 1
-                j[name] = nxt
-                nxt += 1
-        j.update(numbered)
-        paths = [f"{id_dir[s.identity[i]]}/Blendshape/shape_{j[s.expression[i]]}.{fmt}" for i in idx.tolist()]
-    else:  # coma
-        frame: dict[tuple[str, str], int] = {}
-        paths = []
-        for i in idx.tolist():
-            key = (str(s.identity[i]), str(s.expression[i]))
-            frame[key] = frame.get(key, 0) + 1
-            ident, expr = _safe_component(key[0]), _safe_component(key[1])
-            paths.append(f"{ident}/{expr}/{expr}.{frame[key]:06d}.{fmt}")
-    seen: dict[str, int] = {}
-    for i, p in zip(idx.tolist(), paths):
-        key = p.lower()  # also catch clashes on case-insensitive file systems
-        if key in seen:
-            raise ValueError(f"samples {seen[key]} and {i} would both be written to {p} in the {layout} "
-                             "layout (it needs one sample per identity and expression); use --layout flat")
-        seen[key] = i
-    return paths
