@@ -50,6 +50,7 @@ __all__ = [
     "model_device",
     "model_faces",
     "parse_face_spec",
+    "store_row",
     "to_model",
 ]
 
@@ -163,39 +164,64 @@ def is_store(path: str | os.PathLike) -> bool:
     return p.is_dir() and (p / "meta.json").is_file()
 
 
-def parse_face_spec(spec: str | os.PathLike) -> tuple[Path, int | None]:
-    """Split a face argument into ``(path, None)`` for a file or ``(store, index)`` for ``STORE#index``.
+def parse_face_spec(spec: str | os.PathLike) -> tuple[Path, int | str | None]:
+    """Split a face argument into ``(path, None)`` for a file, ``(store, index)`` for
+    ``STORE#index`` or ``(store, "identity/expression")`` for ``STORE#identity/expression``.
 
     Raises:
-        ValueError: ``STORE#x`` with ``x`` not an integer.
-        FileNotFoundError: neither an existing file nor ``STORE#index`` of an existing store.
+        ValueError: ``STORE#x`` with ``x`` neither an integer nor ``identity/expression``.
+        FileNotFoundError: neither an existing file nor ``STORE#...`` of an existing store.
     """
     text = os.fspath(spec)
     path = Path(text)
     if path.is_file():
         return path, None
     if "#" in text:
-        store, _, index = text.rpartition("#")
+        store, _, selector = text.rpartition("#")
+        sel: int | str
         try:
-            i = int(index)
+            sel = int(selector)
         except ValueError:
-            raise ValueError(f"face {text!r}: expected STORE#index with an integer index, got "
-                             f"{index!r} after '#'") from None
+            ident, slash, expr = selector.partition("/")
+            if not slash or not ident or not expr:
+                raise ValueError(f"face {text!r}: expected STORE#index or STORE#identity/expression "
+                                 f"(e.g. stores/fw#id0003/smile), got {selector!r} after '#'") from None
+            sel = selector
         if not Path(store).exists():
             raise FileNotFoundError(f"face {text!r}: no dataset store at {store}")
         if not is_store(store):
             raise ValueError(f"face {text!r}: {store} is not a dataset store (no meta.json)")
-        return Path(store), i
+        return Path(store), sel
     if path.is_dir():
         raise ValueError(f"face {text!r} is a directory; expected a mesh file or STORE#index")
     raise FileNotFoundError(f"face {text!r}: no such mesh file (nor STORE#index)")
 
 
-def _store_row(store: Any, index: int, where: str) -> int:
+def store_row(store: Any, selector: int | str, where: str) -> int:
+    """The sample row of ``selector`` in ``store``: an index (negative counts from the end) or
+    ``"identity/expression"`` (the first sample of that identity with that expression).
+
+    Raises:
+        ValueError: an index out of range, or no sample with that identity and expression.
+    """
     n = len(store)
-    if not -n <= index < n:
-        raise ValueError(f"{where}: sample index {index} is out of range for the {n} samples of {store.path}")
-    return index % n
+    if isinstance(selector, str):
+        ident, _, expr = selector.partition("/")
+        s = store.samples
+        hits = np.flatnonzero((np.asarray(s.identity) == ident) & (np.asarray(s.expression) == expr))
+        if hits.size:
+            return int(hits[0])
+        ids, exps = store.identities(), store.expressions()
+        if ident not in ids:
+            raise ValueError(f"{where}: no identity {ident!r} in {store.path} (it has {len(ids)}: "
+                             f"{', '.join(ids[:6])}{', ...' if len(ids) > 6 else ''})")
+        if expr not in exps:
+            raise ValueError(f"{where}: no expression {expr!r} in {store.path} (it has {len(exps)}: "
+                             f"{', '.join(exps[:6])}{', ...' if len(exps) > 6 else ''})")
+        raise ValueError(f"{where}: identity {ident!r} has no {expr!r} sample in {store.path}")
+    if not -n <= selector < n:
+        raise ValueError(f"{where}: sample index {selector} is out of range for the {n} samples of {store.path}")
+    return selector % n
 
 
 def load_face(spec: str | os.PathLike, model: FaceModel, _stores: dict[Path, Any] | None = None) -> np.ndarray:
@@ -224,7 +250,7 @@ def load_face(spec: str | os.PathLike, model: FaceModel, _stores: dict[Path, Any
         stores[key] = Store.open(path)
     store = stores[key]
     check_topology(model, store.num_vertices, store.faces, where)
-    return np.asarray(store.vertices[_store_row(store, index, where)], dtype=np.float64)
+    return np.asarray(store.vertices[store_row(store, index, where)], dtype=np.float64)
 
 
 def load_faces(specs: Sequence[str | os.PathLike], model: FaceModel) -> np.ndarray:

@@ -36,7 +36,7 @@ def _dir_out(parser: argparse.ArgumentParser) -> None:
 
 def register(subparsers: Any) -> None:
     """Add the application commands to the CLI."""
-    face_help = "a mesh file in the model's topology, or STORE#index"
+    face_help = "a mesh file in the model's topology, STORE#index or STORE#identity/expression"
 
     p = subparsers.add_parser("transfer", help="a face with the identity of A and the expression of B",
                               description="Decode the identity code of A with the expression code of B.")

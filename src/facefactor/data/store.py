@@ -272,6 +272,22 @@ class Store:
         """(N, V, 3) float32 read-only memory map of every sample's vertices, in mm."""
         return self._vertices
 
+    def tensor(self, indices: Sequence[int] | np.ndarray | None = None, dtype: Any = None) -> Any:
+        """Vertices (B, V, 3) of ``indices`` (default every sample) as a torch tensor, in mm.
+
+        A copy out of the read-only memory map (so torch does not warn about a non-writable
+        array); ``dtype`` defaults to torch.float32.
+
+        Raises:
+            ValueError: an index out of range.
+        """
+        import torch
+
+        idx = np.arange(len(self)) if indices is None else self._check_indices(indices)
+        verts = np.array(self._vertices[idx], dtype=np.float32)  # a writable copy
+        out = torch.from_numpy(verts)
+        return out if dtype is None else out.to(dtype)
+
     @property
     def faces(self) -> np.ndarray:
         """(F, 3) int64 triangles shared by every sample (read-only)."""
