@@ -16,6 +16,7 @@ from facefactor.metrics import (
     training_diversity,
 )
 from facefactor.models import CapabilityError, Codes
+from facefactor.metrics.generation import SamplesOutOfRangeError, check_samples_in_range, samples_outside_box
 
 
 def _avd(a, b):
@@ -159,8 +160,9 @@ def test_generation_metrics_on_a_linear_toy(grid_mesh):
     x, ids, exps = _labelled_training()
     train = np.concatenate([x, x[:, :1].repeat(24, axis=1)], axis=1)[:, :30]  # 30 vertices like grid
     model = _LinearToy(v)
+    # the toy's samples are not faces near the training meshes: no range check here
     r = generation_metrics(model, train, ids, exps, n_pairs=4000, n_specificity=50, seed=3,
-                           batch_size=1000)
+                           batch_size=1000, range_margin=None)
     # |z1 - z2| with z ~ N(0, 1): E = 2 / sqrt(pi)
     assert r.div_id == pytest.approx(2 / math.sqrt(math.pi), rel=0.05)
     assert r.div_exp == pytest.approx(1 / math.sqrt(math.pi), rel=0.05)
@@ -190,3 +192,29 @@ def test_bad_input(rng):
         specificity(x, x, reduction="median")
     with pytest.raises(ValueError, match="n_pairs"):
         diversity(x, 0)
+
+
+def test_samples_outside_box_known_answer():
+    lo, hi = np.zeros(3), np.full(3, 10.0)
+    s = np.full((4, 2, 3), 5.0)
+    s[1, 0] = [12.4, 5, 5]   # inside the box grown by 25% (2.5 mm)
+    s[2, 1] = [5, -2.6, 5]   # just outside
+    s[3] += 1000.0           # far away
+    assert samples_outside_box(s, lo, hi, margin=0.25).tolist() == [False, False, True, True]
+    assert samples_outside_box(s, lo, hi, margin=0.0).tolist() == [False, True, True, True]
+
+
+def test_generation_metrics_refuses_far_off_samples(grid_mesh):
+    v, _ = grid_mesh
+    x, ids, exps = _labelled_training()
+    train = np.concatenate([x, x[:, :1].repeat(24, axis=1)], axis=1)[:, :30]
+
+    class Shifted(_LinearToy):
+        def decode(self, codes):
+            return super().decode(codes) + 1000.0  # a metre off, as a free translation can put it
+
+    with pytest.raises(SamplesOutOfRangeError, match=r"50 of 50 samples leave the training data's bounding box"):
+        generation_metrics(Shifted(v), train, ids, exps, n_pairs=10, n_specificity=50, progress=False)
+    with pytest.raises(SamplesOutOfRangeError, match="DIV / SP not reported"):
+        check_samples_in_range(np.full((5, 2, 3), 100.0), np.zeros(3), np.ones(3))
+    check_samples_in_range(np.full((5, 2, 3), 0.5), np.zeros(3), np.ones(3))  # inside: no error

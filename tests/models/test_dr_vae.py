@@ -444,3 +444,33 @@ def test_applications_transfer_and_interpolation(trained, store) -> None:
     assert faces.shape == (5, store.num_vertices, 3) and torch.isfinite(faces).all()
     with torch.no_grad():
         assert torch.allclose(faces[0].float(), model.reconstruct(a)[0], atol=1e-4)
+
+
+def test_prior_supported_fit_gives_no_weight_to_collapsed_directions() -> None:
+    from facefactor.models.dr_vae import _prior_supported_affine_fit
+
+    rng = np.random.default_rng(0)
+    n = 400
+    z = np.stack([rng.normal(0, 1, n), rng.normal(0, 1e-3, n)], 1)  # the 2nd dimension switched off
+    target = np.stack([3.0 * z[:, 0] + 200.0 * z[:, 1] + 5.0, np.zeros(n), np.ones(n)], 1)
+    zt, tt = torch.from_numpy(z), torch.from_numpy(target)
+    w = _prior_supported_affine_fit(zt, tt, torch.zeros(2, dtype=torch.float64), torch.eye(2, dtype=torch.float64))
+    assert w.shape == (3, 3)
+    assert float(w[0, 0]) == pytest.approx(3.0, abs=0.05)
+    assert abs(float(w[1, 0])) < 0.01  # plain least squares puts 200 mm per unit here
+    assert float(w[2, 0]) == pytest.approx(5.0, abs=0.05) and float(w[2, 2]) == pytest.approx(1.0)
+    # a prior as narrow as the data there (prior="fitted") keeps the direction
+    w_fit = _prior_supported_affine_fit(zt, tt, torch.zeros(2, dtype=torch.float64),
+                                        torch.diag(torch.tensor([1.0, 1e-3], dtype=torch.float64)))
+    assert float(w_fit[1, 0]) == pytest.approx(200.0, rel=0.05)
+
+
+@pytest.mark.parametrize("factor", [None, "identity", "expression"])
+def test_samples_stay_in_the_data_bounding_box(trained, store, factor) -> None:
+    from facefactor.apps.sample import sample_faces
+    from facefactor.metrics.generation import samples_outside_box
+
+    model, _, _ = trained
+    lo, hi = store.bounding_box()
+    faces = sample_faces(model, 64, factor=factor, seed=1)
+    assert not samples_outside_box(faces, lo, hi, margin=0.25).any()

@@ -377,3 +377,15 @@ def test_cli_sample_with_identity_and_expression(run_class, tmp_path, capsys):
     np.testing.assert_allclose(read_mesh(meshes[0]).vertices, want[0], atol=1e-4)
     assert main(["sample", str(run_class), "-n", "1", "--expression", expr, "--out", str(tmp_path / "x")]) == 1
     assert "--expression needs --identity" in capsys.readouterr().err
+
+
+def test_samples_stay_in_the_data_bounding_box(run_class, store_path) -> None:
+    from facefactor.apps.sample import sample_faces
+    from facefactor.data import Store
+    from facefactor.metrics.generation import samples_outside_box
+
+    model = load_model(run_class)
+    lo, hi = Store.open(store_path).bounding_box()
+    factors = (None, "identity", "expression") if model.supports("disentangle") else (None,)
+    for factor in factors:
+        assert not samples_outside_box(sample_faces(model, 32, factor=factor, seed=0), lo, hi).any(), factor

@@ -347,3 +347,14 @@ def test_errors(trained) -> None:
         VaeGanConfig(exp_target_key="intensity").validate()
     with pytest.raises(ValueError, match="unknown config key 'lambda6'"):
         resolve_config(VaeGanConfig, TINY, ["lambda6=1"])
+
+
+def test_samples_stay_in_the_data_bounding_box(trained, store_path) -> None:
+    from facefactor.apps.sample import sample_faces
+    from facefactor.data import Store
+    from facefactor.metrics.generation import samples_outside_box
+
+    _, model = trained
+    lo, hi = Store.open(store_path).bounding_box()
+    for factor in (None, "identity", "expression"):
+        assert not samples_outside_box(sample_faces(model, 32, factor=factor, seed=0), lo, hi).any(), factor

@@ -59,6 +59,9 @@ __all__ = [
     "specificity",
     "GenerationResult",
     "generation_metrics",
+    "SamplesOutOfRangeError",
+    "check_samples_in_range",
+    "samples_outside_box",
 ]
 
 # Number of float64 values one block of pairwise differences may hold (4 MiB: small blocks stay
@@ -362,7 +365,48 @@ def _decode_np(model: Any, codes: Any) -> np.ndarray:
     return to_numpy(out, "decoded vertices")
 
 
-def _pair_stream(model: Any, n_pairs: int, gen: Any, batch: int, swap: str | None) -> float:
+class SamplesOutOfRangeError(ValueError):
+    """A model's samples lie far outside the training data: DIV / SP of them would mislead."""
+
+
+def samples_outside_box(samples: Any, lo: Any, hi: Any, margin: float = 0.25) -> np.ndarray:
+    """Which samples have a vertex outside the box ``[lo, hi]`` grown by ``margin`` of its size.
+
+    Args:
+        samples: (S, V, 3) float meshes, mm.
+        lo, hi: (3,) the corners of the training data's bounding box.
+        margin: the box is grown by ``margin * (hi - lo)`` on every side.
+
+    Returns:
+        (S,) bool, True for a sample outside.
+    """
+    x = to_numpy(samples, "samples")
+    if x.ndim != 3 or x.shape[-1] != 3:
+        raise ValueError(f"expected samples of shape (S, V, 3), got {x.shape}")
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    pad = margin * (hi - lo)
+    return ((x < lo - pad) | (x > hi + pad)).any(axis=(1, 2))
+
+
+def check_samples_in_range(samples: Any, train_lo: Any, train_hi: Any, margin: float = 0.25,
+                           max_fraction: float = 0.01) -> None:
+    """Raise if more than ``max_fraction`` of ``samples`` leave the training box (see
+    :func:`samples_outside_box`), naming how many and how far their centroids are.
+
+    Raises:
+        SamplesOutOfRangeError: too many samples outside.
+    """
+    x = to_numpy(samples, "samples")
+    out = samples_outside_box(x, train_lo, train_hi, margin)
+    if out.mean() > max_fraction:
+        centre = (np.asarray(train_lo, dtype=np.float64) + np.asarray(train_hi, dtype=np.float64)) / 2
+        far = float(np.linalg.norm(x[out].mean(axis=1) - centre, axis=1).max())
+        raise SamplesOutOfRangeError(
+            f"{int(out.sum())} of {len(x)} samples leave the training data's bounding box (grown by "
+            f"{100 * margin:.0f}%), centroids up to {far:.0f} mm from its centre: DIV / SP not reported")
+
+
+def _pair_stream(model: Any, n_pairs: int, gen: Any, batch: int, swap: str | None, bar: Any = None) -> float:
     total, count = 0.0, 0
     for s in range(0, n_pairs, batch):
         m = min(batch, n_pairs - s)
@@ -379,13 +423,16 @@ def _pair_stream(model: Any, n_pairs: int, gen: Any, batch: int, swap: str | Non
         check_finite(b, "decoded samples")
         total += float(np.linalg.norm(a - b, axis=-1).mean(axis=-1).sum())
         count += m
+        if bar is not None:
+            bar.update(m)
     return total / count
 
 
 def generation_metrics(model: Any, train_verts: Any, train_identity: Any = None,
                        train_expression: Any = None, *, n_pairs: int = 10000,
                        n_specificity: int = 1000, seed: int = 0, candidates: int | None = 32,
-                       reduction: str = "nearest", batch_size: int = 256) -> GenerationResult:
+                       reduction: str = "nearest", batch_size: int = 256,
+                       range_margin: float | None = 0.25, progress: bool = True) -> GenerationResult:
     """DIV, DIV-ID, DIV-EXP (raw and normalised) and SP of a model that can sample.
 
     Uses ``model.sample(n, generator=torch.Generator)`` and ``model.decode(codes)`` (the
@@ -403,12 +450,17 @@ def generation_metrics(model: Any, train_verts: Any, train_identity: Any = None,
         seed: seeds the model's torch generator and the training pair draws.
         candidates, reduction: passed to :func:`specificity`.
         batch_size: meshes decoded at once.
+        range_margin: the SP samples are checked first: if more than 1% of them leave the training
+            meshes' bounding box grown by this fraction of its size, nothing is measured
+            (:func:`check_samples_in_range`); None skips the check.
+        progress: show progress (facefactor.progress).
 
     Returns:
         GenerationResult.
 
     Raises:
         facefactor.models.CapabilityError: the model cannot sample.
+        SamplesOutOfRangeError: the samples lie far outside the training data.
         ValueError: bad arguments.
     """
     import torch
@@ -424,21 +476,35 @@ def generation_metrics(model: Any, train_verts: Any, train_identity: Any = None,
     disentangles = bool(getattr(model, "supports", lambda _c: False)("disentangle"))
     labelled = train_identity is not None and train_expression is not None
 
-    div = _pair_stream(model, n_pairs, gen, batch_size, None)
-    div_id = _pair_stream(model, n_pairs, gen, batch_size, "identity") if disentangles else None
-    div_exp = _pair_stream(model, n_pairs, gen, batch_size, "expression") if disentangles else None
-    t_div = training_diversity(train, mode="all", n_pairs=n_pairs, seed=rng)
-    t_id = t_exp = None
-    if labelled:
-        t_id = training_diversity(train, train_identity, train_expression, mode="identity",
-                                  n_pairs=n_pairs, seed=rng)
-        t_exp = training_diversity(train, train_identity, train_expression, mode="expression",
-                                   n_pairs=n_pairs, seed=rng)
+    from facefactor.progress import progress as _progress
 
-    samples = np.concatenate([
-        _decode_np(model, model.sample(min(batch_size, n_specificity - s), generator=gen))
-        for s in range(0, n_specificity, batch_size)])
-    sp = specificity(samples, train, reduction=reduction, candidates=candidates)
+    # The SP samples first, from their own generator (so the DIV draws are those of a run
+    # without the check): far-off samples stop here, before any metric is computed.
+    sp_gen = torch.Generator().manual_seed(int(seed) + 1)
+    streams = 3 if disentangles else 1
+    with _progress(n_specificity + streams * n_pairs, "eval DIV/SP", "pairs", enabled=progress) as bar:
+        chunks = []
+        for s in range(0, n_specificity, batch_size):
+            m = min(batch_size, n_specificity - s)
+            chunks.append(_decode_np(model, model.sample(m, generator=sp_gen)))
+            bar.update(m)
+        samples = np.concatenate(chunks)
+        if range_margin is not None:
+            lo = np.min([np.asarray(train[i:i + 256]).min(axis=(0, 1)) for i in range(0, len(train), 256)], axis=0)
+            hi = np.max([np.asarray(train[i:i + 256]).max(axis=(0, 1)) for i in range(0, len(train), 256)], axis=0)
+            check_samples_in_range(samples, lo, hi, margin=range_margin)
+        div = _pair_stream(model, n_pairs, gen, batch_size, None, bar)
+        div_id = _pair_stream(model, n_pairs, gen, batch_size, "identity", bar) if disentangles else None
+        div_exp = _pair_stream(model, n_pairs, gen, batch_size, "expression", bar) if disentangles else None
+        bar.set("training diversity and SP")
+        t_div = training_diversity(train, mode="all", n_pairs=n_pairs, seed=rng)
+        t_id = t_exp = None
+        if labelled:
+            t_id = training_diversity(train, train_identity, train_expression, mode="identity",
+                                      n_pairs=n_pairs, seed=rng)
+            t_exp = training_diversity(train, train_identity, train_expression, mode="expression",
+                                       n_pairs=n_pairs, seed=rng)
+        sp = specificity(samples, train, reduction=reduction, candidates=candidates)
 
     def ratio(x: float | None, y: float | None) -> float | None:
         return None if x is None or y is None or y == 0 else x / y

@@ -194,10 +194,16 @@ def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "t
         if len(train) > max_train_for_sp:
             train = np.sort(np.random.default_rng(seed).choice(train, max_train_for_sp, replace=False))
         train_verts = np.asarray(store.vertices[train], dtype=np.float32)
-        g = generation_metrics(model, train_verts, samples.identity[train], samples.expression[train],
-                               n_pairs=n_pairs, n_specificity=n_specificity, seed=seed)
-        doc["generation"] = g.as_dict()
-        doc["generation"]["n_train_for_sp"] = int(len(train))
+        from facefactor.metrics.generation import SamplesOutOfRangeError
+
+        try:
+            g = generation_metrics(model, train_verts, samples.identity[train], samples.expression[train],
+                                   n_pairs=n_pairs, n_specificity=n_specificity, seed=seed)
+        except SamplesOutOfRangeError as err:
+            doc["unsupported"]["generation"] = str(err)
+        else:
+            doc["generation"] = g.as_dict()
+            doc["generation"]["n_train_for_sp"] = int(len(train))
     elif "sample" not in caps:
         doc["unsupported"]["generation"] = f"{doc['method']} cannot sample"
     return doc
