@@ -47,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="facefactor", description=facefactor.__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"facefactor {facefactor.__version__}")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+    parser.add_argument("-q", "--quiet", action="store_true",
+                        help="no progress bars or progress lines (errors and results still print)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in _COMMAND_MODULES:
         try:
@@ -78,6 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not args.debug:
         warnings.showwarning = _one_line_warning
+    if args.quiet:
+        from facefactor.progress import set_quiet
+
+        set_quiet(True)
     if getattr(args, "func", None) is None:
         parser.print_help(sys.stderr)
         return 2

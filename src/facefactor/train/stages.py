@@ -128,7 +128,8 @@ def run_stages(model: nn.Module, config: Any, run_dir: str | Path, stages: Itera
         ``{stage name: TrainResult}`` of the stages that ran.
     """
     results: dict[str, TrainResult] = {}
-    for stage in stages:
+    stages = list(stages)
+    for k, stage in enumerate(stages):
         cfg = train_config_of(config, **dict(stage.config))
         if cfg.epochs <= 0:
             continue
@@ -146,6 +147,7 @@ def run_stages(model: nn.Module, config: Any, run_dir: str | Path, stages: Itera
                           loss_fn=stage.loss_fn, step=stage.step,
                           optimizers=optimizers["main"] if single else optimizers,
                           schedulers=(schedulers.get("main") if single else (schedulers or None)),
+                          label=f"stage {k + 1}/{len(stages)} {Path(stage.name).name}" if stage.name else "",
                           **dict(stage.trainer_kwargs))
         results[stage.name] = trainer.fit()
     return results

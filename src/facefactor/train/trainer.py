@@ -420,7 +420,8 @@ class Trainer:
                  schedulers: Any = None, val_data: Any = None,
                  val_fn: Callable[[nn.Module, Batch, StepInfo], Mapping[str, Any]] | None = None,
                  best_metric: str | None = None, collate_fn: Callable | None = None,
-                 on_epoch_end: Callable[["Trainer", dict[str, Any]], None] | None = None):
+                 on_epoch_end: Callable[["Trainer", dict[str, Any]], None] | None = None,
+                 label: str = ""):
         if (loss_fn is None) == (step is None):
             raise ValueError("give the Trainer exactly one of loss_fn and step")
         config.validate()
@@ -428,6 +429,7 @@ class Trainer:
         self.train_data = train_data
         self.config = config
         self.run_dir = Path(run_dir)
+        self.label = label  # named in the progress lines ("phase 2/4 exp: epoch 1/3")
         self.step_fn: TrainStep = _LossStep(loss_fn) if loss_fn is not None else step  # type: ignore[assignment]
         self.optimizers = {"main": optimizers} if isinstance(optimizers, torch.optim.Optimizer) else dict(optimizers)
         if not self.optimizers:
@@ -606,8 +608,11 @@ class Trainer:
         cfg, epoch = self.config, self.epoch
         sampler.set_epoch(epoch)
         sizes = sampler.global_sizes(epoch)
-        progress = Progress(len(sizes), desc=f"epoch {epoch + 1}/{cfg.epochs}",
-                            enabled=cfg.progress and self.dist.is_main)
+        from facefactor.progress import is_quiet
+
+        prefix = f"{self.label}: " if self.label else ""
+        progress = Progress(len(sizes), desc=f"{prefix}epoch {epoch + 1}/{cfg.epochs}",
+                            enabled=cfg.progress and self.dist.is_main and not is_quiet())
         meter = _Meter()
         t0 = time.perf_counter()
         self.model.train()
