@@ -294,3 +294,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         hook = getattr(module, "register_data", None)
         if hook is not None:
             hook(sub)
+    # Name every subcommand (those of the data_* modules too) in both help texts.
+    names = ", ".join(sub.choices)
+    data.description = f"Dataset stores: {names}."
+    for action in subparsers._choices_actions:
+        if action.dest == "data":
+            action.help = f"dataset stores: {names}"

@@ -95,13 +95,15 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth", help="generate a synthetic dataset with ground truth",
                        description="Generate a synthetic dataset shaped like a seed dataset "
                                    "(fw FaceWarehouse, bu BU-3DFE, coma CoMA, scape FaceScape).")
-    p.add_argument("preset", choices=sorted(PRESETS))
+    p.add_argument("preset", choices=sorted(PRESETS), help="the dataset it imitates: " + ", ".join(sorted(PRESETS)))
     p.add_argument("out", type=Path, help="store directory to create")
-    p.add_argument("--source", choices=("ict", "procedural"), default="ict")
+    p.add_argument("--source", choices=("ict", "procedural"), default="ict",
+                   help="ict: the ICT face model (default); procedural: the built-in face, no third-party data")
     p.add_argument("--ict", default=None, help="ict_face.npz or an ICT-FaceKit clone (default: $FACEFACTOR_ICT)")
     p.add_argument("--ids", type=_positive_int, default=None, help="identities (default: the preset's)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--region", choices=("narrow", "full"), default="narrow")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    p.add_argument("--region", choices=("narrow", "full"), default="narrow",
+                   help="ict: the face only (narrow, default) or with the head and neck (full)")
     p.add_argument("--id-modes", type=_positive_int, default=40, help="ICT identity modes used (1-100)")
     p.add_argument("--decimate", type=_positive_int, default=None, metavar="V",
                    help="resample to a template of about V vertices")
@@ -111,20 +113,20 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=_positive_int, default=None, help="coma: frames per sequence")
     p.add_argument("--resolution", type=_positive_int, default=48, help="procedural: grid resolution")
     p.add_argument("--workers", type=_positive_int, default=1, help="processes making identities")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing store at OUT")
     p.set_defaults(func=_synth)
 
     r = sub.add_parser("render", help="render a grid of store samples to PNG")
-    r.add_argument("store", type=Path)
-    r.add_argument("--out", type=Path, required=True)
+    r.add_argument("store", type=Path, help="the dataset store directory")
+    r.add_argument("--out", type=Path, required=True, help="the PNG file to write")
     r.add_argument("--select", default=None, help="indices, ranges a-b, identity=NAME, expression=NAME")
     r.add_argument("--max", type=_positive_int, default=12, help="at most this many meshes")
-    r.add_argument("--views", default="front,side")
-    r.add_argument("--color", choices=("none", "parts"), default="none")
-    r.add_argument("--size", type=_positive_int, default=192)
-    r.add_argument("--columns", type=_positive_int, default=None)
+    r.add_argument("--views", default="front,side", help="views per mesh, comma-separated (front, side, ...)")
+    r.add_argument("--color", choices=("none", "parts"), default="none", help="parts: colour the facial parts")
+    r.add_argument("--size", type=_positive_int, default=192, help="pixels per cell (default 192)")
+    r.add_argument("--columns", type=_positive_int, default=None, help="cells per row (default: one row per mesh)")
     r.set_defaults(func=_render)
 
     f = sub.add_parser("fetch-ict", help="download ICT-FaceKit (git clone) for --ict")
-    f.add_argument("dest", type=Path)
+    f.add_argument("dest", type=Path, help="folder to clone ICT-FaceKit into")
     f.set_defaults(func=_fetch)

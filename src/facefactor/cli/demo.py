@@ -89,5 +89,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="folder for the dataset, runs and renders")
     p.add_argument("--ids", type=int, default=30, help="identities (default 30)")
     p.add_argument("--resolution", type=int, default=32, help="procedural face grid resolution")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the data and the models (default 0)")
     p.set_defaults(func=_run)

@@ -54,11 +54,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="dataset store (default: the one the run was trained on)")
     p.add_argument("--split", default=None,
                    help="split name (default: the run's, else \"default\", else the store's first)")
-    p.add_argument("--part", default="test", choices=("train", "test", "val", "all"))
+    p.add_argument("--part", default="test", choices=("train", "test", "val", "all"),
+                   help="which samples of the split to evaluate (default test)")
     p.add_argument("--json", type=Path, default=None, help="write the result document here")
-    p.add_argument("--batch-size", type=_positive, default=64)
+    p.add_argument("--batch-size", type=_positive, default=64, help="meshes encoded at once (default 64)")
     p.add_argument("--no-generation", action="store_true", help="skip DIV/SP")
-    p.add_argument("--n-pairs", type=_positive, default=10000)
-    p.add_argument("--n-specificity", type=_positive, default=1000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-pairs", type=_positive, default=10000,
+                   help="sample pairs per diversity (DIV) statistic (default 10000, as the paper)")
+    p.add_argument("--n-specificity", type=_positive, default=1000,
+                   help="samples for specificity (SP) (default 1000, as the paper)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the samples and pair draws (default 0)")
     p.set_defaults(func=_run)

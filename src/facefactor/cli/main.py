@@ -43,6 +43,41 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+# One example per command, shown at the end of its --help (README's commands, names as there).
+_EXAMPLES = {
+    "data import": "facefactor data import facewarehouse /data/FaceWarehouse stores/fwh --units mm --align",
+    "data info": "facefactor data info stores/fw --json",
+    "data export": "facefactor data export stores/fw meshes/ --split default:test --format ply",
+    "data synth": "facefactor data synth fw stores/fw-proc --source procedural --ids 30",
+    "data render": "facefactor data render stores/fw --out grid.png --select 0-5 --color parts",
+    "data fetch-ict": "facefactor data fetch-ict ~/ICT-FaceKit",
+    "metrics": "facefactor metrics pred/ gt/ --regions --json metrics.json",
+    "eval": "facefactor eval runs/linear --json runs/linear/eval.json",
+    "transfer": "facefactor transfer runs/linear --identity stores/fw#id0003/neutral "
+                "--expression stores/fw#id0007/smile --out smile.obj",
+    "neutralize": "facefactor neutralize runs/linear face.obj --out neutral.obj",
+    "interpolate": "facefactor interpolate runs/linear stores/fw#id0003/smile stores/fw#id0003/anger "
+                   "--factor expression --steps 5 --out interp/",
+    "sample": "facefactor sample runs/linear -n 8 --out samples/",
+    "recognize": "facefactor recognize runs/linear --gallery stores/fw --probe stores/fw",
+    "edit": "facefactor edit runs/linear stores/fw#id0003/neutral --factor identity --direction pc1 "
+            "--amount 2 --out edited.obj",
+    "demo": "facefactor demo --out ~/.cache/facefactor/demo",
+    "report": "facefactor report runs/linear runs/bilinear --store stores/fw --out report.html",
+    "serve": "facefactor serve runs/linear --store stores/fw",
+}
+
+
+def _add_examples(parser: argparse.ArgumentParser, path: str = "") -> None:
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                key = f"{path} {name}".strip()
+                if not sub.epilog and key in _EXAMPLES:
+                    sub.epilog = f"example: {_EXAMPLES[key]}"
+                _add_examples(sub, key)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="facefactor", description=facefactor.__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"facefactor {facefactor.__version__}")
@@ -58,6 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(sub)
+    _add_examples(parser)
     return parser
 
 

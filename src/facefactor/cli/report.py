@@ -40,5 +40,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default=None,
                    help="split name (default: the first run's, else \"default\", else the store's first)")
     p.add_argument("--cell", type=int, default=160, help="pixels of one rendered face (default 160)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the faces picked for the figures (default 0)")
     p.set_defaults(func=_run)

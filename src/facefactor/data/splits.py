@@ -23,6 +23,7 @@ The CoMA protocol (Ranjan et al. 2018, as used in Gu's thesis §3.2.1):
 from __future__ import annotations
 
 import re
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -35,6 +36,7 @@ __all__ = [
     "explicit_split",
     "coma_interpolation_split",
     "coma_extrapolation_splits",
+    "save_split",
 ]
 
 
@@ -230,3 +232,39 @@ def coma_extrapolation_splits(expressions: Sequence[str] | np.ndarray, *,
         out[name] = Split(name=name, train=idx[~test], test=idx[test])
     return out
 
+
+
+def save_split(store_path: str | Path, split: Split, overwrite: bool = False) -> Path:
+    """Add ``split`` to the ``splits.json`` of the store at ``store_path`` (atomically).
+
+    Args:
+        store_path: the store directory.
+        split: the split to record under ``split.name``; its indices must fit the store.
+        overwrite: replace a split of the same name (else it is an error).
+
+    Returns:
+        The path of ``splits.json``.
+
+    Raises:
+        ValueError: a split of that name exists (without ``overwrite``), or indices out of range.
+        FileNotFoundError: no store at ``store_path``.
+    """
+    import json
+
+    from facefactor._atomic import atomic_path
+    from facefactor.data.store import Store
+
+    store = Store.open(store_path)  # checks the store and its current splits
+    if split.name in store.splits and not overwrite:
+        raise ValueError(f"{store.path}: split {split.name!r} exists already (give --overwrite to replace it, "
+                         "or --name for another name)")
+    parts = split.parts()
+    for part, idx in parts.items():
+        if idx.size and (idx.min() < 0 or idx.max() >= len(store)):
+            raise ValueError(f"split {split.name!r} {part}: indices out of range for {len(store)} samples")
+    path = Path(store.path) / "splits.json"
+    doc = json.loads(path.read_text(encoding="utf-8")) if path.exists() else {}
+    doc[split.name] = {k: v.astype(int).tolist() for k, v in parts.items()}
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(doc) + "\n", encoding="utf-8")
+    return path
