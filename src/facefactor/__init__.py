@@ -32,10 +32,10 @@ _LAZY = {
     "read_mesh": ("facefactor.io", "read_mesh"),
     "write_mesh": ("facefactor.io", "write_mesh"),
     "Store": ("facefactor.data", "Store"),
+    "train": ("facefactor.workflow", "train_run"),
     "load_face": ("facefactor._api", "load_face"),
     "as_batch": ("facefactor._api", "as_batch"),
     "transfer": ("facefactor._api", "transfer"),
-    "zoo": ("facefactor.zoo", None),
 }
 
 __all__ = ["__version__", *sorted(_LAZY)]
