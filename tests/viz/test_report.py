@@ -83,10 +83,16 @@ def test_report_of_two_runs(runs, tmp_path, capsys):
     text = out.read_text()
     assert text.startswith("<!DOCTYPE html>") and "</html>" in text
     # both runs' E_avd as `facefactor eval` prints it, in a cell of the metric table
+    values = []
     for run in (linear, pca):
         value = _printed_e_avd(run, store, capsys)
         assert re.fullmatch(r"\d+\.\d{4}", value)
-        assert f"<td>{value}</td>" in text
+        assert re.search(rf'<td( class="best")?>{re.escape(value)}</td>', text)
+        values.append(value)
+    # the lower E_avd of the two is marked best in its row, which states its unit and direction
+    row = re.search(r"<tr><td>E_avd mean</td>.*?</tr>", text).group(0)
+    assert "mm &darr;" in row and f'<td class="best">{min(values, key=float)}</td>' in row
+    assert "<tr><td>SP</td>" in text and "<tr><td>DIV</td>" in text
     assert "linear (run-linear)" in text and "pca (run-pca)" in text
     # embedded images decode: PNG signature, header and pixel data of the right size
     uris = re.findall(r'src="data:image/png;base64,([^"]+)"', text)
@@ -188,3 +194,33 @@ def test_png_data_uri_round_trip():
     assert uri.startswith("data:image/png;base64,")
     w, h, pix = _decode_png(base64.b64decode(uri.split(",", 1)[1]))
     assert (w, h) == (4, 3) and np.array_equal(pix, img)
+
+
+def test_cumulative_curve_spans_the_data():
+    from facefactor.metrics.protocol import CURVE_THRESHOLDS
+
+    thr = np.asarray(CURVE_THRESHOLDS)
+    assert thr[0] == 0.0 and thr.max() >= 100 and np.all(np.diff(thr) > 0)
+    good = np.clip(thr / 2.0, 0, 1)            # all vertices under 2 mm
+    poor = np.clip(thr / 40.0, 0, 1)           # reaches 100% at 40 mm
+    svg = cumulative_curves_svg([("good", thr, good), ("poor", thr, poor)])
+    ticks = [float(t) for t in re.findall(r'text-anchor="middle">([\d.]+)</text>', svg)]
+    assert max(ticks) == 40.0  # the axis ends where the poorer curve reaches 100%, not at 5 mm
+    svg_good = cumulative_curves_svg([("good", thr, good)])
+    assert max(float(t) for t in re.findall(r'text-anchor="middle">([\d.]+)</text>', svg_good)) == 2.0
+
+
+def test_training_section_reads_any_log_columns(tmp_path):
+    from facefactor.viz.report import training_section_html
+
+    run = tmp_path / "run"
+    (run / "phases" / "1-id").mkdir(parents=True)
+    (run / "config.json").write_text('{"epochs": 3, "lr": 0.001}')
+    (run / "train_summary.json").write_text('{"n_train_samples": 12, "split": "default", "train_time_s": 4.5}')
+    (run / "phases" / "1-id" / "log.csv").write_text(
+        "epoch,step,train/loss,val/loss,time/epoch_s\n1,4,2.0,2.5,1.0\n2,8,1.0,1.5,1.5\n3,12,0.5,1.25,2.0\n")
+    html = training_section_html(run)
+    assert "phases/1-id: 3 epochs, 4.5 s" in html
+    assert "train/loss: 2 &rarr; 0.5" in html and "val/loss: 2.5 &rarr; 1.25" in html
+    assert html.count("<polyline") == 2 and "&quot;lr&quot;: 0.001" in html
+    assert "trained on 12 samples" in html

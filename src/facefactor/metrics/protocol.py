@@ -43,8 +43,11 @@ from facefactor.metrics.summary import summarize
 __all__ = ["EVAL_SCHEMA", "evaluate", "format_eval_table", "CURVE_THRESHOLDS"]
 
 EVAL_SCHEMA = "facefactor.eval/1"
-#: thresholds (mm) of the cumulative error curve
-CURVE_THRESHOLDS = tuple(float(x) for x in np.round(np.arange(0.0, 5.01, 0.25), 2))
+#: thresholds (mm) of the cumulative error curve: every 0.25 mm to 5 mm, then coarser to 200 mm
+#: so that the curve of a poor model reaches 100% too (the report plots the span the data need)
+CURVE_THRESHOLDS = tuple(float(x) for x in np.round(np.concatenate([
+    np.arange(0.0, 5.01, 0.25), np.arange(5.5, 10.01, 0.5), np.arange(11.0, 20.01, 1.0),
+    np.arange(22.5, 50.01, 2.5), np.arange(60.0, 200.01, 10.0)]), 2))
 
 
 def _batches(indices: np.ndarray, size: int):

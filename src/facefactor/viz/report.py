@@ -110,6 +110,117 @@ def metric_rows(docs: Sequence[dict[str, Any]], names: Sequence[str]) -> tuple[l
     return ["metric", *[r[0] for r in body]], rows
 
 
+#: metric row name -> (unit, lower is better?) for the report's table
+_METRIC_UNITS = {"E_avd mean": ("mm", True), "E_avd median": ("mm", True), "E_sed mean": ("mm", True),
+                 "E_id mean": ("mm", True), "E_id median": ("mm", True), "E_exp mean": ("mm", True),
+                 "E_exp median": ("mm", True), "E_dis": ("mm", True), "AVD_neu": ("mm", True),
+                 "rank-1": ("%", False), "enc/s": ("meshes/s", False), "dec/s": ("meshes/s", False),
+                 "DIV": ("mm", False), "DIV-ID": ("mm", False), "DIV-EXP": ("mm", False), "SP": ("mm", True)}
+
+
+def metric_table_html(docs: Sequence[dict[str, Any]], names: Sequence[str]) -> str:
+    """The metric table: one row per metric with its unit and direction, the best run's value bold.
+
+    DIV (higher: more varied samples) and SP (lower: samples closer to the data) come from the
+    documents' ``generation`` part where measured.
+    """
+    header, rows = metric_rows(docs, names)
+    for label, key in (("DIV", "div"), ("DIV-ID", "div_id"), ("DIV-EXP", "div_exp"), ("SP", "sp")):
+        vals = [d.get("generation", {}).get(key) for d in docs]
+        rows.append([label] + ["n/a" if v is None else f"{float(v):.4f}" for v in vals])
+    out = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in ["metric", "unit", *header[1:]])
+           + "</tr>"]
+    for row in rows:
+        unit, lower = _METRIC_UNITS.get(row[0], ("", True))
+        nums = [_number(c) for c in row[1:]]
+        valid = [v for v in nums if v is not None]
+        best = (min(valid) if lower else max(valid)) if len(valid) > 1 else None
+        arrow = "lower is better" if lower else "higher is better"
+        cells = "".join(f"<td class=\"best\">{html.escape(c)}</td>" if best is not None and v == best
+                        else f"<td>{html.escape(c)}</td>" for c, v in zip(row[1:], nums))
+        out.append(f"<tr><td>{html.escape(row[0])}</td><td title=\"{arrow}\">{html.escape(unit)} "
+                   f"{'&darr;' if lower else '&uarr;'}</td>{cells}</tr>")
+    out.append("</table><p class=\"note\">&darr; lower is better, &uarr; higher is better; the best run of each "
+               "row in bold.</p>")
+    return "".join(out)
+
+
+def _number(cell: str) -> float | None:
+    try:
+        return float(cell.rstrip("%"))
+    except ValueError:
+        return None
+
+
+def training_section_html(run: Path) -> str:
+    """A run's training: epochs, wall time, loss curves of every ``log.csv`` under the run (each
+    numeric ``train/...`` and ``val/...`` column), and the resolved config."""
+    import csv
+    import json
+
+    parts = []
+    summary_path = run / "train_summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    if summary:
+        parts.append(f"<p>trained on {summary.get('n_train_samples', '?')} samples (split "
+                     f"<code>{html.escape(str(summary.get('split')))}</code>) in "
+                     f"{float(summary.get('train_time_s', 0.0)):.1f} s</p>")
+    for log in sorted(run.glob("**/log.csv")):
+        with open(log, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        if not rows:
+            continue
+        cols = [c for c in rows[0] if c.startswith(("train/", "val/")) and c.endswith("loss")] or \
+               [c for c in rows[0] if c.startswith(("train/", "val/"))][:4]
+        epochs = [float(r["epoch"]) for r in rows]
+        curves = []
+        for c in cols:
+            ys = [float(r[c]) if r.get(c) not in (None, "") else float("nan") for r in rows]
+            curves.append((c, epochs, ys))
+        wall = sum(float(r.get("time/epoch_s") or 0.0) for r in rows)
+        stage = log.parent.relative_to(run).as_posix() if log.parent != run else "training"
+        parts.append(f"<h4>{html.escape(stage)}: {len(rows)} epochs, {wall:.1f} s</h4>")
+        if curves:
+            parts.append(loss_curves_svg(curves))
+    config_path = run / "config.json"
+    if config_path.is_file():
+        parts.append("<details><summary>resolved config</summary><pre>"
+                     + html.escape(config_path.read_text()) + "</pre></details>")
+    return "<section class=\"training\"><h3>Training</h3>" + "".join(parts) + "</section>"
+
+
+def loss_curves_svg(curves: Sequence[tuple[str, Sequence[float], Sequence[float]]],
+                    width: int = 420, height: int = 220) -> str:
+    """An inline SVG of loss curves (label, epochs, values), each column scaled to its own range
+    (curves of different losses differ by orders of magnitude): the y axis is "share of its range"
+    and each legend entry gives the first and last value."""
+    left, right, top, bottom = 12, 12, 12, 28
+    pw, ph = width - left - right, height - top - bottom
+    xs_all = [x for _, xs, _ in curves for x in xs]
+    x0, x1 = min(xs_all), max(xs_all)
+    out = [f'<svg class="loss" xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height + 16 * len(curves)}" '
+           f'font-family="sans-serif" font-size="11"><rect x="{left}" y="{top}" width="{pw}" height="{ph}" '
+           'fill="none" stroke="#888"/>',
+           f'<text x="{left + pw / 2}" y="{top + ph + 18}" text-anchor="middle">epoch {x0:g} to {x1:g}</text>']
+    for i, (label, xs, ys) in enumerate(curves):
+        y = np.asarray(ys, dtype=float)
+        ok = np.isfinite(y)
+        if not ok.any():
+            continue
+        lo, hi = float(y[ok].min()), float(y[ok].max())
+        span = hi - lo or 1.0
+        color = _CURVE_COLORS[i % len(_CURVE_COLORS)]
+        pts = " ".join(f"{left + pw * ((x - x0) / ((x1 - x0) or 1.0)):.1f},{top + ph * (1 - (v - lo) / span):.1f}"
+                       for x, v, good in zip(xs, y, ok) if good)
+        out.append(f'<polyline fill="none" stroke="{color}" stroke-width="2" points="{pts}"/>')
+        first, last = y[ok][0], y[ok][-1]
+        ly = height + 12 + 16 * i - 4
+        out.append(f'<text x="{left}" y="{ly}" fill="{color}">{html.escape(label)}: {first:.4g} &rarr; {last:.4g} '
+                   f'(range {lo:.4g} to {hi:.4g})</text>')
+    out.append("</svg>")
+    return "".join(out)
+
+
 def _doc_matches(doc: dict[str, Any], store: Any, split: str, test: np.ndarray) -> bool:
     from facefactor.metrics.protocol import EVAL_SCHEMA
 
@@ -171,7 +282,7 @@ def cumulative_curves_svg(curves: Sequence[tuple[str, Sequence[float], Sequence[
         raise ValueError("cumulative_curves_svg: no curve to draw")
     left, right, top, bottom = 48, 12, 12, 40
     pw, ph = width - left - right, height - top - bottom
-    xmax = max(float(max(t)) for _, t, _ in curves) or 1.0
+    xmax = _curve_span(curves)
 
     def px(x: float) -> float:
         return left + pw * x / xmax
@@ -186,9 +297,9 @@ def cumulative_curves_svg(curves: Sequence[tuple[str, Sequence[float], Sequence[
         y = k / 5
         out.append(f'<line x1="{left}" y1="{py(y):.1f}" x2="{left + pw}" y2="{py(y):.1f}" stroke="#ddd"/>'
                    f'<text x="{left - 4}" y="{py(y) + 4:.1f}" text-anchor="end">{100 * y:.0f}%</text>')
-    nx = int(round(xmax)) if xmax >= 2 else 4
-    for k in range(nx + 1):
-        x = xmax * k / nx
+    step = _tick_step(xmax)
+    for k in range(int(np.floor(xmax / step + 1e-9)) + 1):
+        x = k * step
         out.append(f'<line x1="{px(x):.1f}" y1="{top}" x2="{px(x):.1f}" y2="{top + ph}" stroke="#eee"/>'
                    f'<text x="{px(x):.1f}" y="{top + ph + 14}" text-anchor="middle">{x:g}</text>')
     out.append(f'<text x="{left + pw / 2}" y="{height - 6}" text-anchor="middle">error (mm)</text>')
@@ -197,7 +308,8 @@ def cumulative_curves_svg(curves: Sequence[tuple[str, Sequence[float], Sequence[
         if thr.shape != share.shape:
             raise ValueError(f"cumulative_curves_svg: {label}: {thr.size} thresholds but {share.size} shares")
         color = _CURVE_COLORS[i % len(_CURVE_COLORS)]
-        pts = " ".join(f"{px(x):.1f},{py(y):.1f}" for x, y in zip(thr, share))
+        keep = thr <= xmax * (1 + 1e-9)
+        pts = " ".join(f"{px(x):.1f},{py(y):.1f}" for x, y in zip(thr[keep], share[keep]))
         out.append(f'<polyline fill="none" stroke="{color}" stroke-width="2" points="{pts}"/>')
         ly = top + ph - 12 - 16 * (len(curves) - 1 - i)
         out.append(f'<line x1="{left + pw - 150}" y1="{ly}" x2="{left + pw - 130}" y2="{ly}" stroke="{color}" '
@@ -265,6 +377,29 @@ def tsne_scatter_svg(points: Any, labels: Sequence[Any], title: str, size: int =
                    'fill-opacity="0.8"/>')
     out.append("</svg>")
     return "".join(out)
+
+
+def _curve_span(curves: Sequence[tuple[str, Sequence[float], Sequence[float]]]) -> float:
+    """The x range the curves need: the first threshold at which every curve reaches 99.9%
+    (else the largest threshold)."""
+    span = 0.0
+    for _, thr, share in curves:
+        thr, share = np.asarray(thr, dtype=float), np.asarray(share, dtype=float)
+        if thr.shape != share.shape or thr.size == 0:
+            continue
+        full = np.flatnonzero(share >= 0.999)
+        span = max(span, float(thr[full[0]] if full.size else thr.max()))
+    return span or 1.0
+
+
+def _tick_step(xmax: float) -> float:
+    """A 1-2-5 step giving 4 to 10 ticks on [0, xmax]."""
+    raw = xmax / 5
+    e = 10 ** np.floor(np.log10(raw))
+    for m in (1, 2, 5, 10):
+        if m * e >= raw:
+            return float(m * e)
+    return float(10 * e)
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
@@ -422,7 +557,7 @@ def _tsne_figure(r: RunReport, store: Any, store_arg: str, split: str, test: np.
 
 _CSS = """body{font-family:sans-serif;margin:2em;max-width:1400px;color:#222}
 table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}
-th:first-child,td:first-child{text-align:left}figure{margin:1.5em 0;border-top:1px solid #ddd}
+th:first-child,td:first-child{text-align:left}td.best{font-weight:bold;background:#e8f4e8}figure{margin:1.5em 0;border-top:1px solid #ddd}
 figure img{display:block;max-width:100%;margin:4px 0}figcaption{color:#444;margin:4px 0}
 pre.cmd{background:#f4f4f4;padding:4px 8px;margin:2px 0;white-space:pre-wrap}p.note{color:#a33}
 code{background:#f4f4f4}div.tsne-grid{display:grid;grid-template-columns:repeat(2,max-content);gap:6px}
@@ -466,7 +601,8 @@ def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLik
         doc, evaluated = load_or_evaluate(run, model, store, split, seed=seed)
         reports.append(RunReport(Path(run), f"{doc['method']} ({label})", model, doc, evaluated))
 
-    # Best / median / worst reconstructions, one error scale across every run.
+    # Best / median / worst reconstructions, each figure on its own error scale (the 99th
+    # percentile of its errors, so that a good run's faces are not one dark blue beside a poor one).
     picks, errs, recs = [], [], []
     for r in reports:
         ps = r.doc["reconstruction"]["per_sample"]
@@ -477,8 +613,8 @@ def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLik
         picks.append(idx)
         recs.append(rec)
         errs.append(np.linalg.norm(rec - gt, axis=-1))  # (3, V)
-    vmax = _nice_max(max(float(e.max()) for e in errs))
     for r, idx, rec, err in zip(reports, picks, recs, errs):
+        vmax = _nice_max(float(np.percentile(err, 99)))
         meshes, colors, titles = [], [], []
         for k, (what, i) in enumerate(zip(("best", "median", "worst"), idx)):
             meshes += [np.array(store.vertices[i], dtype=np.float64), rec[k]]
@@ -486,11 +622,12 @@ def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLik
             titles += [f"{what} #{i}", f"E_avd {err[k].mean():.3f} mm"]
         img = render_grid(meshes, store.faces, views=("front",), colors=colors, titles=titles, cell=cell,
                           ncols=6, cmap="jet", vmin=0.0, vmax=vmax)
-        img = add_colorbar(img, 0.0, vmax, cmap="jet", label="error (mm)")
+        img = add_colorbar(img, 0.0, vmax, cmap="jet", label="error mm (p99)")
         r.figures.append(_figure(
             f"{r.label}: best / median / worst test reconstructions", [img],
             "Pairs of input and reconstruction, coloured by per-vertex error (mm), the test faces of "
-            "lowest, median and highest E_avd (as Gu, Figs. 3.6-3.11); one colour scale for all runs.",
+            "lowest, median and highest E_avd (as Gu, Figs. 3.6-3.11); the colour scale is this figure's own, "
+            f"0 to {vmax:g} mm (the 99th percentile of its per-vertex errors; larger errors are red).",
             [f"facefactor eval {_q(r.path)} {_q(store_arg)} --split {_q(split)} --json eval.json",
              f"facefactor report {_q(r.path)} --store {_q(store_arg)} --out report.html"]))
         if r.model.supports("disentangle"):
@@ -500,10 +637,7 @@ def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLik
             r.figures.append(f'<p class="note">{html.escape(r.doc["method"])} does not disentangle identity '
                              "from expression: no decomposition, interpolation or transfer figure.</p>")
 
-    header, rows = metric_rows([r.doc for r in reports], [r.label for r in reports])
-    table = ("<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in header) + "</tr>"
-             + "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in rows)
-             + "</table>")
+    table = metric_table_html([r.doc for r in reports], [r.label for r in reports])
     curves = cumulative_curves_svg([(r.label, r.doc["reconstruction"]["cumulative"]["thresholds_mm"],
                                      r.doc["reconstruction"]["cumulative"]["share"]) for r in reports])
     run_items = "".join(
@@ -521,7 +655,7 @@ def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLik
         f"<h2>Runs</h2><ul>{run_items}</ul>",
         "<h2>Metrics (test samples, mm)</h2>", table,
         *[f"<p>{html.escape(r.label)}: {html.escape(k)} not measured ({html.escape(str(v))})</p>"
-          for r in reports for k, v in r.doc.get("unsupported", {}).items() if k != "generation"],
+          for r in reports for k, v in r.doc.get("unsupported", {}).items()],
         "<pre class=\"cmd\">" + html.escape(f"facefactor eval RUN {_q(store_arg)} --split {_q(split)}") + "</pre>",
         "<h2>Cumulative error</h2><p>Share of test vertices with error under x mm (CoMA style).</p>", curves,
         "<pre class=\"cmd\">" + html.escape(f"facefactor report {runs_q} --store {_q(store_arg)} --out report.html")
@@ -529,6 +663,7 @@ def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLik
     ]
     for r in reports:
         parts.append(f"<h2>{html.escape(r.label)}</h2>")
+        parts.append(training_section_html(r.path))
         parts.extend(r.figures)
     parts.append("</body></html>\n")
     return "\n".join(parts)
