@@ -6,25 +6,21 @@ says so."""
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
+from facefactor.cli._runs import add_split_option, run_store_and_split
 from facefactor.cli._types import positive_int as _positive
 
 __all__ = ["register"]
 
 
 def _run(args: argparse.Namespace) -> int:
-    from facefactor._atomic import atomic_path
+    from facefactor._jsonfile import write_json
     from facefactor.data import Store
     from facefactor.metrics.protocol import evaluate, format_eval_table
     from facefactor.models import load_model
-    from facefactor.workflow import run_store_split
-
     model = load_model(args.run)
-    store_path, split, notes = run_store_split(args.run, args.store, args.split)
-    for note in notes:
-        print(f"using the run's {note}")
+    store_path, split = run_store_and_split(args.run, args.store, args.split)
     store = Store.open(store_path)
     doc = evaluate(model, store, split=split, part=args.part, batch_size=args.batch_size,
                    generation=not args.no_generation, n_pairs=args.n_pairs,
@@ -38,8 +34,7 @@ def _run(args: argparse.Namespace) -> int:
         print("  generation: " + ", ".join(f"{k}={g[k]:.4g}" for k in ("div", "div_id", "div_exp", "sp")
                                            if g.get(k) is not None))
     if args.json:
-        with atomic_path(args.json) as tmp:
-            tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        write_json(args.json, doc)
         print(f"wrote {args.json}")
     return 0
 
@@ -52,8 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("run", type=Path, help="run directory (facefactor train --out RUN)")
     p.add_argument("store", type=Path, nargs="?", default=None,
                    help="dataset store (default: the one the run was trained on)")
-    p.add_argument("--split", default=None,
-                   help="split name (default: the run's, else \"default\", else the store's first)")
+    add_split_option(p, "the run's")
     p.add_argument("--part", default="test", choices=("train", "test", "val", "all"),
                    help="which samples of the split to evaluate (default test)")
     p.add_argument("--json", type=Path, default=None, help="write the result document here")

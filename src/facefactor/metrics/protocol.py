@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from facefactor._batching import batches
 from facefactor.metrics.curves import cumulative_error_curve
 from facefactor.metrics.decomposition import (
     disentanglement_error,
@@ -48,11 +49,6 @@ EVAL_SCHEMA = "facefactor.eval/1"
 CURVE_THRESHOLDS = tuple(float(x) for x in np.round(np.concatenate([
     np.arange(0.0, 5.01, 0.25), np.arange(5.5, 10.01, 0.5), np.arange(11.0, 20.01, 1.0),
     np.arange(22.5, 50.01, 2.5), np.arange(60.0, 200.01, 10.0)]), 2))
-
-
-def _batches(indices: np.ndarray, size: int):
-    for start in range(0, len(indices), size):
-        yield indices[start:start + size]
 
 
 def _to_tensor(model: Any, verts: np.ndarray) -> torch.Tensor:
@@ -111,7 +107,7 @@ def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "t
     id_codes, id_meshes, exp_meshes = [], [], []
     t_enc = t_dec = 0.0
     warm = False
-    for b in _batches(idx, batch_size):
+    for b in batches(idx, batch_size):
         gt = np.asarray(store.vertices[b], dtype=np.float64)
         x = _to_tensor(model, gt)
         if not warm:  # one warm-up call so timings exclude lazy initialisation
