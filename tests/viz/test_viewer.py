@@ -499,3 +499,39 @@ def _upload_face(app, parts_run, tmp_path):
     st = Store.open(parts_run["store"])
     data = _obj_bytes(tmp_path, np.asarray(st.vertices[2], np.float64), st.faces)
     return {"upload": app.add_upload(0, "toy.obj", data)["token"]}
+
+
+def test_lazy_app_opens_before_the_directions_and_ends_with_the_same(runs, app):
+    from facefactor.viz.viewer import ViewerApp
+
+    lazy = ViewerApp([runs["linear"], runs["pca"]], [runs["store"], runs["other"]], n_directions=3, lazy=True)
+    first = lazy.info()
+    assert set(first["loading"]) == {"done", "total", "text"} and first["loading"]["total"] == 2
+    # the view works while (or after) the directions are computed
+    out = lazy.compute({"run": 0, "face": {"store": 0, "index": 4}})
+    np.testing.assert_allclose(out["meshes"]["reconstruction"],
+                               app.compute({"run": 0, "face": {"store": 0, "index": 4}})["meshes"]["reconstruction"])
+    assert lazy.wait_ready(120) and lazy.info()["ready"]
+    for r_lazy, r in zip(lazy.info()["runs"], app.info()["runs"]):
+        for f_lazy, f in zip(r_lazy["factors"], r["factors"]):  # equal up to float32 rounding
+            assert {k: v for k, v in f_lazy.items() if k != "std"} == {k: v for k, v in f.items() if k != "std"}
+            np.testing.assert_allclose(f_lazy["std"], f["std"], rtol=1e-5)
+
+
+def test_faces_by_name_and_separate_heatmap_scales(app, runs):
+    from facefactor.data import Store
+
+    store = Store.open(runs["store"])
+    i = int(np.flatnonzero((np.asarray(store.samples.identity) == "id0002")
+                           & (np.asarray(store.samples.expression) == "smile"))[0])
+    by_name = app.compute({"run": 0, "face": {"store": 0, "index": "id0002/smile"}})
+    by_index = app.compute({"run": 0, "face": {"store": 0, "index": i}})
+    np.testing.assert_array_equal(by_name["meshes"]["input"], by_index["meshes"]["input"])
+    assert by_name["face"] == by_index["face"] and "(id0002, smile)" in by_name["face"]
+    with pytest.raises(ValueError, match="no identity 'nobody'"):
+        app.compute({"run": 0, "face": {"store": 0, "index": "nobody/smile"}})
+    edited = app.compute({"run": 0, "face": {"store": 0, "index": i}, "edits": {"identity": [3.0]}})
+    s = edited["summary"]
+    assert s["vmax_reconstruction"] >= s["e_max"] and s["vmax_edited"] >= s["change_max"]
+    assert s["vmax_edited"] > s["vmax_reconstruction"]
+    assert edited["vmax"] == max(s["vmax_reconstruction"], s["vmax_edited"])

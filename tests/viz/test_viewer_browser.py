@@ -227,3 +227,47 @@ def test_viewer_in_headless_chromium(served, tmp_path):
             assert errors == []
         finally:
             browser.close()
+
+
+def test_viewer_fills_the_canvas_picks_faces_by_name_and_labels_each_scale(served):
+    from playwright.sync_api import sync_playwright
+
+    srv = served["server"]
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(srv.url)
+            page.wait_for_function("window.facefactorViewer && window.facefactorViewer.ready", timeout=30_000)
+            _wait_computed(page, 1)
+            # the meshes fill the window's height (was 1.3 x the panel width: the top 40%)
+            share = page.evaluate("document.getElementById('view').clientHeight / window.innerHeight")
+            assert share > 0.8, share
+            # a face by name; then a name that does not exist keeps the face and its label
+            page.fill("#index", "id0003/smile")
+            page.click("#load")
+            _wait_computed(page, 2)
+            assert "(id0003, smile)" in page.inner_text("#label-input")
+            page.fill("#index", "id0003/nosuch")
+            page.click("#load")
+            page.wait_for_function("document.getElementById('message').textContent.includes('nosuch')",
+                                   timeout=30_000)
+            assert "no expression 'nosuch'" in page.inner_text("#message")
+            assert "(id0003, smile)" in page.inner_text("#label-input")
+            assert page.evaluate("window.facefactorViewer.face.index") == "id0003/smile"
+            # each heatmap on its own scale, named under its panel
+            n = page.evaluate("window.facefactorViewer.computed")
+            page.focus("#slider-identity-1")
+            page.keyboard.press("End")
+            page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
+                                   timeout=30_000)
+            page.check("#heatmap")
+            s = page.evaluate("window.facefactorViewer.result.summary")
+            assert s["vmax_edited"] > s["vmax_reconstruction"]  # a 3-std edit moves more than the error
+            assert f"colours 0-{s['vmax_reconstruction']:g} mm" in page.inner_text("#label-reconstruction")
+            assert f"colours 0-{s['vmax_edited']:g} mm" in page.inner_text("#label-edited")
+            assert errors == []
+        finally:
+            browser.close()

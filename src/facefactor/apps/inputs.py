@@ -184,7 +184,7 @@ def parse_face_spec(spec: str | os.PathLike) -> tuple[Path, int | str | None]:
         except ValueError:
             ident, slash, expr = selector.partition("/")
             if not slash or not ident or not expr:
-                raise ValueError(f"face {text!r}: expected STORE#index or STORE#identity/expression "
+                raise ValueError(f"face {text!r}: expected STORE#index (an integer index) or STORE#identity/expression "
                                  f"(e.g. stores/fw#id0003/smile), got {selector!r} after '#'") from None
             sel = selector
         if not Path(store).exists():

@@ -31,7 +31,8 @@ def build_server(args: argparse.Namespace):
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port: expected 0 to 65535, got {args.port}")
     app = ViewerApp(args.runs, args.store or [], max_upload_bytes=int(args.max_upload_mb * 2**20),
-                    n_directions=args.directions, progress=lambda msg: print(msg, flush=True))
+                    n_directions=args.directions, progress=lambda msg: print(msg, flush=True),
+                    lazy=getattr(args, "lazy", True))
     return make_server(app, args.host, args.port, verbose=args.verbose)
 
 

@@ -182,11 +182,17 @@ class LinearModel(FaceModel):
         if len(expressive) < config.latent_exp:
             raise ValueError(f"latent_exp={config.latent_exp} needs at least {config.latent_exp} "
                              f"expressive training samples, got {len(expressive)}; lower latent_exp")
+        from facefactor.progress import progress
+
+        bar = progress(3, "linear fit", "steps")  # expression basis, identity basis, priors
+        bar.set(f"expression basis: PCA of {len(expressive)} offsets")
         # Expression basis: uncentred PCA of the offsets from each sample's own neutral.
         order = np.argsort(idx, kind="stable")
         own = row_identity[order[np.searchsorted(idx, expressive, sorter=order)]]
         exp = principal_components(RowSource(vertices, expressive, offsets=neutrals, offset_index=own),
                                    config.latent_exp, center=False, **pca_kw)
+        bar.update(1)
+        bar.set(f"identity basis: PCA of {n_id} neutrals")
         # Identity basis: PCA of the neutrals (projected onto the complement of B_exp if orthogonal).
         mean = neutrals.mean(axis=0)
         dev = neutrals - mean
@@ -195,6 +201,8 @@ class LinearModel(FaceModel):
         ident = principal_components(RowSource(dev.reshape(n_id, nv, 3), np.arange(n_id)),
                                      config.latent_id, center=True, truncate=True, **pca_kw)
         del dev
+        bar.update(1)
+        bar.set("priors from the training codes")
         latent_id = int(ident.basis.shape[1])
         if latent_id < config.latent_id:
             # e.g. synthetic identities drawn from 40 modes: a 50-d identity code has 10 dead
@@ -213,6 +221,8 @@ class LinearModel(FaceModel):
             exp_codes[start:stop] = ((block - mean) @ pinv.T)[:, latent_id:]
         id_mu, id_factor = gaussian_fit(id_codes)
         exp_mu, exp_factor = gaussian_fit(exp_codes)
+        bar.update(1)
+        bar.close()
 
         model = cls({"num_vertices": nv, "num_faces": int(faces.shape[0]),
                      "latent_id": latent_id, "latent_exp": config.latent_exp,

@@ -595,11 +595,16 @@ def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLik
     labels = [Path(r).name or os.fspath(r) for r in runs]
     if len(set(labels)) < len(labels):
         labels = [os.fspath(r) for r in runs]
+    from facefactor.progress import progress
+
+    bar = progress(2 * len(runs), "report", "steps")  # per run: evaluation, then figures
     for run, label in zip(runs, labels):
+        bar.set(f"evaluating {label}")
         model = load_model(run)
         check_topology(model, store.num_vertices, store.faces, f"store {store.path}")
         doc, evaluated = load_or_evaluate(run, model, store, split, seed=seed)
         reports.append(RunReport(Path(run), f"{doc['method']} ({label})", model, doc, evaluated))
+        bar.update(1)
 
     # Best / median / worst reconstructions, each figure on its own error scale (the 99th
     # percentile of its errors, so that a good run's faces are not one dark blue beside a poor one).
@@ -614,6 +619,7 @@ def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLik
         recs.append(rec)
         errs.append(np.linalg.norm(rec - gt, axis=-1))  # (3, V)
     for r, idx, rec, err in zip(reports, picks, recs, errs):
+        bar.set(f"figures of {r.label}")
         vmax = _nice_max(float(np.percentile(err, 99)))
         meshes, colors, titles = [], [], []
         for k, (what, i) in enumerate(zip(("best", "median", "worst"), idx)):
@@ -636,6 +642,8 @@ def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLik
         else:
             r.figures.append(f'<p class="note">{html.escape(r.doc["method"])} does not disentangle identity '
                              "from expression: no decomposition, interpolation or transfer figure.</p>")
+        bar.update(1)
+    bar.close()
 
     table = metric_table_html([r.doc for r in reports], [r.label for r in reports])
     curves = cumulative_curves_svg([(r.label, r.doc["reconstruction"]["cumulative"]["thresholds_mm"],

@@ -140,7 +140,7 @@ class ViewerApp:
 
     def __init__(self, runs: Sequence[str | os.PathLike], stores: Sequence[str | os.PathLike] = (), *,
                  max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES, n_directions: int = 5,
-                 max_uploads: int = 32, progress: Any = None):
+                 max_uploads: int = 32, progress: Any = None, lazy: bool = False):
         from facefactor.apps.inputs import check_topology
         from facefactor.data import Store
         from facefactor.models import load_model
@@ -158,6 +158,11 @@ class ViewerApp:
         self._uploads: OrderedDict[str, _Upload] = OrderedDict()
         self._store_cache: dict[Path, Any] = {}
         say = progress or (lambda msg: None)
+        # The principal directions of the sliders come from encoding a store's faces (minutes for a
+        # large store): with ``lazy`` they are computed in a background thread after the server
+        # is up; ``info()["loading"]`` says how far it is and the page shows it.
+        self.loading: dict[str, Any] = {"done": 0, "total": 0, "text": ""}
+        self._stats_thread: threading.Thread | None = None
 
         self.stores: list[ViewerStore] = []
         names = _unique_names(stores)
@@ -182,9 +187,38 @@ class ViewerApp:
                 except ValueError:
                     continue
                 run.stores.append(s.id)
-            say(f"run {name}: {model.name}, codes {', '.join(run.factors)}; computing principal directions")
-            self._fit_statistics(run)
             self.runs.append(run)
+        self.loading["total"] = len(self.runs)
+        if lazy:
+            self._stats_thread = threading.Thread(target=self._fit_all, args=(say,), daemon=True,
+                                                  name="facefactor-viewer-stats")
+            self._stats_thread.start()
+        else:
+            self._fit_all(say)
+
+    def _fit_all(self, say: Any) -> None:
+        for run in self.runs:
+            text = f"run {run.name}: {run.model.name}, codes {', '.join(run.factors)}; computing principal directions"
+            self.loading["text"] = text
+            say(text)
+            try:
+                self._fit_statistics(run)
+            except Exception as err:  # noqa: BLE001 - a background thread: keep the reason for the page
+                for f in run.factors:
+                    run.why_no_stats.setdefault(f, f"computing the directions failed: {err}")
+            self.loading["done"] += 1
+        self.loading["text"] = ""
+
+    @property
+    def ready(self) -> bool:
+        """Whether every run's principal directions are computed."""
+        return self.loading["done"] >= self.loading["total"]
+
+    def wait_ready(self, timeout: float | None = None) -> bool:
+        """Wait for the background computation (``lazy``) to end; returns :attr:`ready`."""
+        if self._stats_thread is not None:
+            self._stats_thread.join(timeout)
+        return self.ready
 
     # -- set-up ----------------------------------------------------------------------------------
     def _fit_statistics(self, run: ViewerRun) -> None:
@@ -232,6 +266,7 @@ class ViewerApp:
                   for s in self.stores]
         bar = colormap(np.linspace(0.0, 1.0, 11), "jet", vmin=0.0, vmax=1.0)
         return {"runs": runs, "stores": stores, "max_upload_bytes": self.max_upload_bytes,
+                "ready": self.ready, "loading": dict(self.loading),
                 "slider_range": SLIDER_RANGE, "colorbar": np.round(255 * bar).astype(int).tolist()}
 
     def run(self, run_id: Any) -> ViewerRun:
@@ -304,7 +339,8 @@ class ViewerApp:
 
         Args:
             run: the run whose topology the face must have.
-            ref: ``{"store": id, "index": i}`` (a store sample, negative counting from the end) or
+            ref: ``{"store": id, "index": i}`` (a store sample, negative counting from the end, or
+                ``"identity/expression"`` by name) or
                 ``{"upload": token}``.
             what: what the face is, for messages.
 
@@ -327,10 +363,17 @@ class ViewerApp:
         sid = _int(ref.get("store"), f"{what}: store")
         if not 0 <= sid < len(self.stores):
             raise ValueError(f"{what}: no store {sid} (the viewer has {len(self.stores)})")
-        index = _int(ref.get("index"), f"{what}: index")
         s = self.stores[sid]
-        verts = load_face(f"{os.fspath(s.path)}#{index}", run.model, self._store_cache)
-        i = index % len(s.store) if len(s.store) else index
+        raw = ref.get("index")
+        if isinstance(raw, str) and "/" in raw:  # by name: "identity/expression"
+            from facefactor.apps.inputs import store_row
+
+            i = store_row(s.store, raw.strip(), f"{what} {s.name}#{raw.strip()}")
+            verts = load_face(f"{os.fspath(s.path)}#{i}", run.model, self._store_cache)
+        else:
+            index = _int(raw.strip() if isinstance(raw, str) else raw, f"{what}: index")
+            verts = load_face(f"{os.fspath(s.path)}#{index}", run.model, self._store_cache)
+            i = index % len(s.store) if len(s.store) else index
         st = s.store.samples
         return verts, f"{s.name}#{i} ({st.identity[i]}, {st.expression[i]})"
 
@@ -405,14 +448,19 @@ class ViewerApp:
                 meshes["expression"] = decode_numpy(model.expression_mesh(codes))[0]
         error = np.linalg.norm(recon - x, axis=1)
         change = np.linalg.norm(meshes["edited"] - x, axis=1)
-        vmax = _nice_max(max(float(error.max(initial=0.0)), float(change.max(initial=0.0))))
+        # Each heatmap on its own scale (an edit of 10 mm beside a 0.3 mm reconstruction error would
+        # leave the reconstruction one dark blue); "vmax" is the larger, for older pages.
+        vmax_rec = _nice_max(float(error.max(initial=0.0)))
+        vmax_edit = _nice_max(float(change.max(initial=0.0)))
+        vmax = max(vmax_rec, vmax_edit)
 
-        def rgb(v: np.ndarray) -> np.ndarray:
-            return np.round(255 * colormap(v, "jet", vmin=0.0, vmax=vmax)).astype(np.uint8)
+        def rgb(v: np.ndarray, top: float) -> np.ndarray:
+            return np.round(255 * colormap(v, "jet", vmin=0.0, vmax=top)).astype(np.uint8)
 
         summary = {"e_avd": float(error.mean()), "e_max": float(error.max(initial=0.0)),
-                   "change_mean": float(change.mean()), "change_max": float(change.max(initial=0.0))}
-        return {"meshes": meshes, "colors": {"reconstruction": rgb(error), "edited": rgb(change)},
+                   "change_mean": float(change.mean()), "change_max": float(change.max(initial=0.0)),
+                   "vmax_reconstruction": vmax_rec, "vmax_edited": vmax_edit}
+        return {"meshes": meshes, "colors": {"reconstruction": rgb(error, vmax_rec), "edited": rgb(change, vmax_edit)},
                 "error": error, "change": change, "vmax": vmax, "face": face_name, "expression": expr_name,
                 "summary": summary}
 

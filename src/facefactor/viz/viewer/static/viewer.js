@@ -94,7 +94,9 @@ function setPanels(names, faces) {
 function resize() {
   const width = canvas.parentElement.clientWidth;
   const n = Math.max(panels.length, 1);
-  const height = Math.max(200, Math.min(window.innerHeight - 90, Math.round(1.3 * width / n)));
+  // Fill the window below the labels (and above the colour bar), whatever the number of panels.
+  const above = $("labels").offsetHeight, below = 34;  // the colour bar's row, shown or not
+  const height = Math.max(200, window.innerHeight - above - below - 4);
   renderer.setPixelRatio(window.devicePixelRatio || 1);
   renderer.setSize(width, height, true);
   draw();
@@ -165,11 +167,13 @@ function showResult(result, refit) {
   const s = result.summary;
   const small = (n, text) => { const el = $(`label-${n}`); if (el) el.querySelector("small").textContent = text; };
   small("input", result.face);
-  small("reconstruction", `E_avd ${s.e_avd.toFixed(3)} mm, max ${s.e_max.toFixed(3)}`);
-  small("edited", `from input: mean ${s.change_mean.toFixed(3)} mm, max ${s.change_max.toFixed(3)}`);
+  const mm = (v) => `${+Number(v).toPrecision(3)}`;
+  const scale = (top) => (state.heatmap ? `; colours 0-${mm(top)} mm` : "");
+  small("reconstruction", `E_avd ${s.e_avd.toFixed(3)} mm, max ${s.e_max.toFixed(3)}${scale(s.vmax_reconstruction)}`);
+  small("edited", `from input: mean ${s.change_mean.toFixed(3)} mm, max ${s.change_max.toFixed(3)}${scale(s.vmax_edited)}`);
   if (result.expression) small("expression", `of ${result.expression}`);
   $("colorbar").hidden = !state.heatmap;
-  $("cb-max").textContent = `${result.vmax} mm`;
+  $("cb-max").textContent = `top: reconstruction ${mm(s.vmax_reconstruction)} mm, edited ${mm(s.vmax_edited)} mm`;
   $("status").textContent = `${run.method}: ${result.face}` + (result.expression ? `, expression of ${result.expression}` : "");
   draw();
 }
@@ -185,14 +189,16 @@ function viewRequest() {
 
 async function compute(refit = false) {
   if (state.face === null) return;
-  if (state.busy) { state.pending = true; state.pendingRefit ||= refit; return; }
+  if (state.busy) { state.pending = true; state.pendingRefit ||= refit; return true; }
   state.busy = true;
+  let ok = false;
   try {
     const result = await api("/api/compute", { method: "POST", headers: { "Content-Type": "application/json" },
                                                 body: JSON.stringify(viewRequest()) });
     state.result = result;
     showResult(result, refit);
     state.computed += 1;
+    ok = true;
   } catch (err) {
     showMessage(err.message);
   } finally {
@@ -203,6 +209,7 @@ async function compute(refit = false) {
     state.pending = false; state.pendingRefit = false;
     await compute(again);
   }
+  return ok;
 }
 
 async function upload(file, onto) {
@@ -324,15 +331,19 @@ async function selectRun(id) {
 
 function wire() {
   $("run").addEventListener("change", () => selectRun(Number($("run").value)).catch((e) => showMessage(e.message)));
-  $("load").addEventListener("click", () => {
-    state.face = { store: Number($("store").value), index: Math.trunc(Number($("index").value)) };
+  $("load").addEventListener("click", async () => {
+    // A face by index (12, -1) or by name (id0003/smile); a failed load keeps the previous face.
+    const text = $("index").value.trim();
+    const previous = state.face;
+    state.face = { store: Number($("store").value), index: text.includes("/") ? text : Math.trunc(Number(text)) };
     showMessage("");
+    if (!(await compute(true))) { state.face = previous; }
     updateFaceNames();
-    compute(true);
   });
   $("upload").addEventListener("change", async (ev) => { await upload(ev.target.files[0], "face"); ev.target.value = ""; });
   $("load-expr").addEventListener("click", () => {
-    state.expr = { store: Number($("expr-store").value), index: Math.trunc(Number($("expr-index").value)) };
+    const text = $("expr-index").value.trim();
+    state.expr = { store: Number($("expr-store").value), index: text.includes("/") ? text : Math.trunc(Number(text)) };
     updateFaceNames();
     $("expr-name").textContent = `${$("expr-store").selectedOptions[0].textContent.split(" (")[0]}#${state.expr.index}`;
     compute();
@@ -372,10 +383,24 @@ async function start() {
     }));
     wire();
     await selectRun(0);
+    if (!state.info.ready) waitForDirections();
   } catch (err) {
     showMessage(err.message);
   }
   state.ready = true;
+}
+
+// The server computes the sliders' principal directions after it opens its port: show how far
+// it is, and build the sliders when they are there.
+async function waitForDirections() {
+  const info = await api("/api/info");
+  const l = info.loading;
+  $("status").textContent = info.ready ? "" :
+    `computing principal directions for the sliders: ${l.done}/${l.total} runs done${l.text ? ` (${l.text})` : ""}`;
+  if (!info.ready) { setTimeout(() => waitForDirections().catch((e) => showMessage(e.message)), 1000); return; }
+  state.info.runs = info.runs;
+  state.info.ready = true;
+  if (state.run !== null) buildSliders(state.info.runs[state.run]);
 }
 
 start();
