@@ -36,6 +36,7 @@ _LAZY = {
     "load_face": ("facefactor._api", "load_face"),
     "as_batch": ("facefactor._api", "as_batch"),
     "transfer": ("facefactor._api", "transfer"),
+    "zoo": ("facefactor.zoo", None),
 }
 
 __all__ = ["__version__", *sorted(_LAZY)]

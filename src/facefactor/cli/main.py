@@ -29,6 +29,7 @@ _COMMAND_MODULES = (
     "facefactor.cli.demo",
     "facefactor.cli.report",
     "facefactor.cli.serve",
+    "facefactor.cli.zoo",
 )
 
 # Exceptions that mean bad input or environment, reported as one line.

@@ -1,0 +1,46 @@
+"""The model zoo: a recipe builds a store, a run and its eval.json once, then they are reused."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from facefactor import zoo
+from facefactor.cli.main import main
+
+
+@pytest.fixture()
+def tiny_zoo(tmp_path, monkeypatch):
+    monkeypatch.setenv(zoo.ZOO_ENV, str(tmp_path / "zoo"))
+    recipe = zoo.Recipe("tiny-linear", 1, "linear", "a tiny linear model", "a few seconds", ids=6,
+                        resolution=24, overrides=("latent_id=3", "latent_exp=6"), eval_pairs=50,
+                        eval_specificity=20)
+    monkeypatch.setitem(zoo.RECIPES, recipe.name, recipe)
+    return recipe
+
+
+def test_build_then_reuse_then_rebuild_on_a_new_version(tiny_zoo, monkeypatch, capsys):
+    import facefactor as ff
+
+    assert main(["zoo", "build", "tiny-linear"]) == 0
+    out = capsys.readouterr().out
+    assert "1/3 store" in out and "| tiny-linear |" in out and "ready: facefactor eval" in out
+    home = zoo.zoo_dir() / "tiny-linear"
+    doc = json.loads((home / "run" / "eval.json").read_text())
+    assert doc["method"] == "linear" and doc["reconstruction"]["e_avd"]["mean"] > 0
+    stamp = (home / "run" / "model.safetensors").stat().st_mtime_ns
+    model = ff.zoo.load("tiny-linear")  # reused: nothing rebuilt
+    assert model.name == "linear" and (home / "run" / "model.safetensors").stat().st_mtime_ns == stamp
+    assert main(["zoo", "build", "tiny-linear"]) == 0 and "built already" in capsys.readouterr().out
+    assert main(["zoo", "list"]) == 0
+    assert "tiny-linear" in capsys.readouterr().out
+    monkeypatch.setitem(zoo.RECIPES, "tiny-linear", zoo.Recipe(**{**tiny_zoo.__dict__, "version": 2}))
+    assert not zoo.is_built("tiny-linear")  # a new recipe version is rebuilt
+
+
+def test_unknown_and_unbuilt_names(tiny_zoo, capsys):
+    assert main(["zoo", "build", "nope"]) == 1
+    assert "no model 'nope'; the zoo has" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="facefactor zoo build tiny-linear"):
+        zoo.load("tiny-linear", build_missing=False)
