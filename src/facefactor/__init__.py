@@ -32,7 +32,7 @@ _LAZY = {
     "read_mesh": ("facefactor.io", "read_mesh"),
     "write_mesh": ("facefactor.io", "write_mesh"),
     "Store": ("facefactor.data", "Store"),
-    "train": ("facefactor.workflow", "train_run"),
+    "train_run": ("facefactor.workflow", "train_run"),
     "load_face": ("facefactor._api", "load_face"),
     "as_batch": ("facefactor._api", "as_batch"),
     "transfer": ("facefactor._api", "transfer"),

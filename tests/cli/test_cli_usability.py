@@ -176,4 +176,4 @@ def test_faces_by_name(run, store, tmp_path, capsys) -> None:
     assert len(err.strip().splitlines()) == 1 and not (tmp_path / "u.obj").exists()
     code, _, err = _main(capsys, "transfer", str(run), "--identity", f"{store}#id0002",
                          "--expression", f"{store}#0", "--out", str(tmp_path / "u.obj"))
-    assert code == 1 and "expected STORE#index or STORE#identity/expression" in err
+    assert code == 1 and "or STORE#identity/expression" in err

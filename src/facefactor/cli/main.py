@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="facefactor", description=facefactor.__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"facefactor {facefactor.__version__}")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
-    parser.add_argument("-q", "--quiet", action="store_true",
+    parser.add_argument("-q", "--quiet", action="store_true", dest="global_quiet",
                         help="no progress bars or progress lines (errors and results still print)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in _COMMAND_MODULES:
@@ -136,12 +136,21 @@ def main(argv: list[str] | None = None) -> int:
     """Run the CLI on ``argv`` and return the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    from facefactor import progress
+
+    shown, was_quiet = warnings.showwarning, progress._QUIET
     if not args.debug:
         warnings.showwarning = _one_line_warning
-    if args.quiet:
-        from facefactor.progress import set_quiet
+    if args.global_quiet or getattr(args, "quiet", False):  # a subcommand's own --quiet too
+        progress.set_quiet(True)
+    try:
+        return _dispatch(parser, args)
+    finally:
+        # main() called in-process (tests, scripts) leaves both settings as they were
+        progress._QUIET, warnings.showwarning = was_quiet, shown
 
-        set_quiet(True)
+
+def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help(sys.stderr)
         return 2
