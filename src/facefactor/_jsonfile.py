@@ -22,6 +22,8 @@ def read_json(path: str | os.PathLike, hint: str = "") -> Any:
         return json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"{os.fspath(path)}: not valid JSON ({err}){hint}") from None
+    except RecursionError:  # arrays nested deeper than the interpreter's stack
+        raise ValueError(f"{os.fspath(path)}: not valid JSON (nested too deeply){hint}") from None
 
 
 def write_json(path: str | os.PathLike, doc: Any, indent: int = 2, **kwargs: Any) -> None:

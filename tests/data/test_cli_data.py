@@ -81,7 +81,9 @@ def test_export_flat_indices_and_split(manifest_csv, tmp_path, capsys):
     assert main(["data", "import", "manifest", str(manifest_csv), str(out), "--quiet"]) == 0
     assert main(["data", "export", str(out), str(tmp_path / "flat"), "--indices", "1", "3-4"]) == 0
     files = sorted(p.name for p in (tmp_path / "flat").iterdir())
-    assert files == ["000001.obj", "000003.obj", "000004.obj", "manifest.csv"]
+    assert files == [".facefactor.json", "000001.obj", "000003.obj", "000004.obj", "manifest.csv"]
+    owner = json.loads((tmp_path / "flat" / ".facefactor.json").read_text())
+    assert owner["kind"] == "export" and owner["entries"] == files[1:]
     assert main(["data", "import", "manifest", str(tmp_path / "flat"), str(tmp_path / "sub"), "--quiet"]) == 0
     store, sub = Store.open(out), Store.open(tmp_path / "sub")
     np.testing.assert_array_equal(sub.vertices, store.vertices[[1, 3, 4]])
@@ -141,3 +143,60 @@ def test_parse_indices_and_extension_hook():
             cli_data.add_data_command("info", configure, lambda a: 0)
     finally:
         cli_data._EXTRA_COMMANDS.clear()
+
+
+def test_nan_vertices_in_a_damaged_store_are_located(manifest_csv, tmp_path, capsys):
+    """The writer refuses non-finite vertices; a store damaged afterwards is reported where it is
+    damaged (data info), and eval blames the store, not the prediction."""
+    from facefactor.data.store_writer import StoreWriter
+
+    out = tmp_path / "s"
+    assert main(["data", "import", "manifest", str(manifest_csv), str(out)]) == 0
+    store = Store.open(out)
+    v = np.asarray(store.vertices[0], np.float64).copy()
+    v[5, 1] = np.nan
+    with pytest.raises(ValueError, match="non-finite vertex coordinates"):
+        with StoreWriter(tmp_path / "w", name="w", faces=store.faces, num_vertices=store.num_vertices) as w:
+            w.add(v, "a", "neutral")
+    assert not (tmp_path / "w").exists()
+    lo, hi = store.bounding_box()
+    mm = np.load(out / "vertices.npy", mmap_mode="r+")
+    mm[2, 7, 0] = np.nan
+    mm[4, 0, 2] = np.inf
+    mm.flush()
+    del mm
+    capsys.readouterr()
+    assert main(["data", "info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert ("DAMAGED      2 sample(s) with non-finite vertices (NaN or inf): sample 2 (alice/frown) at vertex 7, "
+            "sample 4 (bob/smile) at vertex 0") in text
+    bbox = next(line for line in text.splitlines() if line.startswith("bbox"))
+    assert "nan" not in bbox and bbox.endswith("(of the finite vertices)")
+    assert main(["data", "info", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["non_finite"]["num_samples"] == 2 and info["non_finite"]["samples"][0]["first_vertex"] == 7
+    damaged = Store.open(out)
+    lo2, hi2 = damaged.bounding_box()
+    assert np.isfinite(lo2).all() and np.isfinite(hi2).all()
+    with pytest.raises(ValueError, match=r"2 sample\(s\) have non-finite vertices \(NaN or inf\): sample 2 "
+                                         r"\(alice/frown\) at vertex 7, sample 4 \(bob/smile\) at vertex 0"):
+        damaged.check_finite()
+    damaged.check_finite([0, 1, 3])  # the sound samples
+
+
+def test_eval_of_a_damaged_store_blames_the_store(tmp_path, capsys):
+    from facefactor.data.synth import SynthConfig, synthesize
+    from facefactor.workflow import train_run
+
+    store = synthesize(SynthConfig(preset="fw", source="procedural", ids=3, resolution=24), tmp_path / "s",
+                       progress=lambda m: None)
+    run = train_run("pca", store, tmp_path / "run", overrides=["latent=3"])
+    mm = np.load(store / "vertices.npy", mmap_mode="r+")
+    mm[len(mm) - 1, 3, 1] = np.nan
+    mm.flush()
+    del mm
+    capsys.readouterr()
+    assert main(["eval", str(run), str(store), "--part", "all", "--no-generation"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "1 sample(s) have non-finite vertices (NaN or inf): sample" in err
+    assert "at vertex 3" in err and "pred" not in err
