@@ -58,11 +58,11 @@ class Recipe:
 
 RECIPES: dict[str, Recipe] = {r.name: r for r in (
     Recipe("linear-fw", 1, "linear", "linear identity + expression model (FLAME-style) on the procedural fw preset",
-           "about 1 min", overrides=("latent_id=20", "latent_exp=20")),
+           "under 2 min", overrides=("latent_id=20", "latent_exp=20")),
     Recipe("bilinear-fw", 1, "bilinear", "bilinear model (FaceWarehouse) on the procedural fw preset",
-           "about 1 min", overrides=("latent_id=20", "latent_exp=20")),
+           "under 2 min", overrides=("latent_id=20", "latent_exp=20")),
     Recipe("pca-fw", 1, "pca", "PCA 3DMM of all training meshes on the procedural fw preset",
-           "about 1 min", overrides=("latent=40",)),
+           "not measured", overrides=("latent=40",)),
 )}
 
 
