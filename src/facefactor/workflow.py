@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import facefactor
-from facefactor._atomic import OWNER_MARKER, atomic_path, check_replaceable, write_owner
+from facefactor._atomic import OWNER_MARKER, check_replaceable, write_owner
 from facefactor._jsonfile import read_json, write_json
 from facefactor._lock import output_lock
 from facefactor.config import config_to_dict, resolve_config, save_config
