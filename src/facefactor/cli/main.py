@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+import warnings
 
 import facefactor
 
@@ -29,6 +31,7 @@ _COMMAND_MODULES = (
     "facefactor.cli.demo",
     "facefactor.cli.report",
     "facefactor.cli.serve",
+    "facefactor.cli.zoo",
 )
 
 # Exceptions that mean bad input or environment, reported as one line.
@@ -60,13 +63,51 @@ class _Parser(argparse.ArgumentParser):
             self._inner = False
 
     def error(self, message: str) -> None:  # noqa: D401 - argparse API
-        self.exit(2, f"facefactor: error: {self.prog}: {message}\n")
+        # ``self.prog`` already starts with "facefactor" (e.g. "facefactor train"): one prefix.
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+# One example per command, shown at the end of its --help (README's commands, names as there).
+_EXAMPLES = {
+    "data import": "facefactor data import facewarehouse /data/FaceWarehouse stores/fwh --units mm --align",
+    "data info": "facefactor data info stores/fw --json",
+    "data export": "facefactor data export stores/fw meshes/ --split default:test --format ply",
+    "data synth": "facefactor data synth fw stores/fw-proc --source procedural --ids 30",
+    "data render": "facefactor data render stores/fw --out grid.png --select 0-5 --color parts",
+    "data fetch-ict": "facefactor data fetch-ict ~/ICT-FaceKit",
+    "metrics": "facefactor metrics pred/ gt/ --regions --json metrics.json",
+    "eval": "facefactor eval runs/linear --json runs/linear/eval.json",
+    "transfer": "facefactor transfer runs/linear --identity stores/fw#id0003/neutral "
+                "--expression stores/fw#id0007/smile --out smile.obj",
+    "neutralize": "facefactor neutralize runs/linear face.obj --out neutral.obj",
+    "interpolate": "facefactor interpolate runs/linear stores/fw#id0003/smile stores/fw#id0003/anger "
+                   "--factor expression --steps 5 --out interp/",
+    "sample": "facefactor sample runs/linear -n 8 --out samples/",
+    "recognize": "facefactor recognize runs/linear --gallery stores/fw --probe stores/fw",
+    "edit": "facefactor edit runs/linear stores/fw#id0003/neutral --factor identity --direction pc1 "
+            "--amount 2 --out edited.obj",
+    "demo": "facefactor demo --out ~/.cache/facefactor/demo",
+    "report": "facefactor report runs/linear runs/bilinear --store stores/fw --out report.html",
+    "serve": "facefactor serve runs/linear --store stores/fw",
+}
+
+
+def _add_examples(parser: argparse.ArgumentParser, path: str = "") -> None:
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                key = f"{path} {name}".strip()
+                if not sub.epilog and key in _EXAMPLES:
+                    sub.epilog = f"example: {_EXAMPLES[key]}"
+                _add_examples(sub, key)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="facefactor", description=facefactor.__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"facefactor {facefactor.__version__}")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
+    parser.add_argument("-q", "--quiet", action="store_true", dest="global_quiet",
+                        help="no progress bars or progress lines (errors and results still print)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in _COMMAND_MODULES:
         try:
@@ -76,6 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(sub)
+    _add_examples(parser)
     return parser
 
 
@@ -86,15 +128,42 @@ def _message(err: BaseException) -> str:
     return " ".join(text.split("\n"))
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
+    """``warnings.showwarning`` for the CLI: "facefactor: warning: ..." on one line, no source."""
+    text = " ".join(str(message).split())
+    print(f"facefactor: warning: {text}", file=sys.stderr if file is None else file)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI on ``argv`` and return the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    from facefactor import progress
+
+    shown, was_quiet = warnings.showwarning, progress._QUIET
+    if not args.debug:
+        warnings.showwarning = _one_line_warning
+    if args.global_quiet or getattr(args, "quiet", False):  # a subcommand's own --quiet too
+        progress.set_quiet(True)
+    try:
+        return _dispatch(parser, args)
+    finally:
+        # main() called in-process (tests, scripts) leaves both settings as they were
+        progress._QUIET, warnings.showwarning = was_quiet, shown
+
+
+def _dispatch(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help(sys.stderr)
         return 2
     try:
         code = args.func(args)
+    except BrokenPipeError:
+        # The reader went away (``facefactor data info --json | head``): not an error of ours.
+        # Point stdout at devnull so the interpreter's final flush does not fail again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         print("facefactor: interrupted", file=sys.stderr)
         return 130

@@ -37,5 +37,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, metavar="report.html", help="the HTML file to write")
     add_split_option(p, "the first run's")
     p.add_argument("--cell", type=int, default=160, help="pixels of one rendered face (default 160)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the faces picked for the figures (default 0)")
     p.set_defaults(func=_run)

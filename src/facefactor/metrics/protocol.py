@@ -44,8 +44,11 @@ from facefactor.metrics.summary import summarize
 __all__ = ["EVAL_SCHEMA", "evaluate", "format_eval_table", "CURVE_THRESHOLDS"]
 
 EVAL_SCHEMA = "facefactor.eval/1"
-#: thresholds (mm) of the cumulative error curve
-CURVE_THRESHOLDS = tuple(float(x) for x in np.round(np.arange(0.0, 5.01, 0.25), 2))
+#: thresholds (mm) of the cumulative error curve: every 0.25 mm to 5 mm, then coarser to 200 mm
+#: so that the curve of a poor model reaches 100% too (the report plots the span the data need)
+CURVE_THRESHOLDS = tuple(float(x) for x in np.round(np.concatenate([
+    np.arange(0.0, 5.01, 0.25), np.arange(5.5, 10.01, 0.5), np.arange(11.0, 20.01, 1.0),
+    np.arange(22.5, 50.01, 2.5), np.arange(60.0, 200.01, 10.0)]), 2))
 
 
 def _to_tensor(model: Any, verts: np.ndarray) -> torch.Tensor:
@@ -192,10 +195,16 @@ def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "t
         if len(train) > max_train_for_sp:
             train = np.sort(np.random.default_rng(seed).choice(train, max_train_for_sp, replace=False))
         train_verts = np.asarray(store.vertices[train], dtype=np.float32)
-        g = generation_metrics(model, train_verts, samples.identity[train], samples.expression[train],
-                               n_pairs=n_pairs, n_specificity=n_specificity, seed=seed)
-        doc["generation"] = g.as_dict()
-        doc["generation"]["n_train_for_sp"] = int(len(train))
+        from facefactor.metrics.generation import SamplesOutOfRangeError
+
+        try:
+            g = generation_metrics(model, train_verts, samples.identity[train], samples.expression[train],
+                                   n_pairs=n_pairs, n_specificity=n_specificity, seed=seed)
+        except SamplesOutOfRangeError as err:
+            doc["unsupported"]["generation"] = str(err)
+        else:
+            doc["generation"] = g.as_dict()
+            doc["generation"]["n_train_for_sp"] = int(len(train))
     elif "sample" not in caps:
         doc["unsupported"]["generation"] = f"{doc['method']} cannot sample"
     return doc

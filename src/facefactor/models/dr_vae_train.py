@@ -53,10 +53,10 @@ def train_dr_vae(cls: Any, store: Any, train_indices: Any, config: DRVAEConfig, 
     regress = config.representation == "dr" and config.centroid == "regress"
     if regress or config.prior == "fitted":
         rows, zi, ze = model.training_codes(data, seed=config.seed)
+        if config.prior == "fitted":  # first: the centroid fit reads the prior
+            model.fit_prior(zi, ze)
         if regress:
             model.fit_centroids(data, rows, zi, ze)
-        if config.prior == "fitted":
-            model.fit_prior(zi, ze)
     doc = {"prepare_s": round(prep_s, 3), "phase_wall_s": {k: round(v, 3) for k, v in timings.items()},
            **data.summary()}
     with atomic_path(run_dir / "dr_vae_data.json") as tmp:
