@@ -78,12 +78,12 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("register", help="register a folder of raw scans into a new store",
                        description="Register every scan in SCANDIR to STORE's template topology "
                                    "(non-rigid ICP) and write the results as a new store OUT.")
-    p.add_argument("scandir", type=Path, metavar="SCANDIR")
-    p.add_argument("out", type=Path, metavar="OUT")
-    p.add_argument("--template", type=Path, required=True, metavar="STORE")
-    p.add_argument("--model", type=Path, default=None, metavar="RUN")
+    p.add_argument("scandir", type=Path, metavar="SCANDIR", help="folder of scans (meshes or point clouds; sub-folders name identities, NAME.lmk.txt gives landmarks)")
+    p.add_argument("out", type=Path, metavar="OUT", help="the new store's directory")
+    p.add_argument("--template", type=Path, required=True, metavar="STORE", help="store whose mean face is the template (its topology, landmarks and parts)")
+    p.add_argument("--model", type=Path, default=None, metavar="RUN", help="fit this model to each scan first (initialisation of the non-rigid ICP)")
     p.add_argument("--units", type=float, default=None, metavar="MM",
                    help="millimetres per scan unit (the store is in mm); default: the scans are in mm")
-    p.add_argument("--max-distance", type=float, default=10.0, metavar="MM")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--max-distance", type=float, default=10.0, metavar="MM", help="template vertices farther than this from the scan count as unmatched (default 10 mm)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it is a store facefactor wrote")
     p.set_defaults(func=_run)

@@ -89,36 +89,36 @@ def register_data(sub: argparse._SubParsersAction) -> None:
                        description="Put the nose, eyes and/or mouth of face a onto face b (Gu 2024, "
                                    "section 4.1.4): affine fit of the part's ring, Laplacian blend. "
                                    "OUT ending in .obj/.ply writes one mesh (--a, --b); otherwise a store.")
-    p.add_argument("store", type=Path)
+    p.add_argument("store", type=Path, help="store with part labels (regions.npy)")
     p.add_argument("out", type=Path, help="a store directory, or a .obj/.ply file for one composite")
     p.add_argument("--a", type=_nonneg_int, default=None, help="sample giving the parts")
     p.add_argument("--b", type=_nonneg_int, default=None, help="sample giving the rest")
     p.add_argument("--pairs", type=_positive_int, default=16,
                    help="random (a, b) pairs of neutrals of different identities (default 16)")
     p.add_argument("--parts", default="nose,eyes,mouth", help="comma-separated parts (default all)")
-    p.add_argument("--blend", choices=BLENDS, default="laplacian")
-    p.add_argument("--fit", choices=FITS, default="affine")
+    p.add_argument("--blend", choices=BLENDS, default="laplacian", help="laplacian (seamless, default) or affine (the fitted part alone, Table 4.7's ablation)")
+    p.add_argument("--fit", choices=FITS, default="affine", help="transform of the part's ring onto the graft site: affine (default) or similarity")
     p.add_argument("--sequential", action="store_true",
                    help="also the parts networks' targets (all three parts): template nose, then "
                         "eyes, then mouth")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random pairs (default 0)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if facefactor wrote it")
     p.set_defaults(func=_swap)
 
     s = sub.add_parser("sdf", help="SDF samples (surface + normals, near, uniform) of every mesh",
                        description="Signed-distance samples of each face for implicit models, "
                                    "written as memory-mapped arrays (needs facefactor[sdf]).")
-    s.add_argument("store", type=Path)
+    s.add_argument("store", type=Path, help="store of meshes to sample")
     s.add_argument("out", type=Path, help="directory to create, e.g. STORE.sdf")
     s.add_argument("--surface", type=_nonneg_int, default=50_000, help="surface points per mesh (50000)")
     s.add_argument("--near", type=_nonneg_int, default=10_000, help="near-surface points per mesh (10000)")
     s.add_argument("--uniform", type=_nonneg_int, default=5_000, help="points uniform in the ball (5000)")
     s.add_argument("--near-sigma", type=_positive_float, nargs="+", default=[1.0, 5.0], metavar="MM",
                    help="noise scales of the near points (default 1 5)")
-    s.add_argument("--sign", choices=SIGN_METHODS, default="winding")
+    s.add_argument("--sign", choices=SIGN_METHODS, default="winding", help="inside/outside by the fast winding number (default) or the pseudo-normal")
     s.add_argument("--workers", type=_positive_int, default=1, help="processes (default 1)")
     s.add_argument("--max", type=_positive_int, default=None, help="only the first N meshes")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="seed of the samples (sample i uses [seed, i]; default 0)")
     s.add_argument("--quiet", action="store_true", help="no progress lines")
-    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--overwrite", action="store_true", help="replace OUT if facefactor wrote it")
     s.set_defaults(func=_sdf)

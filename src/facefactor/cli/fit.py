@@ -137,34 +137,34 @@ def register(subparsers: Any) -> None:
                               description="Fit RUN's model to a raw scan (mesh of any topology, or a point "
                                           "cloud .xyz/.txt/.npy/.ply) and write fitted.obj, codes.json, "
                                           "residuals.npy and summary.json into DIR.")
-    p.add_argument("run", type=Path, metavar="RUN")
-    p.add_argument("scan", type=Path, metavar="SCAN")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument("run", type=Path, metavar="RUN", help="run directory of a model that decodes codes to vertices")
+    p.add_argument("scan", type=Path, metavar="SCAN", help="mesh (.obj .ply .off .wrl) or point cloud (.xyz .txt .pts .npy, .ply without faces)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (fitted.obj, codes.json, residuals.npy, summary.json)")
     p.add_argument("--landmarks", type=Path, default=None, metavar="L.txt",
                    help="3D landmarks on the scan, one 'x y z' per line in the store's landmark order")
     p.add_argument("--store", type=Path, default=None,
                    help="store whose landmark definition --landmarks follows (default: RUN's training store)")
     p.add_argument("--units", type=_positive_float, default=None, metavar="MM",
                    help="millimetres per scan unit when known (1 for mm, 1000 for m); default: estimate the scale")
-    p.add_argument("--iterations", type=_positive_int, default=None)
-    p.add_argument("--optimizer", choices=("gauss-newton", "adam"), default=None)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--iterations", type=_positive_int, default=None, help="code optimisation steps (default: the optimiser's own)")
+    p.add_argument("--optimizer", choices=("gauss-newton", "adam"), default=None, help="gauss-newton (default) or adam (Tewari 2021, step 0.05)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the point subsets and of the prior's samples (default 0)")
+    p.add_argument("--overwrite", action="store_true", help="replace DIR if it exists")
     p.set_defaults(func=_run_fit)
 
     r = subparsers.add_parser("register", help="register a raw scan to a store's template by non-rigid ICP",
                               description="Deform the template (STORE's mean face, or a model fit with "
                                           "--model) onto SCAN by non-rigid ICP (Amberg et al. 2007); write "
                                           "MESH and MESH.json (matched / unmatched template vertices).")
-    r.add_argument("scan", type=Path, metavar="SCAN")
-    r.add_argument("--template", type=Path, required=True, metavar="STORE")
-    r.add_argument("--out", type=Path, required=True, metavar="MESH")
+    r.add_argument("scan", type=Path, metavar="SCAN", help="mesh or point cloud to register")
+    r.add_argument("--template", type=Path, required=True, metavar="STORE", help="store whose mean face is the template (its topology and landmarks)")
+    r.add_argument("--out", type=Path, required=True, metavar="MESH", help="registered mesh (.obj or .ply), with MESH.json beside it")
     r.add_argument("--model", type=Path, default=None, metavar="RUN", help="fit this model first (initialisation)")
-    r.add_argument("--landmarks", type=Path, default=None, metavar="L.txt")
-    r.add_argument("--units", type=_positive_float, default=None, metavar="MM")
+    r.add_argument("--landmarks", type=Path, default=None, metavar="L.txt", help="3D landmarks of the scan, one per line, in the store's landmark order")
+    r.add_argument("--units", type=_positive_float, default=None, metavar="MM", help="millimetres per scan unit when known (default: estimated with the scale)")
     r.add_argument("--max-distance", type=_positive_float, default=10.0, metavar="MM",
                    help="reject correspondences farther than this (default 10 mm)")
-    r.add_argument("--overwrite", action="store_true")
+    r.add_argument("--overwrite", action="store_true", help="replace MESH if it exists")
     r.set_defaults(func=_run_register)
 
 

@@ -89,6 +89,13 @@ _EXAMPLES = {
     "demo": "facefactor demo --out ~/.cache/facefactor/demo",
     "report": "facefactor report runs/linear runs/bilinear --store stores/fw --out report.html",
     "serve": "facefactor serve runs/linear --store stores/fw",
+    "fit": "facefactor fit runs/linear scan.ply --landmarks scan.lmk.txt --out fits/scan",
+    "register": "facefactor register scan.ply --template stores/fw --model runs/linear --out scan_registered.obj",
+    "data register": "facefactor data register scans/ stores/mine --template stores/fw --model runs/linear",
+    "data swap": "facefactor data swap stores/fw swapped.obj --a 0 --b 47 --parts nose,mouth",
+    "data sdf": "facefactor data sdf stores/scape stores/scape.sdf --workers 2",
+    "decode": "facefactor decode runs/parts-sdf runs/parts-sdf/train_codes.safetensors --name id0001/e00 "
+              "--resolution 128 --out face.obj",
 }
 
 

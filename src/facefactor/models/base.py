@@ -324,8 +324,14 @@ def _read_model_json(meta_path: Path) -> dict[str, Any]:
             stack.extend((f"{where}[{i}]", v) for i, v in enumerate(node))
         elif (type(node) is int and abs(node) > 2**53) or (type(node) is float and not math.isfinite(node)):
             raise ValueError(f"{meta_path}: {where}: {node!r} is out of range")
+    try:
+        implicit = "implicit" in get_model_class(doc["method"]).capabilities
+    except ValueError:
+        implicit = False  # an unknown method is load_model's to report
     for key, low, high in (("num_vertices", 3, MAX_MODEL_VERTICES), ("num_faces", 1, MAX_MODEL_FACES)):
         value = config.get(key)
+        if implicit and value is None:  # an implicit surface (e.g. parts-sdf) has no fixed topology
+            continue
         if type(value) is not int or not low <= value <= high:
             raise ValueError(f"{meta_path}: config.{key}: expected an integer in [{low}, {high}], got {value!r}")
     return doc
