@@ -16,11 +16,14 @@ __all__ = ["register_data"]
 def _synth(args: argparse.Namespace) -> int:
     from facefactor.data.synth import SynthConfig, synthesize
 
+    id_modes = args.id_modes if args.id_modes is not None else (40 if args.identity == "linear" else 100)
     config = SynthConfig(preset=args.preset, source=args.source, ids=args.ids, seed=args.seed,
-                         region=args.region, id_modes=args.id_modes, decimate=args.decimate,
+                         region=args.region, id_modes=id_modes, decimate=args.decimate,
                          noise=args.noise, rigid_deg=args.rigid_deg, frames=args.frames,
-                         resolution=args.resolution)
-    path = synthesize(config, args.out, ict_path=args.ict, overwrite=args.overwrite, workers=args.workers)
+                         resolution=args.resolution, identity=args.identity, expression=args.expression,
+                         traits=args.traits)
+    path = synthesize(config, args.out, ict_path=args.ict, overwrite=args.overwrite, workers=args.workers,
+                      measure=not args.no_measure)
     from facefactor.data import Store
 
     store = Store.open(path)
@@ -102,7 +105,16 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ids", type=_positive_int, default=None, help="identities (default: the preset's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--region", choices=("narrow", "full"), default="narrow")
-    p.add_argument("--id-modes", type=_positive_int, default=40, help="ICT identity modes used (1-100)")
+    p.add_argument("--id-modes", type=_positive_int, default=None,
+                   help="ICT identity modes used (1-100; default 40 for --identity linear, 100 otherwise)")
+    p.add_argument("--identity", choices=("linear", "detailed", "manifold"), default="linear",
+                   help="identity regime (docs/data.md): linear ICT modes; all 100 modes plus surface "
+                        "detail no PCA spans; a curved manifold of --traits latent traits")
+    p.add_argument("--expression", choices=("standard", "corrective"), default="standard",
+                   help="expression regime: standard, or with combination correctives and a wider jaw")
+    p.add_argument("--traits", type=_positive_int, default=12, help="manifold: latent traits k")
+    p.add_argument("--no-measure", action="store_true",
+                   help="skip measuring the regime (identity floor, non-additive part)")
     p.add_argument("--decimate", type=_positive_int, default=None, metavar="V",
                    help="resample to a template of about V vertices")
     p.add_argument("--noise", type=_nonneg_float, default=0.0, metavar="MM", help="Gaussian vertex noise (mm)")

@@ -4,8 +4,9 @@ The ICT model is linear (neutral + identity modes + expression shapes). Real fac
 expression moves the surface depends on the face it is on. The generator composes each sample so
 that it does, as FaceWarehouse's expressions were made:
 
-1. **Identity.** Coefficients c ~ N(0, 1) for the first ``id_modes`` identity modes (default 40;
-   the modes are already scaled by their standard deviation). Training and test identities come
+1. **Identity.** In the ``linear`` regime (the default), coefficients c ~ N(0, 1) for the first
+   ``id_modes`` identity modes (default 40; the modes are already scaled by their standard
+   deviation); ``detailed`` and ``manifold`` identities are in ``facefactor.data.synth_regimes``. Training and test identities come
    from separate seeded streams (``SeedSequence([seed, role, index])``, role 0 train, 1 test), so a
    test identity never coincides with a training one and a smaller ``--ids`` gives a subset of the
    same identities.
@@ -30,6 +31,9 @@ that it does, as FaceWarehouse's expressions were made:
    _L/_R side) drawn from U(0.7, 1.3) and a left/right asymmetry a ~ U(-0.1, 0.1): left weights are
    multiplied by (1 + a), right by (1 - a). So "the same expression" is not the same offset on
    every face. The effective weights (after gains and intensity) are stored as the ``au`` label.
+   The ``corrective`` expression regime adds combination shapes driven by products of co-active
+   weights before the transfer, and opens the jaw 1.5 times further
+   (``facefactor.data.synth_regimes.Correctives``).
 5. **Scan-like corruption** (off by default): Gaussian vertex noise of ``noise`` mm, and a random
    rigid motion (rotation angle ~ N(0, rigid_deg) about a random axis, translation ~ N(0, rigid_deg) mm
    per axis) when ``rigid_deg`` > 0.
@@ -75,6 +79,9 @@ class SynthConfig:
     rigid_deg: float = 0.0         # random rigid motion: rotation std (deg) and translation std (mm)
     frames: int | None = None      # coma: frames per sequence (default: the preset's)
     resolution: int = 48           # procedural: grid resolution
+    identity: str = "linear"       # ICT identity regime: "linear", "detailed" or "manifold"
+    expression: str = "standard"   # ICT expression regime: "standard" or "corrective"
+    traits: int = 12               # manifold: latent traits k
 
     def validate(self) -> None:
         get_preset(self.preset)
@@ -88,6 +95,20 @@ class SynthConfig:
             raise ValueError("--noise and --rigid-deg must be non-negative")
         if self.frames is not None and self.frames < 3:
             raise ValueError(f"--frames must be at least 3, got {self.frames}")
+        from facefactor.data.synth_regimes import EXPRESSION_REGIMES, IDENTITY_REGIMES
+
+        if self.identity not in IDENTITY_REGIMES:
+            raise ValueError(f"--identity must be one of {', '.join(IDENTITY_REGIMES)}, got {self.identity!r}")
+        if self.expression not in EXPRESSION_REGIMES:
+            raise ValueError(f"--expression must be one of {', '.join(EXPRESSION_REGIMES)}, "
+                             f"got {self.expression!r}")
+        if self.source != "ict" and (self.identity != "linear" or self.expression != "standard"):
+            raise ValueError("--identity and --expression regimes other than linear/standard need --source ict")
+        if self.identity != "linear" and self.id_modes != 100:
+            raise ValueError(f"--identity {self.identity} uses all 100 ICT identity modes; --id-modes "
+                             f"applies to --identity linear (got {self.id_modes})")
+        if not 1 <= self.traits <= 100:
+            raise ValueError(f"--traits must be in 1..100, got {self.traits}")
         if self.decimate is not None and self.decimate < 100:
             raise ValueError(f"--decimate must be at least 100 vertices, got {self.decimate}")
 
@@ -182,9 +203,11 @@ class ICTSource:
 
     name = "ict"
 
-    def __init__(self, ict_path: Any = None, region: str = "narrow", id_modes: int = 40):
+    def __init__(self, ict_path: Any = None, region: str = "narrow", id_modes: int = 40,
+                 identity: str = "linear", expression: str = "standard", traits: int = 12):
         from facefactor.data.face_parts import PART_NAMES, part_labels
         from facefactor.data.ict import load_ict
+        from facefactor.data import synth_regimes as regimes
 
         self.model = load_ict(ict_path, region=region)
         self.id_modes = id_modes
@@ -201,13 +224,41 @@ class ICTSource:
         radius = np.linalg.norm(np.cross(self.template[chin] - rig.hinge, rig.axis))
         self.jaw_max_angle = float(np.linalg.norm(self.model.expression_modes[self._jaw, chin]) / radius)
         self._source_op = None
+        self.identity_regime, self.expression_regime = identity, expression
+        self.detail = self.manifold = self.correctives = None
+        if identity == "detailed":
+            self.detail = regimes.DetailField(self.template, self.faces)
+        elif identity == "manifold":
+            self.manifold = regimes.ManifoldMap(self.template, self.faces, self.landmarks, traits=traits,
+                                                num_coeffs=self.model.identity_modes.shape[0])
+        if expression == "corrective":
+            self.correctives = regimes.Correctives(self.template, self.faces, self.model.expression_modes)
+            self.jaw_max_angle *= regimes.CORRECTIVE_JAW
 
     @property
     def num_identity_params(self) -> int:
+        """Length of an identity's parameters (its ``identity_coeffs`` label): the ICT
+        coefficients (linear); those and the detail amplitudes (detailed); the traits (manifold)."""
+        if self.detail is not None:
+            return self.model.identity_modes.shape[0] + self.detail.num_params
+        if self.manifold is not None:
+            return self.manifold.traits
         return self.id_modes
 
+    def draw_identity(self, rng: np.random.Generator) -> np.ndarray:
+        if self.detail is not None:
+            return np.concatenate([rng.standard_normal(self.model.identity_modes.shape[0]), self.detail.draw(rng)])
+        return rng.standard_normal(self.num_identity_params)
+
     def neutral(self, coeffs: np.ndarray) -> np.ndarray:
-        return self.template + np.tensordot(coeffs, self.model.identity_modes[: self.id_modes], axes=1)
+        modes = self.model.identity_modes
+        if self.detail is not None:
+            base = self.template + np.tensordot(coeffs[: modes.shape[0]], modes, axes=1)
+            return self.detail.displace(base, coeffs[modes.shape[0]:])
+        if self.manifold is not None:
+            base = self.template + np.tensordot(self.manifold.coefficients(coeffs)[0], modes, axes=1)
+            return self.manifold.deform(base, coeffs)
+        return self.template + np.tensordot(coeffs, modes[: self.id_modes], axes=1)
 
     def rig(self, coeffs: np.ndarray) -> dict[str, Any]:
         """Everything needed to pose one identity: its neutral, its factorised deformation
@@ -235,6 +286,8 @@ class ICTSource:
         for start in range(0, len(moving), batch):
             rows = moving[start:start + batch]
             generic = self.template + np.tensordot(shape_w[rows], self.model.expression_modes, axes=1)
+            if self.correctives is not None:
+                generic = generic + self.correctives.offsets(weights[rows])
             out[rows] = rig["dt"](self.template, generic)
         angle = weights[:, self._jaw] * self.jaw_max_angle
         if np.any(angle != 0):
@@ -262,6 +315,9 @@ class ProceduralSource:
     def num_identity_params(self) -> int:
         return len(self.face_model.identity_names)
 
+    def draw_identity(self, rng: np.random.Generator) -> np.ndarray:
+        return rng.standard_normal(self.num_identity_params)
+
     def neutral(self, coeffs: np.ndarray) -> np.ndarray:
         return self.face_model.neutral(coeffs)
 
@@ -278,7 +334,8 @@ class ProceduralSource:
 
 def build_source(config: SynthConfig, ict_path: Any = None) -> ICTSource | ProceduralSource:
     if config.source == "ict":
-        return ICTSource(ict_path, region=config.region, id_modes=config.id_modes)
+        return ICTSource(ict_path, region=config.region, id_modes=config.id_modes, identity=config.identity,
+                         expression=config.expression, traits=config.traits)
     return ProceduralSource(resolution=config.resolution, seed=config.seed)
 
 
@@ -373,7 +430,7 @@ class _Generator:
         config, source, names = self.config, self.source, self.source.shape_names
         role = 1 if self.roles[i] else 0
         rng = np.random.default_rng(np.random.SeedSequence([config.seed, role, i]))
-        coeffs = rng.standard_normal(source.num_identity_params)
+        coeffs = source.draw_identity(rng)
         gains = _style(names, rng)
         samples = self.samples(i)
         W = np.array([[s.weights.get(n, 0.0) for n in names] for s in samples]).reshape(len(samples), len(names))
@@ -408,12 +465,56 @@ def _worker_identity(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return _WORKER.identity(i)
 
 
+def regime_report(config: SynthConfig, source: Any, preset: Preset) -> dict[str, Any]:
+    """What the regimes are measured to be (docs/data.md): the identity floor of a 50-dimensional
+    linear model (140 training, 100 held-out identities of this seed's streams) and the
+    non-additive part of the preset's combination expressions on identity 0 (mm)."""
+    from facefactor.data.synth_regimes import identity_floor, non_additive_part
+
+    out: dict[str, Any] = {"identity": config.identity, "expression": config.expression}
+    if not isinstance(source, ICTSource):
+        return out
+    floor = identity_floor(source.neutral, source.draw_identity, seed=config.seed)
+    out["linear50_floor_mm"] = floor["mean_mm"]
+    out["linear50_floor_median_mm"] = floor["median_mm"]
+    out["linear50_train_fit_mm"] = floor["train_mm"]
+    names = source.shape_names
+    combos = []
+    for e in preset.expressions:
+        w = np.array([e.weights.get(n, 0.0) for n in names])
+        if np.count_nonzero(w) >= 2:
+            combos.append(w)
+    rig = source.rig(source.draw_identity(np.random.default_rng(np.random.SeedSequence([config.seed, 0, 0]))))
+    out["non_additive_mm"] = non_additive_part(source.pose, rig, combos)
+    out["combinations"] = len(combos)
+    return out
+
+
+def _bounded_map(pool: Any, fn: Callable, items: range, window: int):
+    """pool.map that keeps at most ``window`` results in flight (memory stays flat for many items)."""
+    import collections
+
+    pending: collections.deque = collections.deque()
+    it = iter(items)
+    for item in it:
+        pending.append(pool.submit(fn, item))
+        if len(pending) >= window:
+            break
+    while pending:
+        yield pending.popleft().result()
+        for item in it:
+            pending.append(pool.submit(fn, item))
+            break
+
+
 def synthesize(config: SynthConfig, out: str | Path, *, ict_path: Any = None, overwrite: bool = False,
-               workers: int = 1, progress: Callable[[str], None] | None = None) -> Path:
+               workers: int = 1, progress: Callable[[str], None] | None = None, measure: bool = False) -> Path:
     """Generate the preset's dataset into a store at ``out``; returns its path.
 
     ``workers`` > 1 makes identities in that many processes; the store is the same byte for byte
-    (every identity draws from its own seeded stream and is written in order).
+    (every identity draws from its own seeded stream and is written in order). Identities stream
+    to the store (at most ``2 * workers`` made ahead), so thousands fit in flat memory.
+    ``measure`` measures the regime (:func:`regime_report`), prints it and keeps it in meta.json.
     """
     from facefactor.data import StoreWriter
 
@@ -441,6 +542,18 @@ def synthesize(config: SynthConfig, out: str | Path, *, ict_path: Any = None, ov
     meta_extra = {"generator": {"module": "facefactor.data.synth", "config": asdict(config),
                                 "shape_names": list(names),
                                 "jaw_max_angle": getattr(source, "jaw_max_angle", None)}}
+    if measure:
+        t = time.perf_counter()
+        measured = regime_report(config, source, gen.preset)
+        meta_extra["generator"]["regime_report"] = measured
+        if "linear50_floor_mm" in measured:
+            report(f"synth {config.preset} --identity {config.identity}: a 50-dim linear identity model of 140 "
+                   f"training identities leaves {measured['linear50_floor_mm']:.3f} mm (median "
+                   f"{measured['linear50_floor_median_mm']:.3f}) on 100 held-out neutrals (training fit "
+                   f"{measured['linear50_train_fit_mm']:.3f} mm)")
+            report(f"synth {config.preset} --expression {config.expression}: non-additive part "
+                   f"{measured['non_additive_mm']:.3f} mm (combination minus the sum of its single shapes, "
+                   f"mean over {measured['combinations']} combinations; {time.perf_counter() - t:.0f} s)")
     t0 = last = time.perf_counter()
     pool = None
     if workers > 1 and n_ids > 1:
@@ -449,7 +562,7 @@ def synthesize(config: SynthConfig, out: str | Path, *, ict_path: Any = None, ov
 
         pool = cf_.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                        initializer=_worker_init, initargs=(config, ict_path, gen.down))
-        results = pool.map(_worker_identity, range(n_ids), chunksize=1)
+        results = _bounded_map(pool, _worker_identity, range(n_ids), 2 * workers)
     else:
         results = (gen.identity(i) for i in range(n_ids))
     try:
