@@ -75,7 +75,6 @@ and ``faces_buf`` on first use after loading, never pickled.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -89,9 +88,10 @@ from torch import Tensor, nn
 from facefactor._atomic import atomic_path
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models.dr_vae_losses import PHASES, LossWeights, phase_loss
-from facefactor.models.pca import _check_code, _normal, as_index_array, check_vertex_batch
+from facefactor.models._checks import as_index_array, check_code, check_vertex_batch, standard_normal
 from facefactor.nn import ChebConv
-from facefactor.train.trainer import OptimizerConfig, TrainConfig, Trainer, make_optimizer, make_scheduler
+from facefactor.train import Stage, run_stages
+from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
 __all__ = [
     "DRVAEConfig",
@@ -599,9 +599,9 @@ class DRVAE(FaceModel):
     def _codes(self, codes: Codes, who: str, need: Sequence[str]) -> dict[str, Tensor]:
         out = {}
         if "identity" in need:
-            out["identity"] = _check_code(codes.identity, "identity", self.latent_id, who)
+            out["identity"] = check_code(codes.identity, "identity", self.latent_id, who)
         if "expression" in need:
-            out["expression"] = _check_code(codes.expression, "expression", self.latent_exp, who)
+            out["expression"] = check_code(codes.expression, "expression", self.latent_exp, who)
         if len(out) == 2 and out["identity"].shape[0] != out["expression"].shape[0]:
             raise ValueError(f"{who}: {out['identity'].shape[0]} identity codes but "
                              f"{out['expression'].shape[0]} expression codes")
@@ -631,8 +631,8 @@ class DRVAE(FaceModel):
     def sample(self, n: int, generator: torch.Generator | None = None) -> Codes:
         """``n`` codes from the prior (N(0, I), or the fitted Gaussians; identity and expression
         independent)."""
-        zi = _normal(n, self.latent_id, generator, self.id_prior_mean)
-        ze = _normal(n, self.latent_exp, generator, self.exp_prior_mean)
+        zi = standard_normal(n, self.latent_id, generator, self.id_prior_mean)
+        ze = standard_normal(n, self.latent_exp, generator, self.exp_prior_mean)
         return Codes(identity=self.id_prior_mean + zi @ self.id_prior_factor.T,
                      expression=self.exp_prior_mean + ze @ self.exp_prior_factor.T)
 
@@ -685,7 +685,7 @@ class DRVAE(FaceModel):
 
     def fit_prior(self, zi: Tensor, ze: Tensor) -> None:
         """Make ``sample`` draw from full-covariance Gaussians fitted to training codes (n, L)."""
-        from facefactor.models.pca import gaussian_fit
+        from facefactor.models._checks import gaussian_fit
 
         for z, mean, factor in ((zi, self.id_prior_mean, self.id_prior_factor),
                                 (ze, self.exp_prior_mean, self.exp_prior_factor)):
@@ -713,21 +713,16 @@ class DRVAE(FaceModel):
         model = cls.build(data.ref_verts, store.faces, config, center=data.center, scale=data.scale,
                           exp_target=data.exp_target)
         weights = config.loss_weights()
-        shared = {f.name: getattr(config, f.name) for f in dataclasses.fields(TrainConfig)}
         phase_rows = {"id": np.arange(data.num_real + data.num_augmented), "exp": np.arange(data.num_real),
                       "fusion": np.arange(data.num_real), "joint": np.arange(data.num_real)}
         phase_params = {"id": lambda: model.id_branch.parameters(), "exp": lambda: model.exp_branch.parameters(),
                         "fusion": lambda: model.fusion_net.parameters(), "joint": lambda: model.parameters()}
-        timings: dict[str, float] = {}
-        for k, (phase, epochs) in enumerate(config.phase_epochs().items()):
-            if epochs <= 0:
-                continue
-            opt = make_optimizer(phase_params[phase](), config.optimizer)
-            sched = make_scheduler(opt, config.optimizer, epochs)
-            trainer = Trainer(model, data.dataset(phase_rows[phase]), TrainConfig(**{**shared, "epochs": epochs}),
-                              run_dir / "phases" / f"{k + 1}-{phase}", loss_fn=phase_loss(phase, weights),
-                              optimizers=opt, schedulers=sched)
-            timings[phase] = trainer.fit().wall_time_s
+        stages = [Stage(f"phases/{k + 1}-{phase}", data.dataset(phase_rows[phase]),
+                        (phase_params[phase], config.optimizer), loss_fn=phase_loss(phase, weights),
+                        config={"epochs": epochs})
+                  for k, (phase, epochs) in enumerate(config.phase_epochs().items())]
+        results = run_stages(model, config, run_dir, stages)
+        timings = {s.name.split("-", 1)[1]: results[s.name].wall_time_s for s in stages if s.name in results}
         model = model.cpu().eval()
         regress = config.representation == "dr" and config.centroid == "regress"
         if regress or config.prior == "fitted":
