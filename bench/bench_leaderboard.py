@@ -1,0 +1,323 @@
+"""One leaderboard of every method, on held-out identities of ``fw`` in each data regime.
+
+    python bench/bench_leaderboard.py --profile quick     # <= 15 min on 2 cores, 1 torch thread
+    python bench/bench_leaderboard.py --profile cpu       # <= 3 h on 2 cores (resumable: runs are cached)
+    python bench/bench_leaderboard.py --profile paper     # the papers' sizes; a GPU where one is at hand
+
+Regimes (``facefactor data synth fw --identity ... --expression ...``, docs/data.md):
+``linear`` (40 ICT modes, standard expressions), ``detailed`` (100 modes plus surface detail no
+PCA spans), ``manifold`` (12 latent traits through a nonlinear map and part-wise bends) and
+``corrective`` (linear identities, combination correctives and a wider jaw).
+
+Every (method, variant) is trained by ``facefactor.workflow.train_run`` on the default split's
+training identities and evaluated by ``facefactor.metrics.protocol.evaluate`` on its test
+identities. ``E_avd_train`` is the same reconstruction error on a fixed seeded sample of training
+faces (the generalisation gap). Experiments (``--experiments``):
+
+- ``table``: ``bench/results/leaderboard_<profile>.json``, one row per (regime, method, variant)
+  with exactly the keys of ``COLUMNS``; the per-epoch logs of every neural run go to
+  ``leaderboard_<profile>_curves.json`` (learning curves);
+- ``sizes``: E_avd on the held-out identities against the number of training identities (the
+  first N of the store's training identities; the test identities fixed), for the ``detailed`` and
+  ``manifold`` regimes: ``leaderboard_<profile>_sizes.json``.
+
+Runs are cached (``bench/common.py``: reused only when method, resolved config, store, split and
+seed all match), so an interrupted profile continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common import CACHE, ROOT, add_common_flags, apply_threads, cached_run, cached_store, selected
+
+COLUMNS = ["regime", "method", "variant", "E_avd", "E_avd_med", "E_avd_train", "E_id", "E_exp", "E_dis",
+           "AVD_neu", "rank1", "train_s", "epochs", "params"]
+EXPERIMENTS = ("table", "sizes")
+REGIMES = {
+    "linear": {},
+    "detailed": {"identity": "detailed", "id_modes": 100},
+    "manifold": {"identity": "manifold", "id_modes": 100},
+    "corrective": {"expression": "corrective"},
+}
+NEURAL = ("coma", "dr-vae", "vae-gan", "sae-cgan")
+_ADAM = ["optimizer.name=adam", "optimizer.lr=1e-3", "optimizer.schedule=constant"]
+
+
+def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool) -> list[tuple[str, str, str | None, list[str]]]:
+    """(method, variant, config file, overrides) of a profile. ``latent_id`` is filled in per store."""
+    cfg = (lambda name: f"configs/{name}-tiny.yaml") if tiny else (lambda name: None)
+    dr_cfg = "configs/dr-vae-quick.yaml" if tiny else "configs/dr-vae-cpu.yaml"
+    return [
+        ("pca", "75", None, ["latent=75"]),
+        ("linear", "id+exp", None, [f"latent_id={latent_id}", "latent_exp=25"]),
+        ("bilinear", "id x exp", None, [f"latent_id={latent_id}", "latent_exp=25"]),
+        ("coma", "ae", cfg("coma"), epochs["coma"]),
+        ("dr-vae", "full", dr_cfg, epochs["dr-vae"]),
+        ("dr-vae", "w/o DR", dr_cfg, epochs["dr-vae"] + ["representation=euclidean"]),
+        ("vae-gan", "+ne-gt +id-dis", cfg("vae-gan"), epochs["vae-gan"] + ["neutral_gt=true", "id_dis=true"]),
+        ("vae-gan", "-ne-gt -id-dis", cfg("vae-gan"), epochs["vae-gan"] + ["neutral_gt=false", "id_dis=false"]),
+        ("sae-cgan", "full", cfg("sae-cgan"), epochs["sae-cgan"]),
+    ]
+
+
+PROFILES: dict[str, dict[str, Any]] = {
+    # 300 vertices, 24 identities (22 training, 2 test), tiny networks, 1-3 epochs: a check that
+    # every method runs in every regime, not a result.
+    "quick": {"store": {"ids": 24, "decimate": 300}, "tiny": True, "train_sample": 200,
+              "epochs": {"coma": ["epochs=3"], "dr-vae": ["epochs=1", "augment=0"],
+                         "vae-gan": ["epochs=2", "dis_pretrain_epochs=1"],
+                         "sae-cgan": ["epochs=10", "gan_epochs=20"]},
+              "sizes": [5, 11, 22], "sizes_store": {"ids": 24, "decimate": 300}},
+    # 1,000 vertices, fw's 150 identities (140 training, 10 test), the methods' own networks at
+    # epochs that fit 3 h on 2 cores with 1 torch thread (docs/benchmarks.md).
+    "cpu": {"store": {"ids": 150, "decimate": 1000}, "tiny": False, "train_sample": 500,
+            "epochs": {"coma": ["epochs=10"] + _ADAM, "dr-vae": ["epochs=4", "augment=0"],
+                       "vae-gan": ["epochs=10"], "sae-cgan": ["epochs=30", "gan_epochs=60"]},
+            "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600, "decimate": 1000}},
+    # the papers' sizes: the full narrow ICT face, default epochs of every method.
+    "paper": {"store": {"ids": 150}, "tiny": False, "train_sample": 1000,
+              "epochs": {"coma": [], "dr-vae": [], "vae-gan": [], "sae-cgan": []},
+              "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600}},
+}
+
+
+def _say(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def _store(regime: str, profile: str, workers: int, sizes: bool = False) -> Path:
+    prof = PROFILES[profile]
+    options = dict(prof["sizes_store" if sizes else "store"], **REGIMES[regime])
+    tag = f"lb-fw-{regime}-{profile}" + ("-sizes" if sizes else "")
+    path, secs = cached_store("fw", tag=tag, workers=workers, measure=True, **options)
+    if secs is not None:
+        _say(f"made {path} in {secs:.0f} s")
+    return path
+
+
+def _n_train_ids(store: Any, split: str = "default") -> int:
+    return len(np.unique(store.samples.identity[store.split(split).train]))
+
+
+def _train_error(model: Any, store: Any, n: int, seed: int = 0) -> float:
+    """Mean E_avd on a fixed seeded sample of ``n`` training faces of the default split."""
+    import torch
+
+    from facefactor.metrics.reconstruction import per_vertex_error
+
+    train = np.asarray(store.split("default").train)
+    pick = np.sort(np.random.default_rng(seed).choice(train, size=min(n, len(train)), replace=False))
+    ref = next(iter(model.buffers()), None)
+    dtype = ref.dtype if ref is not None and ref.is_floating_point() else torch.float32
+    errs = []
+    model.eval()
+    with torch.no_grad():
+        for start in range(0, len(pick), 64):
+            gt = np.asarray(store.vertices[pick[start:start + 64]], dtype=np.float64)
+            rec = model.decode(model.encode(torch.as_tensor(gt, dtype=dtype)))
+            errs.append(per_vertex_error(rec.detach().cpu().double().numpy(), gt).mean(axis=1))
+    return float(np.concatenate(errs).mean())
+
+
+def _stat(section: dict[str, Any], key: str, stat: str = "mean") -> float | None:
+    value = section.get(key)
+    return None if value is None else float(value[stat])
+
+
+def _epochs_of(run: Path) -> int | None:
+    cfg = json.loads((run / "config.json").read_text()).get("config", {})
+    return int(cfg["epochs"]) if "epochs" in cfg else None
+
+
+def _curves(run: Path) -> list[dict[str, Any]]:
+    """Every per-epoch row of ``RUN/log.csv`` (and of the stage logs below it)."""
+    out = []
+    for log in sorted(run.rglob("log.csv")):
+        with log.open(newline="") as fh:
+            for row in csv.DictReader(fh):
+                vals = {k: float(v) for k, v in row.items() if v not in ("", None) and _is_number(v)}
+                out.append({"log": str(log.relative_to(run)), **vals})
+    return out
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _row(regime: str, method: str, variant: str, run: Path, store: Any, n_train: int) -> dict[str, Any]:
+    from facefactor.metrics.protocol import evaluate
+    from facefactor.models import load_model
+
+    cached = run / "leaderboard_eval.json"
+    key = (run / "bench_key.json").read_text()
+    if cached.is_file() and json.loads(cached.read_text()).get("key") == key:
+        return json.loads(cached.read_text())["row"]
+    model = load_model(run)
+    doc = evaluate(model, store, generation=False)
+    rec, dec, recog = doc["reconstruction"], doc.get("decomposition", {}), doc.get("recognition", {})
+    summary = json.loads((run / "train_summary.json").read_text())
+    row = {"regime": regime, "method": method, "variant": variant,
+           "E_avd": _stat(rec, "e_avd"), "E_avd_med": _stat(rec, "e_avd", "median"),
+           "E_avd_train": _train_error(model, store, n_train),
+           "E_id": _stat(dec, "e_id"), "E_exp": _stat(dec, "e_exp"), "E_dis": _stat(dec, "e_dis"),
+           "AVD_neu": _stat(dec, "avd_neu"), "rank1": recog.get("rank1"),
+           "train_s": float(summary["train_time_s"]), "epochs": _epochs_of(run),
+           "params": int(summary["num_parameters"])}
+    cached.write_text(json.dumps({"key": key, "row": row}) + "\n")
+    return row
+
+
+def _plan(store: Any, prof: dict[str, Any]) -> list[tuple[str, str, str | None, list[str]]]:
+    latent_id = str(min(50, _n_train_ids(store) - 1))
+    return _methods(prof["epochs"], latent_id, prof["tiny"])
+
+
+def table(args: argparse.Namespace, runs: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    from facefactor.data import Store
+    from facefactor.models import available_models
+
+    prof = PROFILES[args.profile]
+    rows, curves = [], []
+    for regime in args.regimes:
+        store_path = _store(regime, args.profile, args.workers)
+        store = Store.open(store_path)
+        for method, variant, config, overrides in _plan(store, prof):
+            if method not in available_models() or (args.methods and method not in args.methods):
+                continue
+            run = runs / regime / f"{method}-{variant.replace(' ', '_').replace('/', '')}"
+            t0 = time.perf_counter()
+            cached_run(method, store_path, run, config_yaml=ROOT / config if config else None,
+                       overrides=overrides, retrain=args.retrain, log=_say)
+            row = _row(regime, method, variant, run, store, prof["train_sample"])
+            rows.append(row)
+            _say(f"{regime:10s} {method:9s} {variant:15s} E_avd {row['E_avd']:.3f} (train {row['E_avd_train']:.3f}) "
+                 f"train {row['train_s']:.0f} s ({time.perf_counter() - t0:.0f} s with evaluation)")
+            if method in NEURAL:
+                curves += [{"regime": regime, "method": method, "variant": variant, **c} for c in _curves(run)]
+            _write(args, "leaderboard", rows)   # after every row: a killed profile keeps its rows
+    return rows, curves
+
+
+def _size_splits(store_path: Path, sizes: list[int]) -> list[str]:
+    """Splits ``ntrain-N`` of the store: the first N training identities, the default test part."""
+    from facefactor._atomic import atomic_path
+    from facefactor.data import Store
+
+    store = Store.open(store_path)
+    default = store.split("default")
+    ident = np.asarray(store.samples.identity)
+    order = list(dict.fromkeys(ident[default.train]))
+    path = store_path / "splits.json"
+    doc = json.loads(path.read_text())
+    names = []
+    for n in sizes:
+        if n > len(order):
+            raise SystemExit(f"sizes: {n} training identities asked, the store has {len(order)}")
+        name = f"ntrain-{n}"
+        keep = set(order[:n])
+        train = [int(i) for i in default.train if ident[i] in keep]
+        if doc.get(name, {}).get("train") != train:
+            doc[name] = {"train": train, "test": [int(i) for i in default.test]}
+        names.append(name)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(doc) + "\n")
+    return names
+
+
+def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
+    from facefactor.data import Store
+    from facefactor.metrics.protocol import evaluate
+    from facefactor.models import load_model
+
+    prof = PROFILES[args.profile]
+    rows = []
+    for regime in [r for r in ("detailed", "manifold") if r in args.regimes]:
+        store_path = _store(regime, args.profile, args.workers, sizes=True)
+        names = _size_splits(store_path, prof["sizes"])
+        store = Store.open(store_path)
+        for n, split in zip(prof["sizes"], names):
+            latent_id = str(min(50, n - 1))
+            for method, variant, config, overrides in _methods(prof["epochs"], latent_id, prof["tiny"]):
+                if method == "pca" or (method, variant) in (("dr-vae", "w/o DR"), ("vae-gan", "-ne-gt -id-dis")):
+                    continue
+                if args.methods and method not in args.methods:
+                    continue
+                run = runs / f"{regime}-sizes" / f"{method}-n{n}"
+                cached_run(method, store_path, run, config_yaml=ROOT / config if config else None,
+                           overrides=overrides, split=split, retrain=args.retrain, log=_say)
+                doc = evaluate(load_model(run), store, split=split, generation=False)
+                summary = json.loads((run / "train_summary.json").read_text())
+                rows.append({"regime": regime, "method": method, "variant": variant, "n_train_ids": n,
+                             "E_avd": _stat(doc["reconstruction"], "e_avd"),
+                             "E_avd_train": _train_error(load_model(run), store, prof["train_sample"]),
+                             "train_s": float(summary["train_time_s"])})
+                _say(f"sizes {regime} {method} n={n}: E_avd {rows[-1]['E_avd']:.3f}")
+                _write(args, "leaderboard_sizes", rows, name="sizes")
+    return rows
+
+
+def _floors(args: argparse.Namespace) -> dict[str, Any]:
+    from facefactor.data import Store
+
+    out = {}
+    for regime in args.regimes:
+        path = CACHE / f"lb-fw-{regime}-{args.profile}"
+        if (path / "meta.json").is_file():
+            out[regime] = Store.open(path).meta["provenance"]["generator"].get("regime_report")
+    return out
+
+
+def _write(args: argparse.Namespace, what: str, rows: list[dict[str, Any]], name: str | None = None) -> None:
+    from facefactor.bench_results import write_result
+
+    experiment = f"{what}_{args.profile}" if name is None else f"leaderboard_{args.profile}_{name}"
+    write_result(experiment, rows, params={"profile": args.profile, "sizes": PROFILES[args.profile],
+                                           "regimes": args.regimes, "threads": args.threads,
+                                           "regime_floors": _floors(args)},
+                 wall_time_s=time.perf_counter() - args.t0,
+                 columns=COLUMNS if what == "leaderboard" else None,
+                 notes="E_* in mm on the test identities of the fw preset's default split; E_avd_train on a "
+                       "fixed sample of training faces; null: the metric does not apply to the method")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_common_flags(ap, sorted(PROFILES), experiments=EXPERIMENTS)
+    ap.add_argument("--regimes", default=",".join(REGIMES), help="comma-separated subset of the regimes")
+    ap.add_argument("--methods", default="", help="comma-separated subset of the methods (default: all)")
+    args = ap.parse_args()
+    args.t0 = time.perf_counter()
+    args.regimes = [r for r in args.regimes.split(",") if r]
+    args.methods = [m for m in args.methods.split(",") if m]
+    apply_threads(args.threads)
+    runs = args.runs or CACHE / f"leaderboard-{args.profile}"
+    wanted = selected(args.experiments, EXPERIMENTS)
+    from facefactor.bench_results import format_table, write_result
+
+    if "table" in wanted:
+        rows, curves = table(args, runs)
+        print(format_table(rows, COLUMNS))
+        write_result(f"leaderboard_{args.profile}_curves", curves, params={"profile": args.profile},
+                     wall_time_s=time.perf_counter() - args.t0,
+                     notes="per-epoch rows of every neural run's log.csv (train/* losses; val/* where the "
+                           "method holds out validation samples)")
+    if "sizes" in wanted:
+        rows = sizes(args, runs)
+        print(format_table(rows))
+    print(f"wall time {time.perf_counter() - args.t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
