@@ -51,10 +51,11 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
+RETRAIN = False  # --retrain
 
-import facefactor.models.coma  # noqa: E402,F401  (registers the models if the package does not yet)
-import facefactor.models.dr_vae  # noqa: E402,F401
-from facefactor.bench_results import format_table, write_result  # noqa: E402
+import facefactor.models.coma  # noqa: F401  (registers the models if the package does not yet)
+import facefactor.models.dr_vae  # noqa: F401
+from facefactor.bench_results import format_table, write_result
 
 #: The paper's ratios to the bilinear model on FaceWarehouse (Table 1: Ours / Bilinear).
 PAPER_RATIOS = {"e_avd": 0.472 / 0.993, "e_sed": 0.00333 / 0.0243, "e_id": 0.121 / 0.477, "e_exp": 0.0388 / 0.527}
@@ -131,16 +132,14 @@ def cached_run(work: Path, store: Any, method: str, config_yaml: str | None, ove
 def ensure_run(work: Path, store: Any, method: str, config_yaml: str | None, overrides: list[str],
                split: str | None = None) -> tuple[Any, dict[str, Any]]:
     """Train ``method`` (or reuse an identical earlier run); returns (model, train summary)."""
-    from facefactor.models import load_model
-    from facefactor.workflow import train_run
+    from common import cached_run
 
-    run = run_dir(work, store, method, config_yaml, overrides, split)
+    from facefactor.models import load_model
+
+    run, _ = cached_run(method, store.path, run_dir(work, store, method, config_yaml, overrides, split),
+                        config_yaml=str(REPO / config_yaml) if config_yaml else None, overrides=overrides,
+                        split=split, retrain=RETRAIN)
     summary = run / "train_summary.json"
-    if not summary.is_file():
-        print(f"training {method} {' '.join(overrides)} on {Path(store.path).name}"
-              f"{' split ' + split if split else ''} -> {run}", flush=True)
-        train_run(method, store.path, run, config_yaml=str(REPO / config_yaml) if config_yaml else None,
-                  overrides=overrides, split=split, overwrite=True)
     return load_model(run), json.loads(summary.read_text())
 
 
@@ -497,7 +496,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", choices=sorted(PROFILES), default="quick")
     parser.add_argument("--experiments", default="1,2,3,4",
                         help="comma-separated subset of 1,2,3,4 (5: the composition floor diagnostic)")
-    parser.add_argument("--work", type=Path, default=REPO / "runs" / "bench-dr-vae")
+    parser.add_argument("--runs", "--work", dest="work", type=Path, default=REPO / "runs" / "bench-dr-vae",
+                        help="stores and runs live here; a run is reused when its settings match")
+    parser.add_argument("--retrain", action="store_true", help="train again even when a matching run exists")
     parser.add_argument("--folds", type=int, default=None, help="experiment 3: number of held-out expressions")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--estimate", action="store_true", help="predict training times only")
@@ -513,6 +514,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-coma", action="store_true", help="experiment 1: leave the CoMA AE row out")
     parser.add_argument("--tag", default=None, help="suffix of the result name (default: the profile)")
     args = parser.parse_args(argv)
+    global RETRAIN
+    RETRAIN = args.retrain
     if args.threads:
         torch.set_num_threads(args.threads)
     prof = PROFILES[args.profile]

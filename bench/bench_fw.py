@@ -20,14 +20,12 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import cached_store  # noqa: E402
+from common import cached_run, cached_store
 
-from facefactor.bench_results import format_table, write_result  # noqa: E402
-from facefactor.data import Store  # noqa: E402
-from facefactor.metrics.protocol import evaluate  # noqa: E402
-from facefactor.models import available_models, load_model  # noqa: E402
-from facefactor.workflow import train_run  # noqa: E402
+from facefactor.bench_results import format_table, write_result
+from facefactor.data import Store
+from facefactor.metrics.protocol import evaluate
+from facefactor.models import available_models, load_model
 
 # CoMA on 2 CPU cores: the paper's 300 SGD epochs do not fit; Adam (lr 1e-3, cosine) converges
 # much faster in few epochs. A deviation from CoMA's schedule, stated in docs/benchmarks.md.
@@ -46,8 +44,14 @@ def main() -> None:
     ap.add_argument("--ids", type=int, default=None, help="identities (default 150)")
     ap.add_argument("--methods", default="pca,linear,bilinear,coma")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--runs", type=Path, default=None, help="keep runs here (default: a temp dir)")
+    ap.add_argument("--runs", type=Path, default=None,
+                    help="keep runs here and reuse those whose settings match (default: a temp dir)")
+    ap.add_argument("--retrain", action="store_true", help="train again even when a matching run exists")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
     prof = PROFILES[args.profile]
     t_start = time.perf_counter()
     options = {"id_modes": 40}
@@ -76,7 +80,7 @@ def main() -> None:
             continue
         run = runs / name.split()[0] / part
         print(f"[{args.profile}] training {name} ...", file=sys.stderr, flush=True)
-        train_run(method, store_path, run, overrides=overrides, part=part, overwrite=True)
+        cached_run(method, store_path, run, overrides=overrides, part=part, retrain=args.retrain)
         summary = json.loads((run / "train_summary.json").read_text())
         doc = evaluate(load_model(run), store, n_pairs=2000, n_specificity=200)
         docs[name] = doc

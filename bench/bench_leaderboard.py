@@ -16,7 +16,9 @@ faces (the generalisation gap). Experiments (``--experiments``):
 
 - ``table``: ``bench/results/leaderboard_<profile>.json``, one row per (regime, method, variant)
   with exactly the keys of ``COLUMNS``; the per-epoch logs of every neural run go to
-  ``leaderboard_<profile>_curves.json`` (learning curves);
+  ``leaderboard_<profile>_curves.json`` (learning curves: ``eval/train_e_avd`` and
+  ``eval/test_e_avd``, E_avd of 100 fixed training and 100 fixed test faces after every epoch,
+  logged through ``facefactor.train.epoch_evaluation``);
 - ``sizes``: E_avd on the held-out identities against the number of training identities (the
   first N of the store's training identities; the test identities fixed), for the ``detailed`` and
   ``manifold`` regimes: ``leaderboard_<profile>_sizes.json``.
@@ -107,24 +109,50 @@ def _n_train_ids(store: Any, split: str = "default") -> int:
     return len(np.unique(store.samples.identity[store.split(split).train]))
 
 
-def _train_error(model: Any, store: Any, n: int, seed: int = 0) -> float:
-    """Mean E_avd on a fixed seeded sample of ``n`` training faces of the default split."""
+def _sample(store: Any, part: str, n: int, seed: int = 0) -> np.ndarray:
+    """A fixed seeded sample of ``n`` faces of the default split's ``part``."""
+    idx = np.asarray(getattr(store.split("default"), part))
+    return np.sort(np.random.default_rng(seed).choice(idx, size=min(n, len(idx)), replace=False))
+
+
+def _error(model: Any, store: Any, pick: np.ndarray) -> float:
+    """Mean E_avd (mm) of ``model``'s reconstructions of the faces ``pick``."""
     import torch
 
     from facefactor.metrics.reconstruction import per_vertex_error
 
-    train = np.asarray(store.split("default").train)
-    pick = np.sort(np.random.default_rng(seed).choice(train, size=min(n, len(train)), replace=False))
     ref = next(iter(model.buffers()), None)
     dtype = ref.dtype if ref is not None and ref.is_floating_point() else torch.float32
+    device = ref.device if ref is not None else torch.device("cpu")
     errs = []
+    was = model.training
     model.eval()
     with torch.no_grad():
         for start in range(0, len(pick), 64):
             gt = np.asarray(store.vertices[pick[start:start + 64]], dtype=np.float64)
-            rec = model.decode(model.encode(torch.as_tensor(gt, dtype=dtype)))
+            rec = model.decode(model.encode(torch.as_tensor(gt, dtype=dtype, device=device)))
             errs.append(per_vertex_error(rec.detach().cpu().double().numpy(), gt).mean(axis=1))
+    model.train(was)
     return float(np.concatenate(errs).mean())
+
+
+def _train_error(model: Any, store: Any, n: int, seed: int = 0) -> float:
+    """Mean E_avd on a fixed seeded sample of ``n`` training faces of the default split."""
+    return _error(model, store, _sample(store, "train", n, seed))
+
+
+def _curve_hook(store: Any, n: int = 100) -> Any:
+    """The per-epoch evaluation of the learning curves: E_avd of fixed training and test samples."""
+    from facefactor.train import epoch_evaluation
+
+    train, test = _sample(store, "train", n, seed=1), _sample(store, "test", n, seed=1)
+
+    def both(model: Any) -> dict[str, float]:
+        if not (hasattr(model, "encode") and hasattr(model, "decode")):
+            return {}
+        return {"train_e_avd": _error(model, store, train), "test_e_avd": _error(model, store, test)}
+
+    return epoch_evaluation(both)
 
 
 def _stat(section: dict[str, Any], key: str, stat: str = "mean") -> float | None:
@@ -198,8 +226,9 @@ def table(args: argparse.Namespace, runs: Path) -> tuple[list[dict[str, Any]], l
                 continue
             run = runs / regime / f"{method}-{variant.replace(' ', '_').replace('/', '')}"
             t0 = time.perf_counter()
-            cached_run(method, store_path, run, config_yaml=ROOT / config if config else None,
-                       overrides=overrides, retrain=args.retrain, log=_say)
+            with _curve_hook(store):
+                cached_run(method, store_path, run, config_yaml=ROOT / config if config else None,
+                           overrides=overrides, retrain=args.retrain, log=_say)
             row = _row(regime, method, variant, run, store, prof["train_sample"])
             rows.append(row)
             _say(f"{regime:10s} {method:9s} {variant:15s} E_avd {row['E_avd']:.3f} (train {row['E_avd_train']:.3f}) "

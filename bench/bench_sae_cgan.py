@@ -54,18 +54,15 @@ from typing import Any
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "bench"))
-from common import cached_store  # noqa: E402
+from common import ROOT, cached_run, cached_store
 
-from facefactor.bench_results import format_table, write_result  # noqa: E402
-from facefactor.data import Store  # noqa: E402
-from facefactor.metrics.clusters import silhouette_score  # noqa: E402
-from facefactor.metrics.generation import generation_metrics  # noqa: E402
-from facefactor.metrics.protocol import evaluate  # noqa: E402
-from facefactor.models import Codes, load_model  # noqa: E402
-from facefactor.models import sae_cgan  # noqa: E402,F401  (registers "sae-cgan")
-from facefactor.workflow import train_run  # noqa: E402
+from facefactor.bench_results import format_table, write_result
+from facefactor.data import Store
+from facefactor.metrics.clusters import silhouette_score
+from facefactor.metrics.generation import generation_metrics
+from facefactor.metrics.protocol import evaluate
+from facefactor.models import Codes, load_model
+from facefactor.models import sae_cgan  # noqa: F401  (registers "sae-cgan")
 
 _LOOP = ["progress=false", "log_every=0", "tensorboard=false"]
 _COSINE = ["optimizer.name=adam", "optimizer.lr=1e-3", "optimizer.schedule=cosine", "optimizer.min_lr=1e-5"]
@@ -209,11 +206,8 @@ class Bench:
         return Store.open(self.store_path(dataset))
 
     def train(self, dataset: str, name: str, method: str, overrides: list[str], config: Path | None = None) -> Path:
-        run = self.runs / dataset / name
-        if not ((run / "model.json").is_file() and not self.retrain):
-            print(f"[{self.profile}] {time.strftime('%H:%M:%S')} training {dataset} {name} ...",
-                  file=sys.stderr, flush=True)
-            train_run(method, self.store_path(dataset), run, config_yaml=config, overrides=overrides, overwrite=True)
+        run, _ = cached_run(method, self.store_path(dataset), self.runs / dataset / name, config_yaml=config,
+                            overrides=overrides, retrain=self.retrain)
         summary = json.loads((run / "train_summary.json").read_text())
         self.train_s[f"{dataset}/{name}"] = summary.get("train_time_s")
         print(f"[{self.profile}] {dataset} {name}: trained in {summary.get('train_time_s'):.0f} s",

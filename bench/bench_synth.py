@@ -22,13 +22,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import cached_store  # noqa: E402
+from common import cached_store
 
-from facefactor.bench_results import format_table, write_result  # noqa: E402
-from facefactor.data import Store  # noqa: E402
-from facefactor.metrics import average_vertex_distance  # noqa: E402
-from facefactor.models.linear import LinearConfig, LinearModel  # noqa: E402
+from facefactor.bench_results import format_table, write_result
+from facefactor.data import Store
+from facefactor.metrics import average_vertex_distance
+from facefactor.models.linear import LinearConfig, LinearModel
 
 
 def nonlinearity(store: Store) -> float:

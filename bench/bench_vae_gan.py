@@ -60,16 +60,13 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "bench"))
-from common import cached_store  # noqa: E402
+from common import ROOT, cached_run, cached_store
 
-from facefactor.bench_results import format_table, write_result  # noqa: E402
-from facefactor.data import Store  # noqa: E402
-from facefactor.metrics.protocol import evaluate  # noqa: E402
-from facefactor.models import available_models, load_model  # noqa: E402
-from facefactor.models import vae_gan  # noqa: E402,F401  (registers "vae-gan")
-from facefactor.workflow import train_run  # noqa: E402
+from facefactor.bench_results import format_table, write_result
+from facefactor.data import Store
+from facefactor.metrics.protocol import evaluate
+from facefactor.models import available_models, load_model
+from facefactor.models import vae_gan  # noqa: F401  (registers "vae-gan")
 
 DATASETS = ("coma", "bu", "scape")
 LATENT = {"coma": 4, "bu": 40, "scape": 64}
@@ -132,19 +129,6 @@ PAPER = {
 }
 
 
-def stale_keys(run: Path, method: str, config: Path | None, overrides: list[str]) -> list[str]:
-    """Config keys whose value in ``run`` differs from what ``config`` + ``overrides`` resolve to now.
-
-    A cached run is reused only when this is empty (a changed configs/*.yaml retrains it).
-    """
-    from facefactor.config import config_to_dict, resolve_config
-    from facefactor.models import get_model_class
-
-    want = json.loads(json.dumps(config_to_dict(resolve_config(get_model_class(method).Config, config, overrides))))
-    have = json.loads((run / "train_summary.json").read_text()).get("config", {})
-    return sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
-
-
 class Bench:
     """Stores, trained runs and evaluations of one profile, each made once and cached."""
 
@@ -167,15 +151,8 @@ class Bench:
         return self._stores[dataset]
 
     def train(self, dataset: str, name: str, method: str, config: Path | None, overrides: list[str]) -> Path:
-        run = self.runs / dataset / name.replace(" ", "_")
-        if (run / "model.json").is_file() and not self.retrain:
-            stale = stale_keys(run, method, config, overrides)
-            if not stale:
-                return run
-            print(f"[{self.profile}] {run} was trained with other settings ({', '.join(stale)}): retraining",
-                  file=sys.stderr, flush=True)
-        print(f"[{self.profile}] training {dataset} {name} ...", file=sys.stderr, flush=True)
-        train_run(method, self.store(dataset), run, config_yaml=config, overrides=overrides, overwrite=True)
+        run, _ = cached_run(method, self.store(dataset), self.runs / dataset / name.replace(" ", "_"),
+                            config_yaml=config, overrides=overrides, retrain=self.retrain)
         return run
 
     def vae_gan(self, dataset: str, variant: str) -> Path:
@@ -319,7 +296,7 @@ def experiment3(bench: Bench, datasets: list[str]) -> tuple[list[dict[str, Any]]
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--experiment", choices=("1", "2", "3", "all"), default="all")
+    ap.add_argument("--experiments", "--experiment", dest="experiment", choices=("1", "2", "3", "all"), default="all")
     ap.add_argument("--profile", choices=sorted(PROFILES), default="quick")
     ap.add_argument("--datasets", default=None,
                     help="comma-separated subset of coma,bu,scape (default: the profile's, else all three)")

@@ -73,11 +73,11 @@ def cached_run(method: str, store: str | os.PathLike, run: str | os.PathLike, *,
     key = run_key(method, store, config_yaml=config_yaml, overrides=overrides, split=split, part=part, seed=seed)
     say = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     saved = run / RUN_KEY
-    if not retrain and (run / "model.json").is_file() and (run / "train_summary.json").is_file() and saved.is_file():
-        try:
-            old = json.loads(saved.read_text())
-        except ValueError:
-            old = None
+    if not retrain and (run / "model.json").is_file() and (run / "train_summary.json").is_file():
+        old = _saved_key(run)
+        if old is not None and not saved.is_file() and {k: v for k, v in key.items() if k != "store_created"} == old:
+            saved.write_text(json.dumps(key, indent=1) + "\n")   # a run made before the key was kept
+            return run, False
         if old == key:
             return run, False
         changed = sorted(k for k in key if old is None or old.get(k) != key[k])
@@ -87,6 +87,18 @@ def cached_run(method: str, store: str | os.PathLike, run: str | os.PathLike, *,
               seed=seed, overwrite=True)
     saved.write_text(json.dumps(key, indent=1) + "\n")
     return run, True
+
+
+def _saved_key(run: Path) -> dict[str, Any] | None:
+    """The key a run was made with: ``RUN/bench_key.json``, else rebuilt from ``RUN/config.json``."""
+    try:
+        if (run / RUN_KEY).is_file():
+            return json.loads((run / RUN_KEY).read_text())
+        cfg = json.loads((run / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return {"method": cfg.get("method"), "config": cfg.get("config"), "store": cfg.get("store"),
+            "split": cfg.get("split"), "part": cfg.get("part")}
 
 
 def add_common_flags(ap: argparse.ArgumentParser, profiles: Sequence[str], *, default_profile: str = "quick",

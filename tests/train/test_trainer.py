@@ -260,3 +260,30 @@ def test_progress_goes_to_stderr_as_plain_lines(tmp_path: Path, capsys) -> None:
     assert "\r" not in err  # not a terminal: no redraws
     assert any(line.startswith("epoch 1/2 [") and "loss" in line for line in lines)
     assert lines[-1].startswith("epoch 2/2 ") and "samples/s" in lines[-1] and "run ETA 00:00" in lines[-1]
+
+
+def test_epoch_evaluation_logs_every_epoch_and_leaves_training_unchanged(tmp_path: Path) -> None:
+    from facefactor.train import epoch_evaluation
+
+    data = DictDataset(40, seed=3)
+    seen: list[bool] = []
+
+    def held_out(model: nn.Module) -> dict[str, float]:
+        seen.append(model.training)
+        torch.randn(5)     # a draw inside the evaluation must not move the training's random stream
+        return {"mse": float(((model(data.x) - data.y) ** 2).mean())}
+
+    plain = make_trainer(tmp_path / "plain", epochs=3, dropout=0.3).fit()
+    with epoch_evaluation(held_out):
+        hooked = make_trainer(tmp_path / "hooked", epochs=3, dropout=0.3)
+        result = hooked.fit()
+    assert seen == [False] * 3                                   # in eval mode, once per epoch
+    assert [r["train/loss"] for r in plain.history] == [r["train/loss"] for r in result.history]
+    rows = _rows(tmp_path / "hooked" / "log.csv")
+    with torch.no_grad():
+        final = float(((hooked.model.eval()(data.x) - data.y) ** 2).mean())
+    assert float(rows[-1]["eval/mse"]) == pytest.approx(final, rel=1e-6)
+    assert "eval/mse" not in _rows(tmp_path / "plain" / "log.csv")[0]
+    with pytest.raises(TypeError, match="expected a callable"):
+        with epoch_evaluation(3):  # type: ignore[arg-type]
+            pass

@@ -12,6 +12,7 @@ from facefactor.train.checkpoint import (
     set_rng_state,
 )
 from facefactor.train.distributed import DistInfo, ShardedBatchSampler
+from facefactor.train.epoch_eval import epoch_evaluation, run_epoch_evaluations
 from facefactor.train.logging import CsvLog, Progress, TensorBoardLog
 from facefactor.train.stages import Stage, holdout, restore_best, run_stages, train_config_of
 from facefactor.train.trainer import (
@@ -29,6 +30,7 @@ from facefactor.train.trainer import (
 )
 
 __all__ = [
+    "epoch_evaluation", "run_epoch_evaluations",
     "Checkpoint",
     "CsvLog",
     "DistInfo",

@@ -22,7 +22,8 @@ Several optimizers (GANs) take a custom ``step(ctx, batch) -> logs`` that calls
 Schedules of several stages (pre-training, phases) are :func:`facefactor.train.run_stages`.
 
 What the run directory gets: ``log.csv`` (a row per epoch: mean train logs ``train/*``,
-validation ``val/*``, learning rates ``lr/*``, throughput), ``steps.csv`` (a row every
+validation ``val/*``, learning rates ``lr/*``, throughput, and ``eval/*`` of any
+``facefactor.train.epoch_evaluation`` active around the training), ``steps.csv`` (a row every
 ``log_every`` steps), ``checkpoints/last.{safetensors,json}`` written atomically after every epoch
 (and ``best.*`` when the best metric improves), ``tensorboard/`` if tensorboard is installed.
 ``resume=True`` restarts from ``last`` (model, optimizers, schedulers, RNG states, logs), so a
@@ -58,6 +59,7 @@ from facefactor.train.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
+from facefactor.train.epoch_eval import run_epoch_evaluations
 from facefactor.train.logging import CsvLog, Progress, TensorBoardLog, format_duration
 
 __all__ = [
@@ -634,6 +636,8 @@ class Trainer:
         if self.val_data is not None and cfg.val_every and ((epoch + 1) % cfg.val_every == 0
                                                             or epoch + 1 == cfg.epochs):
             row.update({f"val/{k}": v for k, v in self.validate().items()})
+        if self.dist.is_main:
+            row.update(run_epoch_evaluations(self.model))
         for sched in self.schedulers.values():
             if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):
                 if self.best_metric in row:
