@@ -168,7 +168,7 @@ def _epochs_of(run: Path) -> int | None:
 def _curves(run: Path) -> list[dict[str, Any]]:
     """Every per-epoch row of ``RUN/log.csv`` (and of the stage logs below it)."""
     out = []
-    for log in sorted(run.rglob("log.csv")):
+    for log in sorted(run.rglob("log.csv"), key=lambda p: (p.stat().st_mtime_ns, str(p))):
         with log.open(newline="") as fh:
             for row in csv.DictReader(fh):
                 vals = {k: float(v) for k, v in row.items() if v not in ("", None) and _is_number(v)}

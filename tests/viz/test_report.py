@@ -188,3 +188,22 @@ def test_png_data_uri_round_trip():
     assert uri.startswith("data:image/png;base64,")
     w, h, pix = _decode_png(base64.b64decode(uri.split(",", 1)[1]))
     assert (w, h) == (4, 3) and np.array_equal(pix, img)
+
+
+def test_learning_curves_and_line_chart(tmp_path):
+    from facefactor.viz.report import learning_curves, line_chart_svg
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "log.csv").write_text("epoch,step,train/loss,eval/test_e_avd\n1,5,0.9,2.0\n2,10,0.5,1.5\n")
+    (tmp_path / "0").mkdir()   # a second stage (written later): its epochs continue the count
+    (tmp_path / "0" / "log.csv").write_text("epoch,step,eval/test_e_avd\n1,5,1.25\n")
+    import os
+
+    os.utime(tmp_path / "0" / "log.csv", ns=(2 * 10**18, 2 * 10**18))
+    os.utime(tmp_path / "a" / "log.csv", ns=(10**18, 10**18))
+    assert learning_curves(tmp_path) == [("test_e_avd", [1.0, 2.0, 3.0], [2.0, 1.5, 1.25])]
+    assert learning_curves(tmp_path / "a" / "nothing") == []
+    svg = line_chart_svg([("test", [1, 2, 3], [2.0, float("nan"), 1.0])], xlabel="epoch", ylabel="mm")
+    assert svg.startswith("<svg") and svg.count("<polyline") == 1 and ">test<" in svg
+    with pytest.raises(ValueError, match="no finite point"):
+        line_chart_svg([("x", [1.0], [float("nan")])], xlabel="e", ylabel="mm")

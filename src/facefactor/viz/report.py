@@ -44,6 +44,8 @@ from facefactor.viz.render import add_colorbar, encode_png, render_grid
 __all__ = [
     "RunReport",
     "cumulative_curves_svg",
+    "learning_curves",
+    "line_chart_svg",
     "tsne_scatter_svg",
     "svg_data_uri",
     "png_data_uri",
@@ -204,6 +206,82 @@ def cumulative_curves_svg(curves: Sequence[tuple[str, Sequence[float], Sequence[
                    f'stroke-width="2"/><text x="{left + pw - 125}" y="{ly + 4}">{html.escape(label)}</text>')
     out.append("</svg>")
     return "".join(out)
+
+
+def line_chart_svg(series: Sequence[tuple[str, Sequence[float], Sequence[float]]], *, xlabel: str, ylabel: str,
+                   width: int = 480, height: int = 300, dashed: Sequence[bool] | None = None) -> str:
+    """An inline SVG line chart, one polyline per series (label, xs, ys); NaNs are skipped.
+
+    Raises:
+        ValueError: no series with a finite point, or xs and ys of different lengths.
+    """
+    pts_all = []
+    for label, xs, ys in series:
+        xs, ys = np.asarray(xs, dtype=float), np.asarray(ys, dtype=float)
+        if xs.shape != ys.shape:
+            raise ValueError(f"line_chart_svg: {label}: {xs.size} x values but {ys.size} y values")
+        ok = np.isfinite(xs) & np.isfinite(ys)
+        pts_all.append((label, xs[ok], ys[ok]))
+    if not any(x.size for _, x, _ in pts_all):
+        raise ValueError("line_chart_svg: no finite point to draw")
+    left, right, top, bottom = 52, 12, 12, 40
+    pw, ph = width - left - right, height - top - bottom
+    x0 = min(float(x.min()) for _, x, _ in pts_all if x.size)
+    x1 = max(float(x.max()) for _, x, _ in pts_all if x.size)
+    y1 = max(float(y.max()) for _, _, y in pts_all if y.size) * 1.05 or 1.0
+    x1 = x1 if x1 > x0 else x0 + 1.0
+
+    def px(x: float) -> float:
+        return left + pw * (x - x0) / (x1 - x0)
+
+    def py(y: float) -> float:
+        return top + ph * (1.0 - y / y1)
+
+    out = [f'<svg class="curve" xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+           f'viewBox="0 0 {width} {height}" font-family="sans-serif" font-size="11">',
+           f'<rect x="{left}" y="{top}" width="{pw}" height="{ph}" fill="none" stroke="#888"/>']
+    for k in range(6):
+        y = y1 * k / 5
+        out.append(f'<line x1="{left}" y1="{py(y):.1f}" x2="{left + pw}" y2="{py(y):.1f}" stroke="#ddd"/>'
+                   f'<text x="{left - 4}" y="{py(y) + 4:.1f}" text-anchor="end">{y:.2g}</text>')
+    for k in range(5):
+        x = x0 + (x1 - x0) * k / 4
+        out.append(f'<text x="{px(x):.1f}" y="{top + ph + 14}" text-anchor="middle">{x:.3g}</text>')
+    out.append(f'<text x="{left + pw / 2}" y="{height - 6}" text-anchor="middle">{html.escape(xlabel)}</text>')
+    out.append(f'<text x="12" y="{top + ph / 2}" text-anchor="middle" transform="rotate(-90 12 {top + ph / 2})">'
+               f'{html.escape(ylabel)}</text>')
+    for i, (label, xs, ys) in enumerate(pts_all):
+        color = _CURVE_COLORS[(i // 2 if dashed else i) % len(_CURVE_COLORS)]
+        dash = ' stroke-dasharray="5,3"' if dashed and dashed[i] else ""
+        pts = " ".join(f"{px(x):.1f},{py(y):.1f}" for x, y in zip(xs, ys))
+        out.append(f'<polyline fill="none" stroke="{color}" stroke-width="2"{dash} points="{pts}"/>')
+        ly = top + 12 + 14 * i
+        out.append(f'<line x1="{left + pw - 190}" y1="{ly}" x2="{left + pw - 170}" y2="{ly}" stroke="{color}" '
+                   f'stroke-width="2"{dash}/><text x="{left + pw - 165}" y="{ly + 4}">{html.escape(label)}</text>')
+    out.append("</svg>")
+    return "".join(out)
+
+
+def learning_curves(run: str | os.PathLike) -> list[tuple[str, list[float], list[float]]]:
+    """The per-epoch ``eval/*`` columns of every ``log.csv`` of a run (stages in order): one
+    (name, epochs, values) per column, the epochs counted over all stages; [] if none was logged."""
+    import csv
+
+    rows: list[dict[str, str]] = []
+    # stages run one after the other, so their logs were last written in stage order
+    for log in sorted(Path(run).rglob("log.csv"), key=lambda p: (p.stat().st_mtime_ns, str(p))):
+        with log.open(newline="") as fh:
+            rows += list(csv.DictReader(fh))
+    names = sorted({k for r in rows for k in r if k.startswith("eval/")})
+    out = []
+    for name in names:
+        xs, ys = [], []
+        for n, r in enumerate(rows, 1):
+            if r.get(name) not in (None, ""):
+                xs.append(float(n))
+                ys.append(float(r[name]))
+        out.append((name[len("eval/"):], xs, ys))
+    return out
 
 
 def svg_data_uri(svg: str) -> str:
@@ -529,6 +607,11 @@ def build_report(runs: Sequence[str | os.PathLike], store_path: str | os.PathLik
     ]
     for r in reports:
         parts.append(f"<h2>{html.escape(r.label)}</h2>")
+        curves_of = learning_curves(r.path)
+        if curves_of:
+            parts.append("<p>Learning curves: the <code>eval/*</code> columns of the run's log.csv, per "
+                         "epoch over all stages.</p>")
+            parts.append(line_chart_svg(curves_of, xlabel="epoch", ylabel="mm"))
         parts.extend(r.figures)
     parts.append("</body></html>\n")
     return "\n".join(parts)
