@@ -19,6 +19,7 @@ faces (the generalisation gap). Experiments (``--experiments``):
   ``leaderboard_<profile>_curves.json`` (learning curves: ``eval/train_e_avd`` and
   ``eval/test_e_avd``, E_avd of 100 fixed training and 100 fixed test faces after every epoch,
   logged through ``facefactor.train.epoch_evaluation``);
+- ``figures``: ``docs/figures/leaderboard_<profile>_{curves,sizes}_<regime>.svg`` from the JSON;
 - ``sizes``: E_avd on the held-out identities against the number of training identities (the
   first N of the store's training identities; the test identities fixed), for the ``detailed`` and
   ``manifold`` regimes: ``leaderboard_<profile>_sizes.json``.
@@ -42,7 +43,7 @@ from common import CACHE, ROOT, add_common_flags, apply_threads, cached_run, cac
 
 COLUMNS = ["regime", "method", "variant", "E_avd", "E_avd_med", "E_avd_train", "E_id", "E_exp", "E_dis",
            "AVD_neu", "rank1", "train_s", "epochs", "params"]
-EXPERIMENTS = ("table", "sizes")
+EXPERIMENTS = ("table", "sizes", "figures")
 REGIMES = {
     "linear": {},
     "detailed": {"identity": "detailed", "id_modes": 100},
@@ -78,12 +79,19 @@ PROFILES: dict[str, dict[str, Any]] = {
                          "vae-gan": ["epochs=2", "dis_pretrain_epochs=1"],
                          "sae-cgan": ["epochs=10", "gan_epochs=20"]},
               "sizes": [5, 11, 22], "sizes_store": {"ids": 24, "decimate": 300}},
-    # 1,000 vertices, fw's 150 identities (140 training, 10 test), the methods' own networks at
-    # epochs that fit 3 h on 2 cores with 1 torch thread (docs/benchmarks.md).
-    "cpu": {"store": {"ids": 150, "decimate": 1000}, "tiny": False, "train_sample": 500,
-            "epochs": {"coma": ["epochs=10"] + _ADAM, "dr-vae": ["epochs=4", "augment=0"],
-                       "vae-gan": ["epochs=10"], "sae-cgan": ["epochs=30", "gan_epochs=60"]},
-            "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600, "decimate": 1000}},
+    # 600 vertices (bench_dr_vae's cpu store size), fw's 150 identities (140 training, 10 test:
+    # 6,580 / 470 faces), the methods' own networks (configs/*.yaml; DR-VAE configs/dr-vae-cpu.yaml),
+    # 1 torch thread. Sized from the measured costs of bench_dr_vae's cpu profile (DR-VAE at ~600
+    # vertices: ~11 min per epoch of all four phases over 6,580 faces, loaded machine) and the quick
+    # profile: per regime about 2 min of linear models, DR-VAE 2 x ~12 min at 1 epoch per phase,
+    # CoMA ~5 min, VAE-GAN 2 x ~5 min, SAE-cGAN ~5 min: ~45 min, 4 regimes ~3 h. An estimate, not
+    # a measurement: the data-size curve (``sizes``) runs beside it only for the linear models and
+    # CoMA (``sizes_methods``).
+    "cpu": {"store": {"ids": 150, "decimate": 600}, "tiny": False, "train_sample": 500,
+            "epochs": {"coma": ["epochs=8"] + _ADAM, "dr-vae": ["epochs=1", "augment=0"],
+                       "vae-gan": ["epochs=6"], "sae-cgan": ["epochs=20", "gan_epochs=40"]},
+            "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600, "decimate": 600},
+            "sizes_methods": ["linear", "bilinear", "coma"]},
     # the papers' sizes: the full narrow ICT face, default epochs of every method.
     "paper": {"store": {"ids": 150}, "tiny": False, "train_sample": 1000,
               "epochs": {"coma": [], "dr-vae": [], "vae-gan": [], "sae-cgan": []},
@@ -236,6 +244,7 @@ def table(args: argparse.Namespace, runs: Path) -> tuple[list[dict[str, Any]], l
             if method in NEURAL:
                 curves += [{"regime": regime, "method": method, "variant": variant, **c} for c in _curves(run)]
             _write(args, "leaderboard", rows)   # after every row: a killed profile keeps its rows
+            _write_curves(args, curves)
     return rows, curves
 
 
@@ -283,6 +292,8 @@ def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
                     continue
                 if args.methods and method not in args.methods:
                     continue
+                if "sizes_methods" in prof and method not in prof["sizes_methods"]:
+                    continue
                 run = runs / f"{regime}-sizes" / f"{method}-n{n}"
                 cached_run(method, store_path, run, config_yaml=ROOT / config if config else None,
                            overrides=overrides, split=split, retrain=args.retrain, log=_say)
@@ -321,6 +332,56 @@ def _write(args: argparse.Namespace, what: str, rows: list[dict[str, Any]], name
                        "fixed sample of training faces; null: the metric does not apply to the method")
 
 
+def figures(profile: str, out_dir: Path) -> list[Path]:
+    """SVG figures of the learning curves and the data-size curve from the results JSON."""
+    from facefactor.viz.report import line_chart_svg
+
+    written = []
+    res = ROOT / "bench" / "results"
+    curves_path = res / f"leaderboard_{profile}_curves.json"
+    if curves_path.is_file():
+        rows = json.loads(curves_path.read_text())["rows"]
+        for regime in dict.fromkeys(r["regime"] for r in rows):
+            series, dashed = [], []
+            for key in dict.fromkeys((r["method"], r["variant"]) for r in rows if r["regime"] == regime):
+                mine = [r for r in rows if r["regime"] == regime and (r["method"], r["variant"]) == key]
+                for col, is_train in (("eval/test_e_avd", False), ("eval/train_e_avd", True)):
+                    pts = [r[col] for r in mine if col in r]
+                    if pts:
+                        series.append((f"{key[0]} {key[1]} {'train' if is_train else 'test'}",
+                                       list(range(1, len(pts) + 1)), pts))
+                        dashed.append(is_train)
+            if series:
+                path = out_dir / f"leaderboard_{profile}_curves_{regime}.svg"
+                path.write_text(line_chart_svg(series, xlabel="epoch (all stages)", ylabel="E_avd (mm)",
+                                               width=640, height=360, dashed=dashed) + "\n")
+                written.append(path)
+    sizes_path = res / f"leaderboard_{profile}_sizes.json"
+    if sizes_path.is_file():
+        rows = json.loads(sizes_path.read_text())["rows"]
+        for regime in dict.fromkeys(r["regime"] for r in rows):
+            series = []
+            for key in dict.fromkeys((r["method"], r["variant"]) for r in rows if r["regime"] == regime):
+                mine = sorted((r for r in rows if r["regime"] == regime and (r["method"], r["variant"]) == key),
+                              key=lambda r: r["n_train_ids"])
+                series.append((f"{key[0]} {key[1]}", [r["n_train_ids"] for r in mine], [r["E_avd"] for r in mine]))
+            path = out_dir / f"leaderboard_{profile}_sizes_{regime}.svg"
+            path.write_text(line_chart_svg(series, xlabel="training identities", ylabel="held-out E_avd (mm)",
+                                           width=560, height=340) + "\n")
+            written.append(path)
+    return written
+
+
+def _write_curves(args: argparse.Namespace, curves: list[dict[str, Any]]) -> None:
+    from facefactor.bench_results import write_result
+
+    write_result(f"leaderboard_{args.profile}_curves", curves, params={"profile": args.profile},
+                 wall_time_s=time.perf_counter() - args.t0,
+                 notes="per-epoch rows of every neural run's log.csv files (stages in order): train/* losses, "
+                       "eval/train_e_avd and eval/test_e_avd (E_avd in mm of 100 fixed training and 100 fixed "
+                       "test faces after every epoch)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_common_flags(ap, sorted(PROFILES), experiments=EXPERIMENTS)
@@ -333,18 +394,19 @@ def main() -> None:
     apply_threads(args.threads)
     runs = args.runs or CACHE / f"leaderboard-{args.profile}"
     wanted = selected(args.experiments, EXPERIMENTS)
-    from facefactor.bench_results import format_table, write_result
+    from facefactor.bench_results import format_table
 
     if "table" in wanted:
         rows, curves = table(args, runs)
         print(format_table(rows, COLUMNS))
-        write_result(f"leaderboard_{args.profile}_curves", curves, params={"profile": args.profile},
-                     wall_time_s=time.perf_counter() - args.t0,
-                     notes="per-epoch rows of every neural run's log.csv (train/* losses; val/* where the "
-                           "method holds out validation samples)")
     if "sizes" in wanted:
         rows = sizes(args, runs)
         print(format_table(rows))
+    if "figures" in wanted:
+        out_dir = ROOT / "docs" / "figures"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for path in figures(args.profile, out_dir):
+            print(f"wrote {path}")
     print(f"wall time {time.perf_counter() - args.t0:.0f} s")
 
 
