@@ -126,3 +126,13 @@ def test_correctives_are_products_of_co_active_weights():
 def test_bad_regime_options(kw, match):
     with pytest.raises(ValueError, match=match):
         SynthConfig(**kw).validate()
+
+
+def test_cli_rejects_id_modes_with_a_nonlinear_regime(tmp_path, capsys):
+    from facefactor.cli.main import main
+
+    code = main(["data", "synth", "fw", str(tmp_path / "s"), "--identity", "manifold", "--id-modes", "40"])
+    assert code != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "uses all 100 ICT identity modes" in err[0]
+    assert not (tmp_path / "s").exists()
