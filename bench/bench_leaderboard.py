@@ -89,7 +89,7 @@ PROFILES: dict[str, dict[str, Any]] = {
     # CoMA (``sizes_methods``).
     "cpu": {"store": {"ids": 150, "decimate": 600}, "tiny": False, "train_sample": 500,
             "epochs": {"coma": ["epochs=8"] + _ADAM, "dr-vae": ["epochs=1", "augment=0"],
-                       "vae-gan": ["epochs=6"], "sae-cgan": ["epochs=20", "gan_epochs=40"]},
+                       "vae-gan": ["epochs=6", "dis_pretrain_epochs=2"], "sae-cgan": ["epochs=20", "gan_epochs=40"]},
             "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600, "decimate": 600},
             "sizes_methods": ["linear", "bilinear", "coma"]},
     # the papers' sizes: the full narrow ICT face, default epochs of every method.
