@@ -32,6 +32,8 @@ from facefactor.data import Store  # noqa: E402
 from facefactor.data.scans import make_raw_scan  # noqa: E402
 from facefactor.models import load_model  # noqa: E402
 
+RESULTS = Path(__file__).resolve().parent / "results"  # where write_result puts this script's JSON
+
 
 def _scans(store: Store, n: int, seed: int) -> list[tuple[int, np.ndarray, object]]:
     test = store.split("default").test
@@ -117,9 +119,9 @@ def main() -> None:
               "noise_mm": 0.5, "holes": 2, "hole_radius_mm": 10.0, "front_only": True,
               "max_rotation_deg": 20.0, "max_translation_mm": 50.0, "landmark_noise_mm": 1.0}
     write_result("fit_table6", rows6, params=params, wall_time_s=wall,
-                 notes="per-vertex error to the true registered face, mm (mean and std over scans)")
+                 notes="per-vertex error to the true registered face, mm (mean and std over scans)", out_dir=RESULTS)
     write_result("fit_table7", rows7, params=params, wall_time_s=wall,
-                 notes="compactness: linear models with k identity and k expression components")
+                 notes="compactness: linear models with k identity and k expression components", out_dir=RESULTS)
     for title, rows in (("Table 6 analogue", rows6), ("Table 7 analogue", rows7)):
         print(f"\n{title}\n{'method':40s} {'mean mm':>8s} {'std':>6s} {'s/scan':>7s}")
         for r in rows:

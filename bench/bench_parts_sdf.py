@@ -42,6 +42,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 from facefactor.bench_results import format_table, write_result  # noqa: E402
 
+RESULTS = Path(__file__).resolve().parent / "results"  # where write_result puts this script's JSON
+
 PARTS = ("nose", "eyes", "mouth", "rest")
 #: The thesis's Table 4.1 (FaceScape, SCD in mm): ours vs ImFace.
 THESIS_SCD = {"parts": {"full": 0.598, "nose": 0.558}, "imface": {"full": 0.567, "nose": 0.578}}
@@ -344,13 +346,13 @@ def main(argv: list[str] | None = None) -> int:
     write_result(f"parts_sdf_tables_{args.profile}{tag}", table, params=params,
                  wall_time_s=time.perf_counter() - t_all,
                  notes="SCD (mm, sum of the two directed means) and F-score at 1 mm (f1) / 5 mm (f5) on "
-                       "held-out faces; parts by nearest point on the closed ground truth")
+                       "held-out faces; parts by nearest point on the closed ground truth", out_dir=RESULTS)
     if "parts" in per_face:
         dis = disentanglement(runs["parts"], scorer, args.resolution)
         print(format_table(dis), flush=True)
         write_result(f"parts_sdf_disentanglement_{args.profile}{tag}", dis, params=params,
                      notes="+/-3 sigma along the first principal component of one part's training codes: mean "
-                           "displacement of the base mesh's points inside that part over outside it")
+                           "displacement of the base mesh's points inside that part over outside it", out_dir=RESULTS)
     with open(args.work / f"per_face_{args.profile}{tag}.json", "w") as fh:
         json.dump(per_face, fh, indent=1, default=float)
     _log(f"done in {time.perf_counter() - t_all:.0f} s")

@@ -28,13 +28,14 @@ os.environ.setdefault("IGL_NUM_THREADS", "1")  # before libigl's first call: one
 
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import CACHE, cached_store  # noqa: E402
 
 from facefactor.bench_results import format_table, write_result  # noqa: E402
 from facefactor.data import SDFConfig, SDFStore, Store, write_sdf_store  # noqa: E402
 from facefactor.geometry import closest_points_on_mesh  # noqa: E402
 from facefactor.geometry.sdf import close_holes, sample_sdf, signed_distance  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"  # where write_result puts this script's JSON
 
 
 def _cpu() -> float:
@@ -151,7 +152,7 @@ def _finish(rows, path, store, n, args, cfg, grid_s, t_start, load0, load1) -> i
                        "workers": args.workers, "counts": {"surface": cfg.surface, "near": cfg.near,
                                                             "uniform": cfg.uniform},
                        "near_sigma": list(cfg.near_sigma), "mc_step_mm": h},
-                       wall_time_s=round(total_wall, 1), notes=notes, columns=["measure", "value"])
+                       wall_time_s=round(total_wall, 1), notes=notes, columns=["measure", "value"], out_dir=RESULTS)
     print(f"wall {total_wall:.1f} s; {notes}; wrote {out}")
     return 0
 

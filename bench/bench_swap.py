@@ -22,12 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import cached_store  # noqa: E402
 
 from facefactor.bench_results import format_table, write_result  # noqa: E402
 from facefactor.data import PartSwapper, Store, seam_metrics  # noqa: E402
 from facefactor.data.swap import random_pairs  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"  # where write_result puts this script's JSON
 
 
 def main() -> int:
@@ -103,7 +104,7 @@ def main() -> int:
              f"start, {load1:.1f} at end); seams against the mean neutral face")
     path_json = write_result("swap_seam", rows, params={"store": str(path), "pairs": len(pairs),
                              "seed": args.seed, "ms_per_composite": ms}, wall_time_s=round(wall, 1),
-                             notes=notes, columns=cols)
+                             notes=notes, columns=cols, out_dir=RESULTS)
     print(f"wall {wall:.1f} s; {notes}; wrote {path_json}")
     return 0
 
