@@ -12,6 +12,12 @@ activation: elu
 backbone: cheb
 spiral_length: 9
 spiral_dilation: 1
+# residual: none (the paper's autoencoder) or linear (PCA of the same latent size plus the networks' residual)
+residual: none
+# val_by: what val_fraction holds out, sample or identity (early stopping on new identities)
+val_by: sample
+# part_swap: probability of a part-swapped composite per training face (needs part labels)
+part_swap: 0.0
 loss: l1
 val_fraction: 0.0
 epochs: 300

@@ -221,6 +221,29 @@ def test_linear_residual_starts_as_pca_and_learns_what_it_misses(store: Path, tm
         _tiny(residual="pca")
 
 
+def test_part_swap_augmentation_is_seeded_and_needs_part_labels(store: Path, tmp_path: Path) -> None:
+    from facefactor.data import Store
+    from facefactor.data.synth import SynthConfig, synthesize
+
+    with pytest.raises(ValueError, match=r"part_swap=0.5 needs part labels \(regions.npy\)"):
+        st = Store.open(store)
+        Coma.train_model(st, st.split("default").train, _tiny(epochs=1, part_swap=0.5), tmp_path / "no")
+    synthesize(SynthConfig(preset="fw", source="procedural", ids=4, resolution=24), tmp_path / "proc")
+    proc = Store.open(tmp_path / "proc")
+    train = proc.split("default").train
+    cfg = dict(epochs=2, factors="[2,2,2]")
+    plain = Coma.train_model(proc, train, _tiny(**cfg), tmp_path / "plain")
+    swapped = [Coma.train_model(proc, train, _tiny(part_swap=1.0, **cfg), tmp_path / f"swap{i}") for i in (0, 1)]
+    state = [m.state_dict() for m in (plain, *swapped)]
+    # the swaps are seeded (CoMA's Laplacian scaling, from eigsh's random start, varies by ~1e-15
+    # between runs, so equal up to that), and they change what is learnt
+    gap = lambda a, b: max(float((a[k].double() - b[k].double()).abs().max()) for k in a)  # noqa: E731
+    assert gap(state[1], state[2]) < 1e-9 and gap(state[0], state[1]) > 1e-2, (gap(state[1], state[2]),
+                                                                              gap(state[0], state[1]))
+    with pytest.raises(ValueError, match="config part_swap: expected a probability"):
+        _tiny(part_swap=1.5)
+
+
 def _cli_train(store: Path, run: Path, *extra: str) -> int:
     return main(["train", "coma", str(store), "--out", str(run), "--config", str(TINY), *extra])
 

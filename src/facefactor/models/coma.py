@@ -87,6 +87,10 @@ class ComaConfig(TrainConfig):
             residual; see the module docstring).
         val_by: what ``val_fraction`` holds out: ``"sample"`` (random faces) or ``"identity"``
             (whole identities, so that early stopping measures generalisation to new faces).
+        part_swap: probability that a training face is replaced, batch by batch, by a composite
+            with the nose, eyes and mouth of another training identity's face of the same
+            expression, Laplacian-blended (:class:`facefactor.data.PartSwapAugment`, Gu 2024
+            §4.1.4; new identities by part mixing). 0 (default) for none; needs part labels.
         loss: ``"l1"`` (paper) or ``"l2"`` (mean squared error), on normalised coordinates.
         val_fraction: share of the training samples held out for validation (chosen by
             ``seed``); with validation the returned model is the best one on it.
@@ -105,6 +109,7 @@ class ComaConfig(TrainConfig):
     spiral_dilation: int = 1
     residual: str = "none"
     val_by: str = "sample"
+    part_swap: float = 0.0
     loss: str = "l1"
     val_fraction: float = 0.0
     optimizer: OptimizerConfig = field(default_factory=_coma_optimizer)
@@ -129,6 +134,8 @@ class ComaConfig(TrainConfig):
                              f"{self.spiral_length} / {self.spiral_dilation}")
         if self.residual not in _RESIDUALS:
             raise ValueError(f"config residual: expected one of {list(_RESIDUALS)}, got {self.residual!r}")
+        if not 0.0 <= self.part_swap <= 1.0:
+            raise ValueError(f"config part_swap: expected a probability in [0, 1], got {self.part_swap}")
         if self.val_by not in ("sample", "identity"):
             raise ValueError(f"config val_by: expected 'sample' or 'identity', got {self.val_by!r}")
         if self.loss not in _LOSSES:

@@ -51,8 +51,16 @@ def train_coma(cls: Any, store: Any, train_indices: Any, config: ComaConfig, run
         return coma_loss(m, batch["vertices"], loss_kind)
 
     has_val = val_idx.size > 0
+    kwargs: dict[str, Any] = {"val_data": store.torch_dataset(val_idx) if has_val else None}
+    if config.part_swap > 0:
+        from facefactor.data.swap import PartSwapAugment
+
+        if store.regions is None:
+            raise ValueError(f"coma: part_swap={config.part_swap} needs part labels (regions.npy) in the store")
+        kwargs["collate_fn"] = PartSwapAugment.from_store(store, fit_idx, prob=config.part_swap,
+                                                          seed=config.seed).collate
     stage = Stage("", store.torch_dataset(fit_idx), (model.parameters, config.optimizer), loss_fn=loss_fn,
-                  trainer_kwargs={"val_data": store.torch_dataset(val_idx) if has_val else None})
+                  trainer_kwargs=kwargs)
     result = run_stages(model, config, run_dir, [stage])[""]
     restore_best(model, run_dir, result, has_val and config.keep_best)
     return model.cpu().eval()
