@@ -63,6 +63,9 @@ def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool) -> list[t
         ("linear", "id+exp", None, [f"latent_id={latent_id}", "latent_exp=25"]),
         ("bilinear", "id x exp", None, [f"latent_id={latent_id}", "latent_exp=25"]),
         ("coma", "ae", cfg("coma"), epochs["coma"]),
+        ("coma", "spiral", cfg("coma"), epochs["coma"] + ["backbone=spiral"]),
+        ("coma", "residual=linear", cfg("coma"),
+         epochs["coma"] + ["residual=linear", "val_fraction=0.1", "val_by=identity"]),
         ("dr-vae", "full", dr_cfg, epochs["dr-vae"]),
         ("dr-vae", "w/o DR", dr_cfg, epochs["dr-vae"] + ["representation=euclidean"]),
         ("vae-gan", "+ne-gt +id-dis", cfg("vae-gan"), epochs["vae-gan"] + ["neutral_gt=true", "id_dis=true"]),
@@ -236,7 +239,8 @@ def table(args: argparse.Namespace, runs: Path) -> tuple[list[dict[str, Any]], l
             t0 = time.perf_counter()
             with _curve_hook(store):
                 cached_run(method, store_path, run, config_yaml=ROOT / config if config else None,
-                           overrides=overrides, retrain=args.retrain, log=_say)
+                           overrides=overrides, retrain=args.retrain, log=_say,
+                           bench_files=("leaderboard_eval.json",))
             row = _row(regime, method, variant, run, store, prof["train_sample"])
             rows.append(row)
             _say(f"{regime:10s} {method:9s} {variant:15s} E_avd {row['E_avd']:.3f} (train {row['E_avd_train']:.3f}) "
@@ -329,7 +333,8 @@ def _write(args: argparse.Namespace, what: str, rows: list[dict[str, Any]], name
                  wall_time_s=time.perf_counter() - args.t0,
                  columns=COLUMNS if what == "leaderboard" else None,
                  notes="E_* in mm on the test identities of the fw preset's default split; E_avd_train on a "
-                       "fixed sample of training faces; null: the metric does not apply to the method")
+                       "fixed sample of training faces; null: the metric does not apply to the method",
+                 out_dir=ROOT / "bench" / "results")
 
 
 def figures(profile: str, out_dir: Path) -> list[Path]:
@@ -379,7 +384,8 @@ def _write_curves(args: argparse.Namespace, curves: list[dict[str, Any]]) -> Non
                  wall_time_s=time.perf_counter() - args.t0,
                  notes="per-epoch rows of every neural run's log.csv files (stages in order): train/* losses, "
                        "eval/train_e_avd and eval/test_e_avd (E_avd in mm of 100 fixed training and 100 fixed "
-                       "test faces after every epoch)")
+                       "test faces after every epoch)",
+                 out_dir=ROOT / "bench" / "results")
 
 
 def main() -> None:

@@ -61,8 +61,14 @@ def run_key(method: str, store: str | os.PathLike, *, config_yaml: str | os.Path
 def cached_run(method: str, store: str | os.PathLike, run: str | os.PathLike, *,
                config_yaml: str | os.PathLike | None = None, overrides: Sequence[str] = (),
                split: str | None = None, part: str = "train", seed: int | None = None,
-               retrain: bool = False, log: Any = None) -> tuple[Path, bool]:
+               retrain: bool = False, log: Any = None, bench_files: Sequence[str] = ()) -> tuple[Path, bool]:
     """Train ``method`` into ``run`` unless ``run`` already holds this very run.
+
+    A config key the saved run does not have counts as the same when the new config holds the
+    method's default for it (a switch added to the method later, e.g. CoMA's ``backbone``, whose
+    default keeps the old behaviour). ``bench_files``: files the bench itself keeps in ``run``
+    (e.g. a cached evaluation), removed before retraining (``--overwrite`` replaces only what
+    facefactor wrote).
 
     Returns:
         ``(run, trained)``: trained is False when the cached run was reused.
@@ -74,7 +80,7 @@ def cached_run(method: str, store: str | os.PathLike, run: str | os.PathLike, *,
     say = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     saved = run / RUN_KEY
     if not retrain and (run / "model.json").is_file() and (run / "train_summary.json").is_file():
-        old = _saved_key(run)
+        old = _with_new_defaults(_saved_key(run), key, method)
         if old is not None and not saved.is_file() and {k: v for k, v in key.items() if k != "store_created"} == old:
             saved.write_text(json.dumps(key, indent=1) + "\n")   # a run made before the key was kept
             return run, False
@@ -83,10 +89,27 @@ def cached_run(method: str, store: str | os.PathLike, run: str | os.PathLike, *,
         changed = sorted(k for k in key if old is None or old.get(k) != key[k])
         say(f"{run}: trained with other settings ({', '.join(changed)}): retraining")
     say(f"{time.strftime('%H:%M:%S')} training {method} {' '.join(overrides)} -> {run}")
+    for name in (RUN_KEY, *bench_files):  # the bench's own files: the run directory is replaced whole
+        (run / name).unlink(missing_ok=True)
     train_run(method, store, run, config_yaml=config_yaml, overrides=list(overrides), split=split, part=part,
               seed=seed, overwrite=True)
     saved.write_text(json.dumps(key, indent=1) + "\n")
     return run, True
+
+
+def _with_new_defaults(old: dict[str, Any] | None, key: dict[str, Any], method: str) -> dict[str, Any] | None:
+    """``old`` with the config keys it lacks filled in where ``key`` holds the method's default."""
+    if old is None or not isinstance(old.get("config"), dict):
+        return old
+    from facefactor.config import config_to_dict
+    from facefactor.models import get_model_class
+
+    defaults = json.loads(json.dumps(config_to_dict(get_model_class(method).Config()), default=str))
+    config = dict(old["config"])
+    for k, v in key["config"].items():
+        if k not in config and k in defaults and defaults[k] == v:
+            config[k] = v
+    return {**old, "config": config}
 
 
 def _saved_key(run: Path) -> dict[str, Any] | None:
