@@ -323,10 +323,25 @@ def _floors(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def _merged(experiment: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``rows`` over the rows already in ``bench/results/<experiment>.json`` with other (regime, method,
+    variant) keys, so that a profile completed in parts (``--regimes`` / ``--methods`` subsets) keeps
+    the rows of its earlier parts."""
+    path = ROOT / "bench" / "results" / f"{experiment}.json"
+    try:
+        old = json.loads(path.read_text()).get("rows", [])
+    except (OSError, ValueError):
+        old = []
+    key = lambda r: (r.get("regime"), r.get("method"), r.get("variant"), r.get("n_train_ids"))  # noqa: E731
+    new = {key(r) for r in rows}
+    return [r for r in old if key(r) not in new] + list(rows)
+
+
 def _write(args: argparse.Namespace, what: str, rows: list[dict[str, Any]], name: str | None = None) -> None:
     from facefactor.bench_results import write_result
 
     experiment = f"{what}_{args.profile}" if name is None else f"leaderboard_{args.profile}_{name}"
+    rows = _merged(experiment, rows)
     write_result(experiment, rows, params={"profile": args.profile, "sizes": PROFILES[args.profile],
                                            "regimes": args.regimes, "threads": args.threads,
                                            "regime_floors": _floors(args)},
