@@ -395,6 +395,14 @@ def figures(profile: str, out_dir: Path) -> list[Path]:
 def _write_curves(args: argparse.Namespace, curves: list[dict[str, Any]]) -> None:
     from facefactor.bench_results import write_result
 
+    runs = {(c["regime"], c["method"], c["variant"]) for c in curves}
+    path = ROOT / "bench" / "results" / f"leaderboard_{args.profile}_curves.json"
+    try:  # keep the curves of the runs of earlier parts (--regimes / --methods subsets)
+        old = [c for c in json.loads(path.read_text()).get("rows", [])
+               if (c.get("regime"), c.get("method"), c.get("variant")) not in runs]
+    except (OSError, ValueError):
+        old = []
+    curves = old + list(curves)
     write_result(f"leaderboard_{args.profile}_curves", curves, params={"profile": args.profile},
                  wall_time_s=time.perf_counter() - args.t0,
                  notes="per-epoch rows of every neural run's log.csv files (stages in order): train/* losses, "
