@@ -35,13 +35,7 @@ TINY = REPO / "configs" / "dr-vae-tiny.yaml"
 N_ID, N_EXP, GRID = 6, 4, 10
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The networks here are tiny: OpenMP start-up dominates on a shared machine.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _grid() -> tuple[np.ndarray, np.ndarray]:

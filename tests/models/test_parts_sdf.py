@@ -43,12 +43,7 @@ from facefactor.nn.siren import siren_forward
 TINY = Path(__file__).resolve().parents[2] / "configs" / "parts-sdf-tiny.yaml"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _tiny_config(**overrides: str) -> PartsSdfConfig:

@@ -23,17 +23,11 @@ from facefactor.models.sae_cgan_losses import discriminator_loss, generator_loss
 TINY = Path(__file__).resolve().parents[2] / "configs" / "sae-cgan-tiny.yaml"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The shared 2-core test machine: intra-op threads contend and slow tiny ops down many times.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def store_path(tmp_path_factory, _one_thread) -> Path:
+def store_path(tmp_path_factory, one_torch_thread) -> Path:
     from facefactor.data.synth import SynthConfig, synthesize
 
     path = tmp_path_factory.mktemp("sae_cgan") / "store"

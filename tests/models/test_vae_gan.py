@@ -33,13 +33,7 @@ from facefactor.nn.pool import FixedSparseMatrix
 TINY = Path(__file__).resolve().parents[2] / "configs" / "vae-gan-tiny.yaml"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The shared 2-core test machine: intra-op threads contend and slow tiny ops down many times.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # -- a tiny store: a bumped 8 x 8 grid, 6 identities x 5 expressions ---------------------------------

@@ -9,12 +9,7 @@ from facefactor.nn.hypernet import HyperNet, HyperSiren
 from facefactor.nn.siren import siren_layer_sizes
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_split_layout_is_weight_then_bias_per_layer() -> None:

@@ -8,13 +8,7 @@ import torch
 from facefactor.nn.pointnet import PointNet
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # The shared 2-core test machine: intra-op threads contend and slow tiny ops down many times.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _naive(net: PointNet, x: torch.Tensor) -> torch.Tensor:

@@ -10,12 +10,7 @@ import torch
 from facefactor.nn.siren import Siren, siren_forward, siren_layer_sizes
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_init_bounds_and_uniform_variance() -> None:
