@@ -142,7 +142,8 @@ class LinearModel(FaceModel):
     # -- fitting -------------------------------------------------------------------------------
     @classmethod
     def fit(cls, vertices: Any, faces: Any, identity: Any, is_neutral: Any,
-            config: LinearConfig | None = None, indices: Any = None) -> "LinearModel":
+            config: LinearConfig | None = None, indices: Any = None, *,
+            truncate_exp: bool = False) -> "LinearModel":
         """Fit on ``vertices[indices]``.
 
         Args:
@@ -152,6 +153,8 @@ class LinearModel(FaceModel):
             is_neutral: (N,) bool.
             config: LinearConfig (defaults if None).
             indices: (n,) training sample indices (all if None).
+            truncate_exp: keep fewer expression components where the offsets' numerical rank is
+                below ``latent_exp`` (as the identity basis always does) instead of raising.
 
         Raises:
             ValueError: an identity without a neutral; latent sizes beyond what the data gives.
@@ -190,7 +193,8 @@ class LinearModel(FaceModel):
         order = np.argsort(idx, kind="stable")
         own = row_identity[order[np.searchsorted(idx, expressive, sorter=order)]]
         exp = principal_components(RowSource(vertices, expressive, offsets=neutrals, offset_index=own),
-                                   config.latent_exp, center=False, **pca_kw)
+                                   config.latent_exp, center=False, truncate=truncate_exp, **pca_kw)
+        latent_exp = int(exp.basis.shape[1])
         bar.update(1)
         bar.set(f"identity basis: PCA of {n_id} neutrals")
         # Identity basis: PCA of the neutrals (projected onto the complement of B_exp if orthogonal).
@@ -215,7 +219,7 @@ class LinearModel(FaceModel):
 
         # Priors from the training codes under the joint fit.
         id_codes = ((neutrals - mean) @ pinv.T)[:, :latent_id]
-        exp_codes = np.zeros((len(expressive), config.latent_exp))
+        exp_codes = np.zeros((len(expressive), latent_exp))
         rows = RowSource(vertices, expressive)
         for start, stop, block in rows.blocks():
             exp_codes[start:stop] = ((block - mean) @ pinv.T)[:, latent_id:]
@@ -225,7 +229,7 @@ class LinearModel(FaceModel):
         bar.close()
 
         model = cls({"num_vertices": nv, "num_faces": int(faces.shape[0]),
-                     "latent_id": latent_id, "latent_exp": config.latent_exp,
+                     "latent_id": latent_id, "latent_exp": latent_exp,
                      "orthogonal": bool(config.orthogonal)})
         for name, value in (("faces_buf", faces), ("mean", mean.reshape(nv, 3)),
                             ("basis_id", ident.basis), ("basis_exp", exp.basis), ("pinv", pinv),
