@@ -13,6 +13,7 @@ from facefactor.models.base import (
     load_model,
     register_model,
 )
+from facefactor.models.refine import REFINE_METHODS, RefineResult, refine_codes
 from facefactor.models import bilinear, coma, dr_vae, linear, parts_sdf, pca, sae_cgan, vae_gan  # noqa: F401 (registers)
 
 __all__ = [
@@ -24,4 +25,7 @@ __all__ = [
     "get_model_class",
     "load_model",
     "register_model",
+    "REFINE_METHODS",
+    "RefineResult",
+    "refine_codes",
 ]

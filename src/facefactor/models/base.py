@@ -14,6 +14,8 @@ code from the files (no pickle).
 
 from __future__ import annotations
 
+import functools
+import inspect
 import json
 import math
 import os
@@ -186,6 +188,14 @@ class FaceModel(nn.Module):
         super().__init__()
         self.config = dict(config)
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        # Every ``encode`` a subclass defines takes ``refine=K`` (test-time code refinement,
+        # facefactor.models.refine), so that no method has to write it.
+        super().__init_subclass__(**kwargs)
+        enc = cls.__dict__.get("encode")
+        if callable(enc) and not getattr(enc, "_takes_refine", False):
+            cls.encode = _with_refine(enc)  # type: ignore[method-assign]
+
     def normalize(self, x: Tensor) -> Tensor:
         """``(x - center) / scale`` with the buffers named by ``normalization`` (dtype of ``x``)."""
         if self.normalization is None:
@@ -199,8 +209,12 @@ class FaceModel(nn.Module):
         return denormalize(x, getattr(self, self.normalization[0]), getattr(self, self.normalization[1]))
 
     # -- the interface -------------------------------------------------------------------------
-    def encode(self, verts: Tensor) -> Codes:
-        """Codes of faces. verts: (B, V, 3) float, mm."""
+    def encode(self, verts: Tensor, *, refine: int = 0) -> Codes:
+        """Codes of faces. verts: (B, V, 3) float, mm.
+
+        ``refine=K`` (every model's ``encode`` takes it): the encoder's codes refined for K steps
+        with the decoder frozen (:func:`facefactor.models.refine.refine_codes`).
+        """
         raise CapabilityError(f"model {self.name!r} cannot encode")
 
     def decode(self, codes: Codes) -> Tensor:
@@ -285,6 +299,35 @@ class FaceModel(nn.Module):
         if not isinstance(model, cls):
             raise ValueError(f"{directory} holds a {model.name!r} model, not {cls.name!r}")
         return model
+
+
+def _with_refine(encode: Callable[..., Codes]) -> Callable[..., Codes]:
+    """``encode`` with a keyword ``refine=K``: its codes refined for K steps (K = 0: unchanged)."""
+
+    @functools.wraps(encode)
+    def wrapper(self: FaceModel, verts: Tensor, *args: Any, refine: int = 0, **kwargs: Any) -> Codes:
+        if type(refine) is int and refine == 0:
+            return encode(self, verts, *args, **kwargs)
+        from facefactor.models.refine import check_refine_steps, refine_codes
+
+        steps = check_refine_steps(refine, f"{self.name}.encode: refine")
+        codes = encode(self, verts, *args, **kwargs)
+        return codes if steps == 0 else refine_codes(self, verts, codes, steps=steps).codes
+
+    sig = inspect.signature(encode)
+    if "refine" not in sig.parameters:
+        params = list(sig.parameters.values())
+        at = next((i for i, p in enumerate(params) if p.kind is inspect.Parameter.VAR_KEYWORD), len(params))
+        params.insert(at, inspect.Parameter("refine", inspect.Parameter.KEYWORD_ONLY, default=0, annotation="int"))
+        wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+    wrapper.__doc__ = (encode.__doc__ or "Codes of faces.").rstrip() + (
+        "\n\n        ``refine=K``: the codes refined for K steps with the decoder frozen "
+        "(facefactor.models.refine).\n")
+    wrapper._takes_refine = True  # type: ignore[attr-defined]
+    return wrapper
+
+
+FaceModel.encode._takes_refine = True  # type: ignore[attr-defined]
 
 
 #: Bounds of a saved model's topology (model.json ``config``), checked before anything is built.
