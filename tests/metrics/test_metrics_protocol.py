@@ -99,3 +99,24 @@ def test_eval_errors(store_path, linear_run, tmp_path, capsys):
                        tmp_path / "other", progress=lambda _m: None)
     assert main(["eval", str(linear_run), str(other)]) == 1
     assert "vertices" in capsys.readouterr().err
+
+
+def test_refined_reconstruction_beside_the_plain_one(store_path, linear_run, tmp_path, capsys):
+    store, model = Store.open(store_path), load_model(linear_run)
+    doc = evaluate(model, store, generation=False, refine=3)
+    plain, refined = doc["reconstruction"], doc["reconstruction_refined"]
+    assert set(refined) == set(plain) | {"steps", "seconds_per_mesh"} and refined["steps"] == 3
+    assert refined["seconds_per_mesh"] > 0 and doc["timing"]["refine_meshes_per_s"] > 0
+    # the linear model's least-squares codes are the optimum: refinement keeps them (to 1e-4 mm)
+    np.testing.assert_allclose(refined["per_sample"]["e_avd"], plain["per_sample"]["e_avd"], atol=1e-4)
+    assert refined["per_sample"]["index"] == plain["per_sample"]["index"]
+    assert "reconstruction_refined" not in evaluate(model, store, generation=False)
+    with pytest.raises(ValueError, match="evaluate: refine: expected a non-negative integer"):
+        evaluate(model, store, generation=False, refine=-2)
+    out = tmp_path / "eval.json"
+    assert main(["eval", str(linear_run), str(store_path), "--no-generation", "--refine", "2", "--json", str(out)]) == 0
+    assert "refined (2 steps" in capsys.readouterr().out
+    assert json.loads(out.read_text())["reconstruction_refined"]["steps"] == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["eval", str(linear_run), "--refine", "-1"])
+    assert exc.value.code == 2 and "--refine: expected a non-negative integer, got -1" in capsys.readouterr().err

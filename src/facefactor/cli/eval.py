@@ -9,6 +9,7 @@ import argparse
 from pathlib import Path
 
 from facefactor.cli._runs import add_split_option, run_store_and_split
+from facefactor.cli._types import nonneg_int as _nonneg
 from facefactor.cli._types import positive_int as _positive
 
 __all__ = ["register"]
@@ -24,9 +25,14 @@ def _run(args: argparse.Namespace) -> int:
     store = Store.open(store_path)
     doc = evaluate(model, store, split=split, part=args.part, batch_size=args.batch_size,
                    generation=not args.no_generation, n_pairs=args.n_pairs,
-                   n_specificity=args.n_specificity, seed=args.seed)
+                   n_specificity=args.n_specificity, seed=args.seed, refine=args.refine)
     doc["run"] = str(args.run)
     print(format_eval_table([doc], [f"{doc['method']} ({Path(args.run).name})"]))
+    if "reconstruction_refined" in doc:
+        r, plain = doc["reconstruction_refined"], doc["reconstruction"]
+        print(f"  refined ({r['steps']} steps, {1000 * r['seconds_per_mesh']:.1f} ms per face): E_avd mean "
+              f"{r['e_avd']['mean']:.4f} (plain {plain['e_avd']['mean']:.4f}), median {r['e_avd']['median']:.4f}, "
+              f"E_sed mean {r['e_sed']['mean']:.4f}")
     for key, why in doc["unsupported"].items():
         print(f"  {key}: not measured ({why})")
     if "generation" in doc:
@@ -58,4 +64,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--n-specificity", type=_positive, default=1000,
                    help="samples for specificity (SP) (default 1000, as the paper)")
     p.add_argument("--seed", type=int, default=0, help="seed of the samples and pair draws (default 0)")
+    p.add_argument("--refine", type=_nonneg, default=0, metavar="K",
+                   help="also report the reconstruction from codes refined for K steps with the decoder "
+                        "frozen, starting from the encoder's (default 0: plain only)")
     p.set_defaults(func=_run)

@@ -76,7 +76,7 @@ _EXAMPLES = {
     "data render": "facefactor data render stores/fw --out grid.png --select 0-5 --color parts",
     "data fetch-ict": "facefactor data fetch-ict ~/ICT-FaceKit",
     "metrics": "facefactor metrics pred/ gt/ --regions --json metrics.json",
-    "eval": "facefactor eval runs/linear --json runs/linear/eval.json",
+    "eval": "facefactor eval runs/coma --refine 20 --json runs/coma/eval.json",
     "transfer": "facefactor transfer runs/linear --identity stores/fw#id0003/neutral "
                 "--expression stores/fw#id0007/smile --out smile.obj",
     "neutralize": "facefactor neutralize runs/linear face.obj --out neutral.obj",

@@ -15,6 +15,8 @@
 4. Generation, for models that can sample: DIV, DIV-ID, DIV-EXP (normalised by the training data)
    and SP against the training meshes (Taherkhani et al. §4.3).
 5. Timings: encode and decode throughput in meshes/s (after one warm-up batch).
+6. With ``refine=K``: the reconstruction metrics of 1 again from codes refined for K steps with the
+   decoder frozen (``reconstruction_refined``), beside the plain ones.
 
 What a model cannot do is listed under ``"unsupported"`` with the reason, never faked.
 The JSON schema is ``facefactor.eval/1`` (docs/evaluation.md).
@@ -62,10 +64,38 @@ def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().cpu().numpy().astype(np.float64)
 
 
+class _Reconstruction:
+    """The reconstruction section, accumulated batch by batch."""
+
+    def __init__(self, num_vertices: int):
+        self.V = num_vertices
+        self.e_avd: list[np.ndarray] = []
+        self.e_sed: list[np.ndarray] = []
+        self.curve_counts = np.zeros(len(CURVE_THRESHOLDS))
+        self.region_sums: dict[str, list[float]] = {}
+
+    def add(self, pred: np.ndarray, gt: np.ndarray, faces: np.ndarray, store: Any) -> None:
+        err = per_vertex_error(pred, gt)                                   # (B, V)
+        self.e_avd.append(err.mean(axis=1))
+        self.e_sed.append(np.atleast_1d(spatial_edge_difference(pred, gt, faces)))
+        self.curve_counts += cumulative_error_curve(err.ravel(), CURVE_THRESHOLDS) * err.size
+        if store.regions is not None:
+            for name, value in regional_mean(err, store.regions, store.region_names).items():
+                self.region_sums.setdefault(name, []).extend(np.atleast_1d(value).tolist())
+
+    def section(self, idx: np.ndarray) -> dict[str, Any]:
+        e_avd_all, e_sed_all = np.concatenate(self.e_avd), np.concatenate(self.e_sed)
+        return {"e_avd": summarize(e_avd_all), "e_sed": summarize(e_sed_all),
+                "regions": {k: summarize(np.asarray(v)) for k, v in self.region_sums.items()},
+                "cumulative": {"thresholds_mm": list(CURVE_THRESHOLDS),
+                               "share": (self.curve_counts / (len(idx) * self.V)).tolist()},
+                "per_sample": {"index": idx.tolist(), "e_avd": e_avd_all.tolist()}}
+
+
 @torch.no_grad()
 def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "test", batch_size: int = 64,
              generation: bool = True, n_pairs: int = 10000, n_specificity: int = 1000,
-             max_train_for_sp: int = 4000, seed: int = 0) -> dict[str, Any]:
+             max_train_for_sp: int = 4000, seed: int = 0, refine: int = 0) -> dict[str, Any]:
     """Evaluate ``model`` on the ``part`` samples of ``store``'s split ``split``.
 
     Args:
@@ -78,10 +108,23 @@ def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "t
         n_pairs, n_specificity: sample counts of the generation metrics (the paper: 10000, 1000).
         max_train_for_sp: training meshes SP searches (a seeded subset beyond that).
         seed: seeds every random draw of the protocol.
+        refine: with K > 0, each test face's codes are also refined for K steps with the decoder
+            frozen (``model.encode(verts, refine=K)``, facefactor.models.refine: from the
+            encoder's codes, its default optimiser) and the reconstruction of the refined codes is
+            reported beside the plain one, in ``reconstruction_refined`` (the same keys, plus
+            ``steps`` and ``seconds_per_mesh``, the refined encode's wall time per face); timing
+            gains ``refine_meshes_per_s``. The other sections use the encoder's codes.
 
     Returns:
         The result document (schema ``facefactor.eval/1``).
+
+    Raises:
+        ValueError: ``refine`` not a non-negative integer; a model and store that do not match.
     """
+    if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
+        raise ValueError(f"evaluate: refine: expected a non-negative integer number of refinement steps, "
+                         f"got {refine!r}")
+    refine = int(refine)
     model.eval()
     V = store.num_vertices
     if getattr(model, "num_vertices", V) != V:
@@ -101,11 +144,10 @@ def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "t
                            "num_vertices": int(V), "capabilities": caps, "unsupported": {}}
 
     # -- reconstruction (and codes, identity and expression meshes) ----------------------------
-    e_avd, e_sed = [], []
-    curve_counts = np.zeros(len(CURVE_THRESHOLDS))
-    region_sums: dict[str, list[float]] = {}
+    plain = _Reconstruction(V)
+    refined = _Reconstruction(V) if refine else None
     id_codes, id_meshes, exp_meshes = [], [], []
-    t_enc = t_dec = 0.0
+    t_enc = t_dec = t_ref = 0.0
     warm = False
     for b in batches(idx, batch_size):
         gt = np.asarray(store.vertices[b], dtype=np.float64)
@@ -122,29 +164,25 @@ def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "t
         t2 = time.perf_counter()
         t_enc += t1 - t0
         t_dec += t2 - t1
-        pred = _np(rec)
-        err = per_vertex_error(pred, gt)                                   # (B, V)
-        e_avd.append(err.mean(axis=1))
-        e_sed.append(np.atleast_1d(spatial_edge_difference(pred, gt, faces)))
-        curve_counts += cumulative_error_curve(err.ravel(), CURVE_THRESHOLDS) * err.size
-        if store.regions is not None:
-            for name, value in regional_mean(err, store.regions, store.region_names).items():
-                region_sums.setdefault(name, []).extend(np.atleast_1d(value).tolist())
+        plain.add(_np(rec), gt, faces, store)
+        if refined is not None:
+            t3 = time.perf_counter()
+            better = model.encode(x, refine=refine)
+            t_ref += time.perf_counter() - t3
+            refined.add(_np(model.decode(better)), gt, faces, store)
         if disentangles:
             id_codes.append(_np(codes.identity))
             id_meshes.append(_np(model.identity_mesh(codes)).astype(np.float32))
             exp_meshes.append(_np(model.expression_mesh(codes)).astype(np.float32))
-    e_avd_all, e_sed_all = np.concatenate(e_avd), np.concatenate(e_sed)
     n = len(idx)
-    doc["reconstruction"] = {
-        "e_avd": summarize(e_avd_all), "e_sed": summarize(e_sed_all),
-        "regions": {k: summarize(np.asarray(v)) for k, v in region_sums.items()},
-        "cumulative": {"thresholds_mm": list(CURVE_THRESHOLDS),
-                       "share": (curve_counts / (n * V)).tolist()},
-        "per_sample": {"index": idx.tolist(), "e_avd": e_avd_all.tolist()},
-    }
+    doc["reconstruction"] = plain.section(idx)
+    if refined is not None:
+        doc["reconstruction_refined"] = {"steps": refine, "seconds_per_mesh": t_ref / n if n else None,
+                                         **refined.section(idx)}
     doc["timing"] = {"encode_meshes_per_s": n / t_enc if t_enc > 0 else None,
                      "decode_meshes_per_s": n / t_dec if t_dec > 0 else None}
+    if refined is not None:
+        doc["timing"]["refine_meshes_per_s"] = n / t_ref if t_ref > 0 else None
 
     # -- decomposition and recognition --------------------------------------------------------
     if disentangles:
