@@ -12,7 +12,11 @@ PCA spans), ``manifold`` (12 latent traits through a nonlinear map and part-wise
 Every (method, variant) is trained by ``facefactor.workflow.train_run`` on the default split's
 training identities and evaluated by ``facefactor.metrics.protocol.evaluate`` on its test
 identities. ``E_avd_train`` is the same reconstruction error on a fixed seeded sample of training
-faces (the generalisation gap). Experiments (``--experiments``):
+faces (the generalisation gap). Every neural row is followed by an evaluation-only row of the same
+run, variant ``"<variant> +refine=K"`` (K: the profile's ``refine``, 20 quick, 100 cpu and paper):
+E_avd, E_avd_med and E_avd_train from codes refined for K steps with the decoder frozen
+(``evaluate(..., refine=K)``, facefactor.models.refine), nothing retrained; its decomposition
+columns are null. Experiments (``--experiments``):
 
 - ``table``: ``bench/results/leaderboard_<profile>.json``, one row per (regime, method, variant)
   with exactly the keys of ``COLUMNS``; the per-epoch logs of every neural run go to
@@ -77,7 +81,7 @@ def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool) -> list[t
 PROFILES: dict[str, dict[str, Any]] = {
     # 300 vertices, 24 identities (22 training, 2 test), tiny networks, 1-3 epochs: a check that
     # every method runs in every regime, not a result.
-    "quick": {"store": {"ids": 24, "decimate": 300}, "tiny": True, "train_sample": 200,
+    "quick": {"store": {"ids": 24, "decimate": 300}, "tiny": True, "train_sample": 200, "refine": 20,
               "epochs": {"coma": ["epochs=3"], "dr-vae": ["epochs=1", "augment=0"],
                          "vae-gan": ["epochs=2", "dis_pretrain_epochs=1"],
                          "sae-cgan": ["epochs=10", "gan_epochs=20"]},
@@ -90,13 +94,13 @@ PROFILES: dict[str, dict[str, Any]] = {
     # CoMA ~5 min, VAE-GAN 2 x ~5 min, SAE-cGAN ~5 min: ~45 min, 4 regimes ~3 h. An estimate, not
     # a measurement: the data-size curve (``sizes``) runs beside it only for the linear models and
     # CoMA (``sizes_methods``).
-    "cpu": {"store": {"ids": 150, "decimate": 600}, "tiny": False, "train_sample": 500,
+    "cpu": {"store": {"ids": 150, "decimate": 600}, "tiny": False, "train_sample": 500, "refine": 100,
             "epochs": {"coma": ["epochs=8"] + _ADAM, "dr-vae": ["epochs=1", "augment=0"],
                        "vae-gan": ["epochs=6", "dis_pretrain_epochs=2"], "sae-cgan": ["epochs=20", "gan_epochs=40"]},
             "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600, "decimate": 600},
             "sizes_methods": ["linear", "bilinear", "coma"]},
     # the papers' sizes: the full narrow ICT face, default epochs of every method.
-    "paper": {"store": {"ids": 150}, "tiny": False, "train_sample": 1000,
+    "paper": {"store": {"ids": 150}, "tiny": False, "train_sample": 1000, "refine": 100,
               "epochs": {"coma": [], "dr-vae": [], "vae-gan": [], "sae-cgan": []},
               "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600}},
 }
@@ -126,8 +130,9 @@ def _sample(store: Any, part: str, n: int, seed: int = 0) -> np.ndarray:
     return np.sort(np.random.default_rng(seed).choice(idx, size=min(n, len(idx)), replace=False))
 
 
-def _error(model: Any, store: Any, pick: np.ndarray) -> float:
-    """Mean E_avd (mm) of ``model``'s reconstructions of the faces ``pick``."""
+def _error(model: Any, store: Any, pick: np.ndarray, refine: int = 0) -> float:
+    """Mean E_avd (mm) of ``model``'s reconstructions of the faces ``pick`` (codes refined for
+    ``refine`` steps with the decoder frozen when > 0)."""
     import torch
 
     from facefactor.metrics.reconstruction import per_vertex_error
@@ -141,15 +146,15 @@ def _error(model: Any, store: Any, pick: np.ndarray) -> float:
     with torch.no_grad():
         for start in range(0, len(pick), 64):
             gt = np.asarray(store.vertices[pick[start:start + 64]], dtype=np.float64)
-            rec = model.decode(model.encode(torch.as_tensor(gt, dtype=dtype, device=device)))
+            rec = model.decode(model.encode(torch.as_tensor(gt, dtype=dtype, device=device), refine=refine))
             errs.append(per_vertex_error(rec.detach().cpu().double().numpy(), gt).mean(axis=1))
     model.train(was)
     return float(np.concatenate(errs).mean())
 
 
-def _train_error(model: Any, store: Any, n: int, seed: int = 0) -> float:
+def _train_error(model: Any, store: Any, n: int, seed: int = 0, refine: int = 0) -> float:
     """Mean E_avd on a fixed seeded sample of ``n`` training faces of the default split."""
-    return _error(model, store, _sample(store, "train", n, seed))
+    return _error(model, store, _sample(store, "train", n, seed), refine=refine)
 
 
 def _curve_hook(store: Any, n: int = 100) -> Any:
@@ -218,6 +223,32 @@ def _row(regime: str, method: str, variant: str, run: Path, store: Any, n_train:
     return row
 
 
+def _refined_row(plain: dict[str, Any], run: Path, store: Any, n_train: int, steps: int) -> dict[str, Any]:
+    """The evaluation-only variant ``"<variant> +refine=K"`` of a trained run: the same model, its
+    test (and training-sample) faces' codes refined for K steps with the decoder frozen
+    (``evaluate(..., refine=K)``). Reconstruction only: the decomposition columns are null (they
+    stay the encoder's, in the plain row). Cached in ``RUN/leaderboard_eval_refine.json``."""
+    from facefactor.metrics.protocol import evaluate
+    from facefactor.models import load_model
+
+    cached = run / "leaderboard_eval_refine.json"
+    key = (run / "bench_key.json").read_text()
+    if cached.is_file():
+        doc = json.loads(cached.read_text())
+        if doc.get("key") == key and doc.get("steps") == steps:
+            return doc["row"]
+    model = load_model(run)
+    doc = evaluate(model, store, generation=False, refine=steps)
+    rec = doc["reconstruction_refined"]
+    row = {**plain, "variant": f"{plain['variant']} +refine={steps}",
+           "E_avd": _stat(rec, "e_avd"), "E_avd_med": _stat(rec, "e_avd", "median"),
+           "E_avd_train": _train_error(model, store, n_train, refine=steps),
+           "E_id": None, "E_exp": None, "E_dis": None, "AVD_neu": None, "rank1": None}
+    cached.write_text(json.dumps({"key": key, "steps": steps, "row": row,
+                                  "seconds_per_face": rec["seconds_per_mesh"]}) + "\n")
+    return row
+
+
 def _plan(store: Any, prof: dict[str, Any]) -> list[tuple[str, str, str | None, list[str]]]:
     latent_id = str(min(50, _n_train_ids(store) - 1))
     return _methods(prof["epochs"], latent_id, prof["tiny"])
@@ -240,11 +271,19 @@ def table(args: argparse.Namespace, runs: Path) -> tuple[list[dict[str, Any]], l
             with _curve_hook(store):
                 cached_run(method, store_path, run, config_yaml=ROOT / config if config else None,
                            overrides=overrides, retrain=args.retrain, log=_say,
-                           bench_files=("leaderboard_eval.json",))
+                           bench_files=("leaderboard_eval.json", "leaderboard_eval_refine.json"))
             row = _row(regime, method, variant, run, store, prof["train_sample"])
             rows.append(row)
             _say(f"{regime:10s} {method:9s} {variant:15s} E_avd {row['E_avd']:.3f} (train {row['E_avd_train']:.3f}) "
                  f"train {row['train_s']:.0f} s ({time.perf_counter() - t0:.0f} s with evaluation)")
+            if method in NEURAL and prof.get("refine"):
+                t1 = time.perf_counter()
+                rrow = _refined_row(row, run, store, prof["train_sample"], prof["refine"])
+                rows.append(rrow)
+                per_face = json.loads((run / "leaderboard_eval_refine.json").read_text())["seconds_per_face"]
+                _say(f"{regime:10s} {method:9s} {rrow['variant']:15s} E_avd {rrow['E_avd']:.3f} "
+                     f"(train {rrow['E_avd_train']:.3f}) refinement {per_face:.3f} s per test face "
+                     f"({time.perf_counter() - t1:.0f} s with the training sample)")
             if method in NEURAL:
                 curves += [{"regime": regime, "method": method, "variant": variant, **c} for c in _curves(run)]
             _write(args, "leaderboard", rows)   # after every row: a killed profile keeps its rows

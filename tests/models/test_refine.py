@@ -84,7 +84,7 @@ def test_perturbed_linear_codes_return_to_least_squares(linear, store) -> None:
         best = linear.encode(verts)
     gen = torch.Generator().manual_seed(1)
     start = best.map(lambda t: t + 0.5 * torch.randn(t.shape, generator=gen))
-    res = refine_codes(linear, verts, start, steps=4)
+    res = refine_codes(linear, verts, start, steps=2, method="gauss-newton")  # exact in one step
     for name in ("identity", "expression"):  # both kinds moved, onto the least-squares answer
         assert float((res.codes.tensors()[name] - start.tensors()[name]).abs().max()) > 0.1
     with torch.no_grad():
@@ -113,8 +113,8 @@ def test_coma_refinement_lowers_held_out_error_and_leaves_the_decoder(coma, stor
     assert float((refined.latent - plain.latent).abs().max()) > 0
 
 
-@pytest.mark.parametrize("method", ("adam", "lbfgs"))
-def test_gradient_optimisers_never_make_a_face_worse(coma, store, method) -> None:
+@pytest.mark.parametrize("method", ("adam", "gauss-newton"))
+def test_other_optimisers_never_make_a_face_worse(coma, store, method) -> None:
     verts = _faces(store, "test", 6)
     res = refine_codes(coma, verts, steps=15, method=method)
     assert torch.all(res.e_avd <= res.start_e_avd) and torch.all(res.mse <= res.start_mse)
@@ -136,8 +136,8 @@ class _Toy(FaceModel):
         return torch.cat([c.identity, c.expression, c.latent, c.parts["nose"], c.parts["mouth"],
                           c.extra["scale"][:, None]], 1)
 
-    def encode(self, verts: torch.Tensor) -> Codes:  # a poor encoder: zeros of the right shape
-        z = verts.new_zeros(verts.shape[0], 2)
+    def encode(self, verts: torch.Tensor) -> Codes:  # a poor encoder: one guess for every face
+        z = verts.new_full((verts.shape[0], 2), 0.1)
         return Codes(identity=z, expression=z.clone(), latent=z.clone(), parts={"nose": z.clone(), "mouth": z.clone()},
                      extra={"scale": verts.new_ones(verts.shape[0]), "label": torch.zeros(verts.shape[0], dtype=torch.long)})
 
@@ -163,8 +163,11 @@ def test_every_kind_of_code_moves_batched_as_one_by_one() -> None:
         else:
             assert float((value - start.tensors()[name]).abs().min()) > 0, name
     assert float(_e_avd(toy, refined, verts).max()) < 0.05 * float(_e_avd(toy, start, verts).min())
-    one = Codes.cat([toy.encode(verts[i:i + 1], refine=30) for i in range(4)])
-    for name, value in refined.tensors().items():  # faces refined alone: the same codes
+    # Levenberg-Marquardt is per face: faces refined alone get the same codes as in the batch
+    batch = refine_codes(toy, verts, start, steps=10, method="gauss-newton").codes
+    one = Codes.cat([refine_codes(toy, verts[i:i + 1], start[i:i + 1], steps=10, method="gauss-newton").codes
+                     for i in range(4)])
+    for name, value in batch.tensors().items():
         torch.testing.assert_close(value, one.tensors()[name], rtol=1e-4, atol=1e-4)
 
 
@@ -185,7 +188,7 @@ def test_bad_step_counts_are_refused(coma, store) -> None:
     for bad in (2.5, "3", True, None):
         with pytest.raises(TypeError, match=r"refine: expected a non-negative integer number of refinement steps"):
             coma.encode(verts, refine=bad)
-    with pytest.raises(ValueError, match="method: expected one of gauss-newton, adam, lbfgs"):
+    with pytest.raises(ValueError, match="method: expected one of lbfgs, gauss-newton, adam"):
         refine_codes(coma, verts, steps=1, method="sgd")
     with pytest.raises(ValueError, match="prior_weight: expected a finite number >= 0"):
         refine_codes(coma, verts, steps=1, prior_weight=-1.0)

@@ -24,17 +24,21 @@ rounding of a decoder is not chased: a linear model's least-squares codes stay w
 
 Optimisers (``method``):
 
-- ``"gauss-newton"`` (default): Levenberg-Marquardt per face. The decoder's Jacobian comes from
-  central differences in batched decodes (:func:`central_difference_jacobian`, the core that
+- ``"lbfgs"`` (default): ``torch.optim.LBFGS`` (history 20) with a strong Wolfe line search on the
+  sum of the faces' energies (a sum of independent terms: the curvature pairs are shared by the
+  batch, the best iterate is kept per face, so a face's result depends a little on the faces
+  batched with it; the other two optimisers are per face). A step costs a decode and its backward pass per
+  line-search evaluation (at most 1.25 per step). On a trained CoMA (cpu leaderboard profile) it
+  reached the lowest error per second of the three (docs/benchmarks.md).
+- ``"gauss-newton"``: Levenberg-Marquardt per face. The decoder's Jacobian comes from central
+  differences in batched decodes (:func:`central_difference_jacobian`, the core that
   :func:`facefactor.apps.fit.fit` uses too; exact for linear decoders), the damped normal
   equations are solved in float64 and a step is taken only where it lowers E, the damping falling
   after a success and rising after a failure. One step costs ``2 L + 1`` decodes per face (L the
-  total code size) but converges in a few: on the measured CoMA and linear models it reached a
-  lower error per second than Adam and L-BFGS (docs/benchmarks.md).
+  total code size): exact in one step for a linear decoder, but on CoMA's 75-d latent a step cost
+  as much as ~200 L-BFGS steps.
 - ``"adam"``: Adam (Kingma and Ba 2015) on ``u``, step ``lr`` cosine-decayed to ``lr / 10``; one
   step costs a decode and its backward pass.
-- ``"lbfgs"``: ``torch.optim.LBFGS`` with a strong Wolfe line search on the sum of the faces'
-  energies (the curvature pairs are shared by the batch).
 
 Raises (every entry point): ``TypeError`` / ``ValueError`` naming ``refine`` for a number of
 steps that is not a non-negative integer; ``CapabilityError`` for a model that cannot decode.
@@ -55,7 +59,7 @@ from facefactor.models.base import CapabilityError, Codes
 
 __all__ = ["REFINE_METHODS", "RefineResult", "check_refine_steps", "central_difference_jacobian", "refine_codes"]
 
-REFINE_METHODS = ("gauss-newton", "adam", "lbfgs")
+REFINE_METHODS = ("lbfgs", "gauss-newton", "adam")
 
 #: a step or an iterate counts as better when it lowers E by more than this share: the float32
 #: rounding of a decoder (e.g. of a linear model's least-squares codes) is not chased
@@ -122,16 +126,17 @@ def central_difference_jacobian(fn: Callable[[Tensor], Tensor], z: Tensor, step:
     """
     b, n = z.shape
     h = torch.as_tensor(step, dtype=z.dtype, device=z.device).expand(b, n)
+    h64 = torch.as_tensor(step, dtype=torch.float64, device=z.device).expand(b, n)  # the divisor, unrounded
     eye = torch.eye(n, dtype=z.dtype, device=z.device)
     per_face = max(1, max_rows // (2 * n))
     out = []
     for s in range(0, b, per_face):
-        zs, hs = z[s:s + per_face], h[s:s + per_face]
+        zs, hs, hd = z[s:s + per_face], h[s:s + per_face], h64[s:s + per_face]
         k = zs.shape[0]
         delta = eye[None] * hs[:, None, :]                               # (k, L, L): row l moves entry l
         rows = torch.cat([zs[:, None] + delta, zs[:, None] - delta], 1)  # (k, 2L, L)
         val = fn(rows.reshape(k * 2 * n, n)).to(torch.float64).reshape(k, 2, n, -1)
-        jac = (val[:, 0] - val[:, 1]) / (2 * hs.to(torch.float64)[:, :, None])  # (k, L, D)
+        jac = (val[:, 0] - val[:, 1]) / (2 * hd[:, :, None])  # (k, L, D)
         out.append(jac.transpose(1, 2))
     return torch.cat(out) if out else z.new_zeros((0, 0, n), dtype=torch.float64)
 
@@ -163,7 +168,7 @@ class _Flat:
         return Codes.from_tensors(out)
 
 
-def refine_codes(model: Any, verts: Tensor, codes: Codes | None = None, *, steps: int, method: str = "gauss-newton",
+def refine_codes(model: Any, verts: Tensor, codes: Codes | None = None, *, steps: int, method: str = "lbfgs",
                  prior_weight: float = 0.0, lr: float = 0.05) -> RefineResult:
     """Optimise the codes of faces ``verts`` with ``model``'s decoder frozen; see the module docstring.
 
