@@ -58,6 +58,7 @@ from facefactor.geometry import MeshProjector, icp, rigid_fit, sample_surface, s
 from facefactor.geometry import barycentric_interpolate, vertex_normals
 from facefactor.io.scan import Scan
 from facefactor.models.base import CapabilityError, Codes, FaceModel
+from facefactor.models.refine import central_difference_jacobian
 
 __all__ = ["FitConfig", "FitResult", "CodePrior", "align_scan", "as_scan", "code_prior", "fit"]
 
@@ -622,13 +623,11 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
             return model.decode(prior.codes(dict(zip(names, torch.split(z, sizes)))))[0].reshape(-1)
 
         with torch.no_grad():
-            # central differences in one batched decode (exact for linear decoders)
-            hstep = cfg.jacobian_step
-            eye = torch.eye(n_code, dtype=dtype, device=device) * hstep
-            zz = torch.cat([zf + eye, zf - eye])
-            codes_b = prior.codes_batch(dict(zip(names, torch.split(zz, sizes, dim=1))))
-            dv = model.decode(codes_b).to(torch.float64).reshape(2, n_code, -1)
-            jv = ((dv[0] - dv[1]) / (2 * hstep)).T.reshape(-1, 3, n_code)  # (V, 3, L)
+            # central differences in one batched decode (exact for linear decoders), the core
+            # that test-time code refinement (facefactor.models.refine) shares
+            jv = central_difference_jacobian(
+                lambda zz: model.decode(prior.codes_batch(dict(zip(names, torch.split(zz, sizes, dim=1))))).reshape(
+                    zz.shape[0], -1), zf[None], cfg.jacobian_step, max_rows=2 * n_code)[0].reshape(-1, 3, n_code)  # (V, 3, L)
             verts = dec(zf).to(torch.float64).reshape(-1, 3)
             q, rot = transform(th)
             q, rot = q.to(torch.float64), rot.to(torch.float64)
