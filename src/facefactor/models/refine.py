@@ -1,7 +1,7 @@
 """Test-time refinement of a face's codes with the decoder frozen (auto-decoding from the encoder).
 
 An encoder is one forward pass: on a face unlike its training faces its codes are only a first
-guess. Auto-decoders (DeepSDF, Park et al. 2019, §4.2; the parts-sdf model here) find a new face's
+guess. Auto-decoders (DeepSDF, Park et al. 2019; the parts-sdf model here) find a new face's
 codes by optimising them against the frozen decoder instead. :func:`refine_codes` does the same for
 every model with ``encode`` and ``decode``, starting from the encoder's answer: every floating
 code tensor of the :class:`~facefactor.models.base.Codes` (identity, expression, latent, parts,
@@ -15,7 +15,7 @@ the mean squared vertex error in mm^2 plus an optional pull toward the encoder's
 free of the codes' units; 0, the default, optimises the reconstruction alone). The codes are
 optimised in those units, ``c = c0 + s * u`` from ``u = 0``.
 
-Every face is refined on its own (batched: one decode serves all faces, no per-face loop) and
+The faces are refined together (one decode serves the batch, no per-face loop) and each face
 keeps the best codes it has met, so refinement never makes a face worse: its energy, and so its
 mean squared error, never rises above the start's. (The mean vertex distance E_avd, the metric
 the evaluation reports, falls with it in practice but is not what is minimised: it is not
@@ -26,17 +26,18 @@ Optimisers (``method``):
 
 - ``"lbfgs"`` (default): ``torch.optim.LBFGS`` (history 20) with a strong Wolfe line search on the
   sum of the faces' energies (a sum of independent terms: the curvature pairs are shared by the
-  batch, the best iterate is kept per face, so a face's result depends a little on the faces
-  batched with it; the other two optimisers are per face). A step costs a decode and its backward pass per
-  line-search evaluation (at most 1.25 per step). On a trained CoMA (cpu leaderboard profile) it
-  reached the lowest error per second of the three (docs/benchmarks.md).
+  batch and the best iterate is kept per face, so a face's result depends a little on the faces
+  batched with it; the other two optimisers treat each face alone). Each line-search evaluation
+  costs a decode and its backward pass (1.25 evaluations per step at most). On a trained CoMA (cpu
+  leaderboard profile) it reached the lowest error per CPU second of the three
+  (docs/benchmarks.md).
 - ``"gauss-newton"``: Levenberg-Marquardt per face. The decoder's Jacobian comes from central
   differences in batched decodes (:func:`central_difference_jacobian`, the core that
   :func:`facefactor.apps.fit.fit` uses too; exact for linear decoders), the damped normal
   equations are solved in float64 and a step is taken only where it lowers E, the damping falling
   after a success and rising after a failure. One step costs ``2 L + 1`` decodes per face (L the
-  total code size): exact in one step for a linear decoder, but on CoMA's 75-d latent a step cost
-  as much as ~200 L-BFGS steps.
+  total code size): exact in one step for a linear decoder, but on CoMA's 75-d latent one step
+  cost as much CPU time as about 170 L-BFGS steps.
 - ``"adam"``: Adam (Kingma and Ba 2015) on ``u``, step ``lr`` cosine-decayed to ``lr / 10``; one
   step costs a decode and its backward pass.
 
