@@ -13,7 +13,8 @@ Every (method, variant) is trained by ``facefactor.workflow.train_run`` on the d
 training identities and evaluated by ``facefactor.metrics.protocol.evaluate`` on its test
 identities. ``E_avd_train`` is the same reconstruction error on a fixed seeded sample of training
 faces (the generalisation gap). Every neural row is followed by an evaluation-only row of the same
-run, variant ``"<variant> +refine=K"`` (K: the profile's ``refine``, 20 quick, 100 cpu and paper):
+run, variant ``"<variant> +refine=K"`` (K: the profile's ``refine``, 20 quick, 100 cpu and paper,
+or ``--refine K``; ``--refine 0`` leaves them out):
 E_avd, E_avd_med and E_avd_train from codes refined for K steps with the decoder frozen
 (``evaluate(..., refine=K)``, facefactor.models.refine), nothing retrained; its decomposition
 columns are null. Experiments (``--experiments``):
@@ -276,9 +277,10 @@ def table(args: argparse.Namespace, runs: Path) -> tuple[list[dict[str, Any]], l
             rows.append(row)
             _say(f"{regime:10s} {method:9s} {variant:15s} E_avd {row['E_avd']:.3f} (train {row['E_avd_train']:.3f}) "
                  f"train {row['train_s']:.0f} s ({time.perf_counter() - t0:.0f} s with evaluation)")
-            if method in NEURAL and prof.get("refine"):
+            steps = prof.get("refine", 0) if args.refine is None else args.refine
+            if method in NEURAL and steps:
                 t1 = time.perf_counter()
-                rrow = _refined_row(row, run, store, prof["train_sample"], prof["refine"])
+                rrow = _refined_row(row, run, store, prof["train_sample"], steps)
                 rows.append(rrow)
                 per_face = json.loads((run / "leaderboard_eval_refine.json").read_text())["seconds_per_face"]
                 _say(f"{regime:10s} {method:9s} {rrow['variant']:15s} E_avd {rrow['E_avd']:.3f} "
@@ -455,6 +457,8 @@ def main() -> None:
     add_common_flags(ap, sorted(PROFILES), experiments=EXPERIMENTS)
     ap.add_argument("--regimes", default=",".join(REGIMES), help="comma-separated subset of the regimes")
     ap.add_argument("--methods", default="", help="comma-separated subset of the methods (default: all)")
+    ap.add_argument("--refine", type=int, default=None, metavar="K",
+                    help="steps of the '+refine=K' rows of the neural runs (default: the profile's; 0: none)")
     args = ap.parse_args()
     args.t0 = time.perf_counter()
     args.regimes = [r for r in args.regimes.split(",") if r]
