@@ -65,7 +65,8 @@ def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool) -> list[t
         ("coma", "ae", cfg("coma"), epochs["coma"]),
         ("coma", "spiral", cfg("coma"), epochs["coma"] + ["backbone=spiral"]),
         ("coma", "residual=linear", cfg("coma"),
-         epochs["coma"] + ["residual=linear", "val_fraction=0.1", "val_by=identity"]),
+         # adamw: Adam's coupled L2 decays the zero-started residual to nothing (models/residual.py)
+         epochs["coma"] + ["residual=linear", "val_fraction=0.1", "val_by=identity", "optimizer.name=adamw"]),
         ("dr-vae", "full", dr_cfg, epochs["dr-vae"]),
         ("dr-vae", "w/o DR", dr_cfg, epochs["dr-vae"] + ["representation=euclidean"]),
         ("vae-gan", "+ne-gt +id-dis", cfg("vae-gan"), epochs["vae-gan"] + ["neutral_gt=true", "id_dis=true"]),

@@ -214,6 +214,38 @@ def test_linear_residual_starts_as_pca_and_learns_what_it_misses(store: Path, tm
         _tiny(residual="pca")
 
 
+def test_linear_residual_refuses_adam_with_coupled_weight_decay(store: Path) -> None:
+    # Adam normalises the L2 term like a gradient: layers upstream of the zero-started last layer,
+    # which get no data gradient yet, shrink by ~lr per step; decoupled decay (adamw) keeps them.
+    from facefactor.data import Store
+    from facefactor.models.coma_losses import coma_loss
+    from facefactor.models.coma_train import normalization_stats
+    from facefactor.models.pca import RowSource, principal_components
+
+    with pytest.raises(ValueError, match="coma config: residual=linear with optimizer.name=adam and weight_decay"):
+        _tiny(residual="linear", **{"optimizer.name": "adam", "optimizer.weight_decay": 5e-4})
+    _tiny(residual="linear", **{"optimizer.name": "adamw", "optimizer.weight_decay": 5e-4}).validate()
+    st = Store.open(store)
+    train = np.asarray(st.split("default").train)
+    x = torch.from_numpy(np.asarray(st.vertices[train[:16]])).float()
+    mean, std = normalization_stats(st.vertices, train)
+    pca = principal_components(RowSource(st.vertices, train), 4)
+    kept = {}
+    for name, cls in (("adam", torch.optim.Adam), ("adamw", torch.optim.AdamW)):
+        torch.manual_seed(0)
+        model = Coma.build(mean, st.faces, _tiny(residual="linear", latent=4), mean=mean, std=std)
+        model.set_linear_basis(pca.basis, np.sqrt(pca.sq_singular / (pca.n - 1)))
+        start = float(model.dec_fc.weight.abs().mean())
+        opt = cls(model.parameters(), lr=1e-2, weight_decay=5e-4)
+        for _ in range(100):
+            loss, _ = coma_loss(model, x)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        kept[name] = float(model.dec_fc.weight.abs().mean()) / start
+    assert kept["adam"] < 0.1 and kept["adamw"] > 0.9, kept
+
+
 def test_part_swap_augmentation_is_seeded_and_needs_part_labels(store: Path, tmp_path: Path) -> None:
     from facefactor.data import Store
     from facefactor.data.synth import SynthConfig, synthesize

@@ -54,6 +54,7 @@ from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models._checks import check_vertex_batch
+from facefactor.models.residual import check_residual_optimizer
 from facefactor.nn import BACKBONES, FixedSparseMatrix, MeshConvFactory
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
@@ -134,6 +135,8 @@ class ComaConfig(TrainConfig):
                              f"{self.spiral_length} / {self.spiral_dilation}")
         if self.residual not in _RESIDUALS:
             raise ValueError(f"config residual: expected one of {list(_RESIDUALS)}, got {self.residual!r}")
+        if self.residual == "linear":
+            check_residual_optimizer(self.optimizer, "coma")
         if not 0.0 <= self.part_swap <= 1.0:
             raise ValueError(f"config part_swap: expected a probability in [0, 1], got {self.part_swap}")
         if self.val_by not in ("sample", "identity"):

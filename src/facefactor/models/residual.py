@@ -28,10 +28,30 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["RESIDUALS", "LinearPrior", "zero_last_layer"]
+__all__ = ["RESIDUALS", "LinearPrior", "check_residual_optimizer", "zero_last_layer"]
 
 #: The values of every method's ``residual`` config key.
 RESIDUALS = ("none", "linear")
+
+
+def check_residual_optimizer(optimizer: Any, what: str) -> None:
+    """Refuse Adam with coupled L2 weight decay for a residual model.
+
+    Every layer upstream of a zero-initialised last layer gets no gradient from the data until
+    that layer has grown; under Adam an L2 term is normalised like any gradient, so each such
+    weight moves by about ``lr`` per step towards zero and the whole branch is gone after a few
+    hundred steps (measured: CoMA ``residual=linear``, Adam 1e-3 with CoMA's weight decay 5e-4,
+    every decoder weight below 1e-24 after 8 epochs, the training loss flat). Decoupled decay
+    (``adamw``) shrinks weights by ``lr * weight_decay`` of themselves per step instead.
+
+    Args:
+        optimizer: an :class:`facefactor.train.trainer.OptimizerConfig`.
+        what: the config's name in the message (e.g. ``"coma"``).
+    """
+    if optimizer.name == "adam" and optimizer.weight_decay > 0:
+        raise ValueError(f"{what} config: residual=linear with optimizer.name=adam and weight_decay="
+                         f"{optimizer.weight_decay} decays the zero-started residual to nothing; use "
+                         f"optimizer.name=adamw (decoupled decay) or optimizer.weight_decay=0")
 
 
 def zero_last_layer(module: nn.Module) -> None:
