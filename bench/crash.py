@@ -21,10 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests" / "data"))
+from facefactor._testing import crash
 
-import test_crash as crash  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 
 class _Capture:
@@ -68,17 +67,17 @@ def main() -> int:
                                    "--quiet"],
             "train pca": lambda out: ["train", "pca", str(store), "--out", str(out), "latent=3"],
         }
-        digests = {"synth": crash._store_digest, "import": crash._store_digest, "train pca": crash._run_digest}
+        digests = {"synth": crash.store_digest, "import": crash.store_digest, "train pca": crash.run_digest}
         if args.neural:
             commands[f"train {args.neural}"] = lambda out: ["train", args.neural, str(store), "--out", str(out),
                                                             "epochs=3"]
-            digests[f"train {args.neural}"] = crash._run_digest
+            digests[f"train {args.neural}"] = crash.run_digest
         for name, argv in commands.items():
             if args.only and name not in args.only:
                 continue
             sub = root / name.replace(" ", "-")
             sub.mkdir()
-            results[name] = crash._crash_trials(sub, name.replace(" ", "-"), argv, digests[name], cap, seeds,
+            results[name] = crash.crash_trials(sub, name.replace(" ", "-"), argv, digests[name], cap, seeds,
                                                 exact=not name.startswith(f"train {args.neural}"))
             sys.__stdout__.write(f"{name:14s} {json.dumps(results[name])}\n")
     wall = time.perf_counter() - t0

@@ -1,6 +1,6 @@
 """Longer fuzz campaigns of every reader (the suite runs a fixed few hundred inputs per reader).
 
-Two engines over the same targets and checks (tests/fuzz/fuzzlib.py: a library error naming the
+Two engines over the same targets and checks (facefactor._testing.fuzz: a library error naming the
 file, or success, within the time and memory bounds; anything else is a finding):
 
 - ``--engine mutate`` (default): the seeded mutator of the suite, ``--inputs`` per target;
@@ -31,16 +31,16 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests" / "fuzz"))
+from facefactor._testing import fuzz as fuzzlib
 
-import fuzzlib  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
+CORPUS = ROOT / "tests" / "fuzz" / "corpus"  # the suite's committed seeds
 
 
 def _mutate_campaign(names: list[str], inputs: int, seed: int, memory: bool) -> dict[str, dict]:
     rows = {}
     for name in names:
-        target = fuzzlib.targets()[name]
+        target = fuzzlib.targets(CORPUS)[name]
         with tempfile.TemporaryDirectory(prefix=f"fuzz-{name}-") as d:
             t0 = time.perf_counter()
             out = fuzzlib.fuzz(target, inputs, seed, Path(d), memory=memory)
@@ -62,7 +62,7 @@ def _atheris_child(name: str, seconds: float, report: Path) -> None:
         import facefactor.models  # noqa: F401
         import facefactor.models.base  # noqa: F401
         import facefactor.train.checkpoint  # noqa: F401
-    target = fuzzlib.targets()[name]
+    target = fuzzlib.targets(CORPUS)[name]
     folder = Path(tempfile.mkdtemp(prefix=f"fuzz-{name}-"))
     stats = {"tried": 0, "ok": 0, "library_errors": 0, "findings": []}
     deadline = time.monotonic() + seconds
@@ -86,7 +86,7 @@ def _atheris_child(name: str, seconds: float, report: Path) -> None:
             os._exit(0)
 
     corpus = Path(tempfile.mkdtemp(prefix=f"fuzz-corpus-{name}-"))
-    for i, data in enumerate(fuzzlib.seeds(name)):
+    for i, data in enumerate(fuzzlib.seeds(target)):
         (corpus / f"seed{i}").write_bytes(data)
     flush()
     atheris.Setup([sys.argv[0], str(corpus), "-max_len=65536", "-rss_limit_mb=4096", "-timeout=10"], one)
@@ -135,7 +135,7 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(1)
-    names = args.targets or list(fuzzlib.targets())
+    names = args.targets or list(fuzzlib.targets(CORPUS))
     print(f"{'target':16s} {'inputs':>9s} {'ok':>8s} {'lib errors':>10s} {'findings':>9s} {'seconds':>8s}")
     t0 = time.perf_counter()
     if args.engine == "mutate":

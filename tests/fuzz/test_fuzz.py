@@ -1,5 +1,5 @@
 """Every reader under a fixed, seeded fuzz budget: no input may raise anything but the library's own
-errors (naming the file), allocate more than a bound or run longer than a bound (see fuzzlib).
+errors (naming the file), allocate more than a bound or run longer than a bound (see facefactor._testing.fuzz).
 
 The suite runs a few hundred mutations of the committed seed corpus per reader (a few seconds each);
 ``bench/fuzz.py`` runs longer, coverage-guided campaigns with atheris.
@@ -8,10 +8,13 @@ The suite runs a few hundred mutations of the committed seed corpus per reader (
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
-import fuzzlib
+from facefactor._testing import fuzz as fuzzlib
+
+CORPUS = Path(__file__).resolve().parent / "corpus"
 
 #: Mutations per target in the suite (the seeds come first), and a wall-clock cap per target.
 BUDGET = {"obj": 400, "ply": 400, "off": 400, "wrl": 400, "manifest": 300, "store_meta": 200,
@@ -21,15 +24,15 @@ TIME_CAP_S = 5.0
 
 
 def test_every_target_has_seeds_and_a_budget():
-    names = set(fuzzlib.targets())
+    names = set(fuzzlib.targets(CORPUS))
     assert names == set(BUDGET)
     for name in names:
-        assert len(fuzzlib.seeds(name)) >= 1, name
+        assert len(fuzzlib.seeds(fuzzlib.targets(CORPUS)[name])) >= 1, name
 
 
 @pytest.mark.parametrize("name", sorted(BUDGET))
 def test_fuzz_reader(name, tmp_path):
-    target = fuzzlib.targets()[name]
+    target = fuzzlib.targets(CORPUS)[name]
     out = fuzzlib.fuzz(target, BUDGET[name], seed=20, folder=tmp_path, time_budget=TIME_CAP_S)
     assert out.tried >= min(BUDGET[name], 50), f"only {out.tried} inputs in {TIME_CAP_S} s"
     assert out.ok >= 1 and out.library_errors >= 1  # the seeds read; mutations are refused
@@ -39,8 +42,8 @@ def test_fuzz_reader(name, tmp_path):
 def test_the_seeds_are_valid_files(tmp_path):
     """Each seed reads without error (so the mutations start from real files), except the
     deliberately foreign ones."""
-    for name, target in fuzzlib.targets().items():
-        for data in fuzzlib.seeds(name):
+    for name, target in fuzzlib.targets(CORPUS).items():
+        for data in fuzzlib.seeds(target):
             kind, detail = fuzzlib.run_one(target, data, tmp_path, memory=False)
             assert kind == "ok", (name, detail)
 

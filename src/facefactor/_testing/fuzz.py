@@ -1,5 +1,5 @@
 """The fuzz harness shared by ``tests/fuzz/test_fuzz.py`` (a fixed, seeded budget in the suite) and
-``bench/fuzz.py`` (longer runs, coverage-guided by atheris).
+``bench/fuzz.py`` (longer runs, coverage-guided by atheris); not part of the public API.
 
 A *target* is one reader fed one file: the mesh readers (OBJ, PLY ascii and binary, OFF, WRL), the
 manifest CSV, a store's ``meta.json`` and ``samples.csv``, a model's ``model.json`` and
@@ -13,8 +13,9 @@ and stay within a time bound and a memory bound (peak traced allocations, numpy'
 Anything else (a traceback-worthy exception, a message that names no file, too slow, too much
 memory) is a *finding*, returned with the input so that it can be replayed.
 
-Seeds live in ``tests/fuzz/corpus/<target>/`` (committed, written by :func:`write_seed_corpus`);
-:func:`mutate` derives inputs from them deterministically from a seed.
+Seeds live in a corpus folder, ``<corpus>/<target>/`` (the repository's is ``tests/fuzz/corpus``,
+committed, written by :func:`write_seed_corpus`), which :func:`targets` takes; :func:`mutate`
+derives inputs from them deterministically from a seed.
 """
 
 from __future__ import annotations
@@ -33,8 +34,6 @@ from typing import Callable
 
 import numpy as np
 
-CORPUS = Path(__file__).resolve().parent / "corpus"
-
 #: Bounds an input must stay within.
 TIME_BOUND_S = 2.0
 MEMORY_BOUND = 64 << 20  # bytes of peak traced allocation, plus 64 bytes per input byte
@@ -48,6 +47,7 @@ class Target:
     filename: str
     run: Callable[[Path, bytes], None]
     allowed: tuple[type[BaseException], ...]
+    seed_dir: Path | None = None  # its seed files (none: no seeds)
 
 
 @dataclass
@@ -97,18 +97,14 @@ def _manifest_run(folder: Path, data: bytes) -> None:
     assert all(e.path.is_file() for e in entries)
 
 
-def _store_template() -> Path:
-    return CORPUS / "_store"
-
-
-def _store_run(member: str) -> Callable[[Path, bytes], None]:
+def _store_run(member: str, corpus: Path) -> Callable[[Path, bytes], None]:
     def run(folder: Path, data: bytes) -> None:
         from facefactor.data.store import Store
 
         d = folder / "store"
         if d.exists():
             shutil.rmtree(d)
-        shutil.copytree(_store_template(), d)
+        shutil.copytree(corpus / "_store", d)
         (d / member).write_bytes(data)
         s = Store.open(d)
         n = len(s)
@@ -122,7 +118,7 @@ def _store_run(member: str) -> Callable[[Path, bytes], None]:
     return run
 
 
-def _model_run(member: str) -> Callable[[Path, bytes], None]:
+def _model_run(member: str, corpus: Path) -> Callable[[Path, bytes], None]:
     def run(folder: Path, data: bytes) -> None:
         import torch
 
@@ -131,7 +127,7 @@ def _model_run(member: str) -> Callable[[Path, bytes], None]:
         d = folder / "model"
         if d.exists():
             shutil.rmtree(d)
-        shutil.copytree(CORPUS / "_model", d)
+        shutil.copytree(corpus / "_model", d)
         (d / member).write_bytes(data)
         model = load_model(d)
         with torch.no_grad():
@@ -140,30 +136,36 @@ def _model_run(member: str) -> Callable[[Path, bytes], None]:
     return run
 
 
-def _checkpoint_run(folder: Path, data: bytes) -> None:
-    from facefactor.train.checkpoint import load_checkpoint
+def _checkpoint_run(corpus: Path) -> Callable[[Path, bytes], None]:
+    def run(folder: Path, data: bytes) -> None:
+        from facefactor.train.checkpoint import load_checkpoint
 
-    d = folder / "ckpt"
-    if d.exists():
-        shutil.rmtree(d)
-    shutil.copytree(CORPUS / "_checkpoint", d)
-    (d / "last.json").write_bytes(data)
-    load_checkpoint(d / "last")
+        d = folder / "ckpt"
+        if d.exists():
+            shutil.rmtree(d)
+        shutil.copytree(corpus / "_checkpoint", d)
+        (d / "last.json").write_bytes(data)
+        load_checkpoint(d / "last")
+
+    return run
 
 
-def targets() -> dict[str, Target]:
-    """Every fuzz target, by name."""
+def targets(corpus: str | Path) -> dict[str, Target]:
+    """Every fuzz target, by name, with its seeds and templates in ``corpus``."""
+    corpus = Path(corpus)
     t = {name: _mesh_target(name, suffix) for name, suffix in
          (("obj", ".obj"), ("ply", ".ply"), ("off", ".off"), ("wrl", ".wrl"))}
     # TypeError too: the CLI reports it as one line like a ValueError; it must name the file all the same
     store_errors = (ValueError, TypeError, FileNotFoundError)
     t["manifest"] = Target("manifest", "manifest.csv", _manifest_run, store_errors)
-    t["store_meta"] = Target("store_meta", "meta.json", _store_run("meta.json"), store_errors)
-    t["store_samples"] = Target("store_samples", "samples.csv", _store_run("samples.csv"), store_errors)
-    t["store_splits"] = Target("store_splits", "splits.json", _store_run("splits.json"), store_errors)
-    t["model_json"] = Target("model_json", "model.json", _model_run("model.json"), store_errors)
-    t["model_weights"] = Target("model_weights", "model.safetensors", _model_run("model.safetensors"), store_errors)
-    t["checkpoint_json"] = Target("checkpoint_json", "last.json", _checkpoint_run, store_errors)
+    t["store_meta"] = Target("store_meta", "meta.json", _store_run("meta.json", corpus), store_errors)
+    t["store_samples"] = Target("store_samples", "samples.csv", _store_run("samples.csv", corpus), store_errors)
+    t["store_splits"] = Target("store_splits", "splits.json", _store_run("splits.json", corpus), store_errors)
+    t["model_json"] = Target("model_json", "model.json", _model_run("model.json", corpus), store_errors)
+    t["model_weights"] = Target("model_weights", "model.safetensors", _model_run("model.safetensors", corpus), store_errors)
+    t["checkpoint_json"] = Target("checkpoint_json", "last.json", _checkpoint_run(corpus), store_errors)
+    for target in t.values():
+        target.seed_dir = corpus / target.name
     return t
 
 
@@ -265,9 +267,10 @@ def mutate(data: bytes, rng: random.Random, others: list[bytes]) -> bytes:
     return bytes(buf)
 
 
-def seeds(name: str) -> list[bytes]:
-    d = CORPUS / name
-    return [p.read_bytes() for p in sorted(d.iterdir()) if p.is_file()]
+def seeds(target: Target) -> list[bytes]:
+    """The contents of ``target``'s seed files, in name order (none without a ``seed_dir``)."""
+    d = target.seed_dir
+    return [] if d is None else [p.read_bytes() for p in sorted(d.iterdir()) if p.is_file()]
 
 
 def fuzz(target: Target, n: int, seed: int, folder: Path, *, time_budget: float | None = None,
@@ -275,7 +278,7 @@ def fuzz(target: Target, n: int, seed: int, folder: Path, *, time_budget: float 
     """Run the seeds and then ``n`` mutations of them (deterministic in ``seed``), stopping early at
     ``time_budget`` seconds."""
     rng = random.Random(f"{target.name}:{seed}")
-    corpus = seeds(target.name)
+    corpus = seeds(target)
     out = Outcome()
     for data in corpus:  # warm-up, unmeasured: the first call imports the readers (and models)
         run_one(target, data, folder, memory=False)
@@ -304,7 +307,7 @@ def fuzz(target: Target, n: int, seed: int, folder: Path, *, time_budget: float 
 # the seed corpus
 
 
-def write_seed_corpus(root: Path = CORPUS) -> None:
+def write_seed_corpus(root: Path) -> None:
     """(Re)write the committed seed corpus: small valid and near-valid files of every target, and
     the template store, model and checkpoint that the metadata targets edit."""
     import torch
