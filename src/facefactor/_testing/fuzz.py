@@ -97,16 +97,21 @@ def _manifest_run(folder: Path, data: bytes) -> None:
     assert all(e.path.is_file() for e in entries)
 
 
+def _template_copy(template: Path, folder: Path, member: str, data: bytes) -> Path:
+    """A fresh copy of ``template`` in ``folder`` with its file ``member`` replaced by ``data``."""
+    d = folder / template.name.lstrip("_")
+    if d.exists():
+        shutil.rmtree(d)
+    shutil.copytree(template, d)
+    (d / member).write_bytes(data)
+    return d
+
+
 def _store_run(member: str, corpus: Path) -> Callable[[Path, bytes], None]:
     def run(folder: Path, data: bytes) -> None:
         from facefactor.data.store import Store
 
-        d = folder / "store"
-        if d.exists():
-            shutil.rmtree(d)
-        shutil.copytree(corpus / "_store", d)
-        (d / member).write_bytes(data)
-        s = Store.open(d)
+        s = Store.open(_template_copy(corpus / "_store", folder, member, data))
         n = len(s)
         _ = s.samples, s.identities(), s.expressions(), s.faces
         if n:
@@ -124,12 +129,7 @@ def _model_run(member: str, corpus: Path) -> Callable[[Path, bytes], None]:
 
         from facefactor.models.base import load_model
 
-        d = folder / "model"
-        if d.exists():
-            shutil.rmtree(d)
-        shutil.copytree(corpus / "_model", d)
-        (d / member).write_bytes(data)
-        model = load_model(d)
+        model = load_model(_template_copy(corpus / "_model", folder, member, data))
         with torch.no_grad():
             model.reconstruct(torch.zeros(1, model.num_vertices, 3))
 
@@ -140,12 +140,7 @@ def _checkpoint_run(corpus: Path) -> Callable[[Path, bytes], None]:
     def run(folder: Path, data: bytes) -> None:
         from facefactor.train.checkpoint import load_checkpoint
 
-        d = folder / "ckpt"
-        if d.exists():
-            shutil.rmtree(d)
-        shutil.copytree(corpus / "_checkpoint", d)
-        (d / "last.json").write_bytes(data)
-        load_checkpoint(d / "last")
+        load_checkpoint(_template_copy(corpus / "_checkpoint", folder, "last.json", data) / "last")
 
     return run
 
