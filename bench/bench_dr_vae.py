@@ -335,10 +335,11 @@ def experiment_floor(prof: dict[str, Any], work: Path,
     train, test = np.sort(split.train), np.sort(split.test)
     verts = lambda rows: np.asarray(store.vertices[np.sort(rows)], dtype=np.float64)  # noqa: E731
     ref = verts(train[neutral[train]]).mean(axis=0)
-    exp_mean = {e: verts(train[expr[train] == e]).mean(axis=0) for e in np.unique(expr[train])}
-    neutral_of = {i: int(test[(ident[test] == i) & neutral[test]][0]) for i in np.unique(ident[test])}
+    by_expression = store.group_means("expression", train)  # the mean training face of each expression
+    exp_mean = dict(zip(by_expression.labels.astype(str), by_expression.means))
+    test_neutrals = store.neutral_table(test).require("among the test faces")
     gt = verts(test)
-    id_meshes = np.stack([np.asarray(store.vertices[neutral_of[i]], dtype=np.float64) for i in ident[test]])
+    id_meshes = np.asarray(store.vertices[test_neutrals.row_neutral], dtype=np.float64)
     exp_meshes = np.stack([exp_mean[e] for e in expr[test]])
     solver = DRSolver(ref, store.faces, weights=cfg.dr_weights, inverse=cfg.dr_inverse,
                       gao_weight=cfg.dr_gao_weight)
@@ -363,9 +364,8 @@ def experiment_floor(prof: dict[str, Any], work: Path,
     # identity mesh against the subject's neutral, the expression mesh against the mean expression.
     li, le = latent_caps(store)
     seen_rows = train[::max(1, len(train) // len(test))]  # as many training faces as test faces
-    train_neutral = {i: int(train[(ident[train] == i) & neutral[train]][0]) for i in np.unique(ident[seen_rows])}
-    seen = (verts(seen_rows),
-            np.stack([np.asarray(store.vertices[train_neutral[i]], dtype=np.float64) for i in ident[seen_rows]]),
+    seen_neutrals = store.neutral_table(train).require("among the training faces").of(ident[seen_rows])
+    seen = (verts(seen_rows), np.asarray(store.vertices[seen_neutrals], dtype=np.float64),
             np.stack([exp_mean[e] for e in expr[seen_rows]]))
     for variant, overrides in DR_VARIANTS.items():
         run = cached_run(work, store, "dr-vae", prof["dr_vae"],
@@ -391,7 +391,8 @@ def experiment_floor(prof: dict[str, Any], work: Path,
             fitted = model.identity_mesh(Codes(identity=z)).double().numpy()
         add(variant, fitted, id_meshes[uniq], faces="test neutrals",
             part="identity mesh, code fitted to the neutral (decoder only)")
-    notes = (f"fw store {Path(store.path).name}: {len(test)} test faces of {len(neutral_of)} identities; expression "
+    notes = (f"fw store {Path(store.path).name}: {len(test)} test faces of {len(test_neutrals.identities)} "
+             "identities; expression "
              f"parts from {len(train)} training faces; DR inverse as configs ({cfg.dr_inverse}, gao weight "
              f"{cfg.dr_gao_weight}); trained variants with overrides {extra or []}; {time.perf_counter() - t0:.1f} s")
     return rows, notes, {"store": str(store.path), "extra_overrides": extra or []}

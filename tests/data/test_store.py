@@ -124,7 +124,7 @@ def test_neutral_missing(tmp_path):
     rows[2] = (rows[2][0], "id1", "exp9", False)
     s = _write(tmp_path / "s", rows)
     assert s.neutral_index("id1") is None
-    with pytest.raises(ValueError, match="1 identities have no neutral sample.*'id1'"):
+    with pytest.raises(ValueError, match="1 identity has no neutral sample.*in store.*'id1'"):
         s.neutral_indices()
 
 

@@ -38,6 +38,7 @@ from torch import Tensor
 from facefactor._jsonfile import read_json
 from facefactor.apps.factors import ALL, get_factor, require_factor, with_factor
 from facefactor.apps.inputs import encode_faces, face_set, to_model
+from facefactor.data.tables import neutral_table
 from facefactor.models.base import Codes, FaceModel
 
 __all__ = [
@@ -174,10 +175,9 @@ def statistics_indices(identity: Any, is_neutral: Any, factor: str, indices: Any
     neutral = np.asarray(is_neutral, dtype=bool)
     idx = np.arange(len(ident), dtype=np.int64) if indices is None else np.sort(np.asarray(indices, dtype=np.int64))
     if factor == "identity":
-        neu = idx[neutral[idx]]
+        neu = neutral_table(ident, neutral, idx).gallery()
         if neu.size:
-            _, first = np.unique(ident[neu], return_index=True)
-            return np.sort(neu[first]), f"{len(first)} neutral samples (one per identity)"
+            return neu, f"{len(neu)} neutral samples (one per identity)"
         return idx, f"all {len(idx)} samples (no neutral sample)"
     if factor == "expression":
         exp = idx[~neutral[idx]]

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from facefactor.apps.inputs import FaceSet, face_set
+from facefactor.data.tables import neutral_table
 from facefactor.models.base import FaceModel
 
 __all__ = ["ProbeResult", "Recognition", "gallery_set", "probe_set", "recognize", "RECOGNIZE_SCHEMA"]
@@ -99,12 +100,11 @@ def gallery_set(source: str | os.PathLike, model: FaceModel | None = None) -> Fa
     """
     faces = face_set(source, model)
     if faces.is_store:
-        neutral = np.flatnonzero(faces.is_neutral)
-        if neutral.size == 0:
+        gallery = neutral_table(faces.identity, faces.is_neutral).gallery()
+        if gallery.size == 0:
             raise ValueError(f"gallery store {source}: no neutral samples (is_neutral); a store gallery "
                              "holds each identity's neutral")
-        _, first = np.unique(faces.identity[neutral], return_index=True)
-        return faces.subset(np.sort(neutral[first]))
+        return faces.subset(gallery)
     uniq, inverse, counts = np.unique(faces.identity, return_inverse=True, return_counts=True)
     if (counts > 1).any():
         k = int(np.flatnonzero(counts > 1)[0])

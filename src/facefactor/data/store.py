@@ -33,6 +33,7 @@ from facefactor._batching import batches
 from facefactor._atomic import PARTIAL_MARKER
 from facefactor._jsonfile import read_json
 from facefactor.data._checks import index_array, check_split_parts, first_appearance
+from facefactor.data.tables import GroupMeans, NeutralTable, group_means, neutral_table
 
 __all__ = [
     "FORMAT_VERSION",
@@ -154,6 +155,7 @@ class Store:
         self.identity_ids.setflags(write=False)
         self.expression_ids.setflags(write=False)
         self._label_cache: dict[str, np.ndarray] = {}
+        self._neutrals: NeutralTable | None = None
 
     # -- opening --------------------------------------------------------------------------------
 
@@ -308,15 +310,18 @@ class Store:
         """Expression labels in order of first appearance in the store."""
         return list(self._expressions)
 
-    def _mask(self, values: str | Sequence[str] | None, known: list[str], column: np.ndarray,
-              what: str) -> np.ndarray:
-        if values is None:
-            return np.ones(len(self), dtype=bool)
-        names = [values] if isinstance(values, str) else list(values)
+    def _known(self, names: list[str], known: list[str], what: str) -> list[str]:
         unknown = [x for x in names if x not in known]
         if unknown:
             shown = ", ".join(map(repr, known[:10])) + (", ..." if len(known) > 10 else "")
             raise ValueError(f"unknown {what} {unknown[0]!r} in store {self.path} (it has: {shown})")
+        return names
+
+    def _mask(self, values: str | Sequence[str] | None, known: list[str], column: np.ndarray,
+              what: str) -> np.ndarray:
+        if values is None:
+            return np.ones(len(self), dtype=bool)
+        names = self._known([values] if isinstance(values, str) else list(values), known, what)
         return np.isin(column, np.array(names, dtype=column.dtype))
 
     def indices(self, identity: str | Sequence[str] | None = None,
@@ -337,31 +342,64 @@ class Store:
         mask &= self._mask(expression, self._expressions, self._samples.expression, "expression")
         return np.flatnonzero(mask).astype(np.int64)
 
+    def neutral_table(self, indices: Sequence[int] | np.ndarray | None = None) -> NeutralTable:
+        """Each identity's reference neutral (its first neutral sample) among ``indices``.
+
+        See :func:`facefactor.data.tables.neutral_table`; the table of all samples (``indices``
+        None) is computed once per open store.
+
+        Raises:
+            ValueError: an index out of range.
+        """
+        s = self._samples
+        if indices is not None:
+            return neutral_table(s.identity, s.is_neutral, self._check_indices(indices))
+        if self._neutrals is None:
+            self._neutrals = neutral_table(s.identity, s.is_neutral)
+        return self._neutrals
+
     def neutral_index(self, identity: str) -> int | None:
-        """Index of the first neutral sample of ``identity``, or None if it has none."""
-        idx = self.indices(identity=identity)
-        idx = idx[self._samples.is_neutral[idx]]
-        return int(idx[0]) if idx.size else None
+        """Index of the first neutral sample of ``identity``, or None if it has none.
+
+        Raises:
+            ValueError: ``identity`` is not in the store.
+        """
+        self._known([identity], self._identities, "identity")
+        i = int(self.neutral_table().of([identity])[0])
+        return i if i >= 0 else None
 
     def neutral_indices(self, identities: Sequence[str] | None = None) -> np.ndarray:
         """(K,) int64: the neutral sample of each identity (all identities by default), in order.
 
         Raises:
-            ValueError: an identity has no neutral sample.
+            ValueError: an identity not in the store, or one without a neutral sample.
         """
-        names = self._identities if identities is None else list(identities)
-        out = []
-        missing = []
-        for name in names:
-            i = self.neutral_index(name)
-            if i is None:
-                missing.append(name)
-            else:
-                out.append(i)
-        if missing:
-            raise ValueError(f"{len(missing)} identities have no neutral sample in {self.path}: "
-                             + ", ".join(map(repr, missing[:10])) + (" ..." if len(missing) > 10 else ""))
-        return np.array(out, dtype=np.int64)
+        names = self._identities if identities is None else self._known(list(identities), self._identities,
+                                                                         "identity")
+        out = self.neutral_table().of(names)
+        if (out < 0).any():  # the error names them
+            self.neutral_table(self.indices(identity=names)).require(f"in store {self.path}")
+        return out
+
+    def group_means(self, by: str = "expression", indices: Sequence[int] | np.ndarray | None = None) -> GroupMeans:
+        """The mean face of each group of the samples ``indices`` (all by default) by a samples column.
+
+        Args:
+            by: "expression" or "identity".
+            indices: (n,) sample indices.
+
+        Returns:
+            :class:`facefactor.data.tables.GroupMeans` with ``means`` (G, V, 3) float64 in mm,
+            summed over the memory map in bounded chunks.
+
+        Raises:
+            ValueError: an unknown column, no samples or an index out of range.
+        """
+        if by not in ("expression", "identity"):
+            raise ValueError(f"group_means: by must be 'expression' or 'identity', got {by!r}")
+        idx = np.arange(len(self)) if indices is None else self._check_indices(indices)
+        keys = np.asarray(getattr(self._samples, by))[idx]
+        return group_means(self._vertices, keys, idx, chunk=max(1, _CHUNK_BYTES // max(1, self.num_vertices * 12)))
 
     def _check_indices(self, indices: Any, what: str = "indices") -> np.ndarray:
         idx = index_array(indices, what)
@@ -474,10 +512,14 @@ class Store:
         """(L,) int64 landmark vertex indices, or None."""
         return self._landmarks
 
+    def _meta_names(self, key: str) -> list[str] | None:
+        names = self.meta.get(key)
+        return list(names) if names is not None else None
+
     @property
     def landmark_names(self) -> list[str] | None:
-        names = self.meta.get("landmark_names")
-        return list(names) if names is not None else None
+        """Names of the landmarks (meta ``landmark_names``), or None."""
+        return self._meta_names("landmark_names")
 
     @property
     def regions(self) -> np.ndarray | None:
@@ -486,8 +528,8 @@ class Store:
 
     @property
     def region_names(self) -> list[str] | None:
-        names = self.meta.get("region_names")
-        return list(names) if names is not None else None
+        """Names of the regions (meta ``region_names``), or None."""
+        return self._meta_names("region_names")
 
     @property
     def splits(self) -> list[str]:

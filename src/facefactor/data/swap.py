@@ -439,10 +439,7 @@ def random_pairs(store: Any, n: int, *, seed: int = 0) -> np.ndarray:
     Raises:
         ValueError: fewer than two identities with a neutral face.
     """
-    neutral = np.flatnonzero(np.asarray(store.samples.is_neutral))
-    ident = np.asarray(store.samples.identity)[neutral]
-    _, first = np.unique(ident, return_index=True)
-    pool = neutral[np.sort(first)]  # one neutral per identity
+    pool = store.neutral_table().gallery()  # one neutral per identity
     if pool.size < 2:
         raise ValueError(f"{store.path}: part swapping needs neutral faces of at least two "
                          f"identities, found {pool.size}")

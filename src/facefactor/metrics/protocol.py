@@ -36,7 +36,7 @@ from facefactor.metrics.decomposition import (
     identity_error,
     neutral_distance,
 )
-from facefactor.metrics.recognition import rank1_identification
+from facefactor.metrics.recognition import gallery_and_probes, rank1_identification
 from facefactor.metrics.reconstruction import per_vertex_error, spatial_edge_difference
 from facefactor.metrics.regional import regional_mean
 from facefactor.metrics.summary import summarize
@@ -163,20 +163,20 @@ def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "t
                 dec[key] = fn(meshes[expressive], labels[expressive]).summary()
             except ValueError as err:  # e.g. one test identity: no expression seen twice
                 doc["unsupported"][key] = str(err)
-        true_neutral = np.array([store.neutral_index(i) if store.neutral_index(i) is not None else -1
-                                 for i in ident])
+        true_neutral = store.neutral_table().of(ident)  # over the whole store; -1: none
         has = expressive & (true_neutral >= 0)
         if has.any():
-            gt_neu = np.asarray(store.vertices[np.sort(np.unique(true_neutral[has]))], dtype=np.float64)
-            lookup = {j: k for k, j in enumerate(np.sort(np.unique(true_neutral[has])))}
-            d = neutral_distance(meshes_id[has], gt_neu[[lookup[j] for j in true_neutral[has]]])
+            rows, pos = np.unique(true_neutral[has], return_inverse=True)
+            gt_neu = np.asarray(store.vertices[rows], dtype=np.float64)
+            d = neutral_distance(meshes_id[has], gt_neu[pos.ravel()])
             dec["avd_neu"] = summarize(np.atleast_1d(d))
         else:
             doc["unsupported"]["avd_neu"] = "the test samples have no neutral ground truth"
         doc["decomposition"] = dec
-        gallery = [np.flatnonzero(neutral & (ident == i))[0] for i in dict.fromkeys(ident)
-                   if (neutral & (ident == i)).any()]
-        probes = np.flatnonzero(expressive & np.isin(ident, ident[gallery]))
+        try:
+            gallery, probes = gallery_and_probes(ident, neutral)
+        except ValueError:  # no identity with both a neutral and an expressive sample
+            gallery = probes = np.zeros(0, dtype=np.int64)
         if len(gallery) >= 2 and len(probes):
             r = rank1_identification(codes_id[gallery], ident[gallery], codes_id[probes], ident[probes])
             doc["recognition"] = {"rank1": float(r.accuracy), "n_gallery": len(gallery), "n_probes": int(len(probes))}

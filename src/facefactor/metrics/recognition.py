@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from facefactor.data.tables import neutral_table
 from facefactor.metrics._common import as_labels, check_finite, to_numpy
 
 __all__ = ["RankOneResult", "cosine_similarity", "rank1_identification", "gallery_and_probes"]
@@ -125,10 +126,9 @@ def gallery_and_probes(identity: Any, is_neutral: Any) -> tuple[np.ndarray, np.n
     if neu.shape != ids.shape or neu.dtype != np.bool_:
         raise ValueError(f"is_neutral: expected a bool array of shape {ids.shape}, got "
                          f"{neu.dtype} {tuple(neu.shape)}")
-    neutral_idx = np.flatnonzero(neu)
-    _, first = np.unique(ids[neutral_idx], return_index=True)
-    gallery = np.sort(neutral_idx[first])
-    probes = np.flatnonzero(~neu & np.isin(ids, ids[gallery]))
+    table = neutral_table(ids, neu)
+    gallery = table.gallery()
+    probes = np.flatnonzero(~neu & table.has_neutral[table.row_identity])
     if gallery.size == 0 or probes.size == 0:
         raise ValueError("gallery_and_probes: need at least one identity with a neutral and an "
                          f"expressive sample (got {gallery.size} neutrals, {probes.size} probes)")

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from facefactor.data.tables import neutral_table
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models._checks import (as_faces, as_index_array, as_vertex_array, check_code,
                                        check_vertex_batch, gaussian_fit, standard_normal)
@@ -74,7 +75,10 @@ class LinearConfig:
 
 def reference_neutrals(identity: np.ndarray, is_neutral: np.ndarray,
                        indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each identity's reference neutral among ``indices``.
+    """Each identity's reference neutral among ``indices``, all of them required.
+
+    :func:`facefactor.data.tables.neutral_table` (the one rule: the lowest-index neutral sample)
+    with an error for an identity that has none.
 
     Args:
         identity: (N,) identity label of every sample.
@@ -89,21 +93,9 @@ def reference_neutrals(identity: np.ndarray, is_neutral: np.ndarray,
     Raises:
         ValueError: naming an identity without a neutral sample.
     """
-    ids = np.asarray(identity)[indices]
-    neu = np.asarray(is_neutral, dtype=bool)[indices]
-    identities, row_identity = np.unique(ids, return_inverse=True)
-    neutral_index = np.full(len(identities), -1, dtype=np.int64)
-    order = np.argsort(indices, kind="stable")
-    for k in order[::-1]:  # the lowest sample index wins
-        if neu[k]:
-            neutral_index[row_identity[k]] = indices[k]
-    missing = np.nonzero(neutral_index < 0)[0]
-    if missing.size:
-        names = ", ".join(repr(str(identities[m])) for m in missing[:5])
-        raise ValueError(f"{missing.size} training identit{'y has' if missing.size == 1 else 'ies have'} "
-                         f"no neutral sample (is_neutral): {names}; the linear model needs one "
-                         "neutral per identity")
-    return identities, neutral_index, row_identity.astype(np.int64)
+    table = neutral_table(identity, is_neutral, indices).require(
+        "among the training samples", "the linear model needs one neutral per identity")
+    return table.identities, table.neutral_index, table.row_identity
 
 
 @register_model("linear")
