@@ -95,6 +95,14 @@ static void log_rotation(const double r[9], double w[3])
     w[0] = col[0] * f; w[1] = col[1] * f; w[2] = col[2] * f;
 }
 
+/* g = (00, 11, 22, 01, 02, 12) entries of M^T M for a row-major 3x3 M. */
+static void gram3(const double m[9], double g[6])
+{
+    static const int a[6] = {0, 1, 2, 0, 0, 1}, b[6] = {0, 1, 2, 1, 2, 2};
+    for (int k = 0; k < 6; ++k)
+        g[k] = m[a[k]] * m[b[k]] + m[3 + a[k]] * m[3 + b[k]] + m[6 + a[k]] * m[6 + b[k]];
+}
+
 /* Closed-form polar decomposition T = R S (row-major 3x3), as deformation._polar_components.
  * Returns 0 where the closed form is unreliable (det T <= 0 or lam3 <= tol lam1): the caller
  * redoes those entries with the SVD. s6 = (S00, S01, S02, S11, S12, S22). */
@@ -102,12 +110,9 @@ static int polar(const double t[9], double rot[9], double s6[6], double tol)
 {
     const double t00 = t[0], t01 = t[1], t02 = t[2], t10 = t[3], t11 = t[4], t12 = t[5];
     const double t20 = t[6], t21 = t[7], t22 = t[8];
-    const double c00 = t00 * t00 + t10 * t10 + t20 * t20;
-    const double c11 = t01 * t01 + t11 * t11 + t21 * t21;
-    const double c22 = t02 * t02 + t12 * t12 + t22 * t22;
-    const double c01 = t00 * t01 + t10 * t11 + t20 * t21;
-    const double c02 = t00 * t02 + t10 * t12 + t20 * t22;
-    const double c12 = t01 * t02 + t11 * t12 + t21 * t22;
+    double c[6];
+    gram3(t, c); /* C = T^T T */
+    const double c00 = c[0], c11 = c[1], c22 = c[2], c01 = c[3], c02 = c[4], c12 = c[5];
     const double det_t = t00 * (t11 * t22 - t12 * t21) - t01 * (t10 * t22 - t12 * t20)
                        + t02 * (t10 * t21 - t11 * t20);
     const double q = (c00 + c11 + c22) / 3.0;
@@ -131,12 +136,10 @@ static int polar(const double t[9], double rot[9], double s6[6], double tol)
     const double i1 = m1 + m2 + m3, i2 = m1 * m2 + m2 * m3 + m3 * m1, i3 = m1 * m2 * m3;
     const double inv_den = 1.0 / ((m1 + m2) * (m2 + m3) * (m1 + m3));
     const double inv_i3 = 1.0 / i3;
-    const double d00 = c00 * c00 + c01 * c01 + c02 * c02;
-    const double d11 = c01 * c01 + c11 * c11 + c12 * c12;
-    const double d22 = c02 * c02 + c12 * c12 + c22 * c22;
-    const double d01 = c00 * c01 + c01 * c11 + c02 * c12;
-    const double d02 = c00 * c02 + c01 * c12 + c02 * c22;
-    const double d12 = c01 * c02 + c11 * c12 + c12 * c22;
+    const double cm[9] = {c00, c01, c02, c01, c11, c12, c02, c12, c22};
+    double d[6];
+    gram3(cm, d); /* C^2 = C^T C */
+    const double d00 = d[0], d11 = d[1], d22 = d[2], d01 = d[3], d02 = d[4], d12 = d[5];
     const double k1 = i1 * i1 - i2, k0 = i1 * i3;
     const double s00 = (k1 * c00 - d00 + k0) * inv_den, s11 = (k1 * c11 - d11 + k0) * inv_den;
     const double s22 = (k1 * c22 - d22 + k0) * inv_den, s01 = (k1 * c01 - d01) * inv_den;

@@ -273,6 +273,14 @@ def deformation_gradients(ref_verts, faces, verts, *, weights: str = "cotangent_
 # ----------------------------------------------------------------------------------------------
 # polar decomposition (numpy, closed form on component arrays)
 
+def _gram(m):
+    """The entries 00, 11, 22, 01, 02, 12 of ``M^T M`` for a 3x3 nested list ``m`` of arrays."""
+    def dot(a: int, b: int):
+        return m[0][a] * m[0][b] + m[1][a] * m[1][b] + m[2][a] * m[2][b]
+
+    return dot(0, 0), dot(1, 1), dot(2, 2), dot(0, 1), dot(0, 2), dot(1, 2)
+
+
 def _polar_components(t, *, tol: float = 1e-4):
     """Closed-form polar decomposition on a 3x3 nested list of equally shaped arrays.
 
@@ -283,13 +291,7 @@ def _polar_components(t, *, tol: float = 1e-4):
     t00, t01, t02 = t[0]
     t10, t11, t12 = t[1]
     t20, t21, t22 = t[2]
-    # C = T^T T
-    c00 = t00 * t00 + t10 * t10 + t20 * t20
-    c11 = t01 * t01 + t11 * t11 + t21 * t21
-    c22 = t02 * t02 + t12 * t12 + t22 * t22
-    c01 = t00 * t01 + t10 * t11 + t20 * t21
-    c02 = t00 * t02 + t10 * t12 + t20 * t22
-    c12 = t01 * t02 + t11 * t12 + t21 * t22
+    c00, c11, c22, c01, c02, c12 = _gram(t)  # C = T^T T
     det_t = (t00 * (t11 * t22 - t12 * t21) - t01 * (t10 * t22 - t12 * t20)
              + t02 * (t10 * t21 - t11 * t20))
     # eigenvalues of C (trigonometric formula on the deviator)
@@ -319,13 +321,7 @@ def _polar_components(t, *, tol: float = 1e-4):
     with np.errstate(divide="ignore", invalid="ignore"):
         inv_den = np.where(ok, 1.0 / den, 0.0)
         inv_i3 = np.where(ok, 1.0 / i3, 0.0)
-    # C^2
-    d00 = c00 * c00 + c01 * c01 + c02 * c02
-    d11 = c01 * c01 + c11 * c11 + c12 * c12
-    d22 = c02 * c02 + c12 * c12 + c22 * c22
-    d01 = c00 * c01 + c01 * c11 + c02 * c12
-    d02 = c00 * c02 + c01 * c12 + c02 * c22
-    d12 = c01 * c02 + c11 * c12 + c12 * c22
+    d00, d11, d22, d01, d02, d12 = _gram([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]])  # C^2 = C^T C
     k1 = i1 * i1 - i2
     k0 = i1 * i3
     s00 = (k1 * c00 - d00 + k0) * inv_den
