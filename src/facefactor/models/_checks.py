@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["as_faces", "as_index_array", "as_vertex_array", "check_code", "check_template", "check_vertex_batch",
-           "gaussian_fit", "standard_normal"]
+           "gaussian_fit", "register_code_priors", "sample_code_priors", "standard_normal"]
 
 
 def as_index_array(indices: Any, n: int, what: str = "indices", unique: bool = True) -> np.ndarray:
@@ -107,6 +107,26 @@ def standard_normal(n: int, size: int, generator: torch.Generator | None, like: 
     device = generator.device if generator is not None else like.device
     z = torch.randn(n, size, generator=generator, device=device, dtype=like.dtype)
     return z.to(like.device)
+
+
+def register_code_priors(module: torch.nn.Module, latent_id: int, latent_exp: int) -> None:
+    """Register a model's Gaussian code priors as zero buffers, to be filled by its fit:
+    ``id_prior_mean`` (L_id,), ``id_prior_factor`` (L_id, L_id), ``exp_prior_mean`` (L_exp,),
+    ``exp_prior_factor`` (L_exp, L_exp); a prior draws ``mean + z @ factor.T``, z ~ N(0, I)
+    (the factor of :func:`gaussian_fit`)."""
+    module.register_buffer("id_prior_mean", torch.zeros(latent_id))
+    module.register_buffer("id_prior_factor", torch.zeros(latent_id, latent_id))
+    module.register_buffer("exp_prior_mean", torch.zeros(latent_exp))
+    module.register_buffer("exp_prior_factor", torch.zeros(latent_exp, latent_exp))
+
+
+def sample_code_priors(module: torch.nn.Module, n: int, generator: torch.Generator | None) -> tuple[Tensor, Tensor]:
+    """``n`` identity and ``n`` expression codes drawn independently from the priors of
+    :func:`register_code_priors`: ``((n, L_id), (n, L_exp))``."""
+    zi = standard_normal(n, module.id_prior_mean.shape[0], generator, module.id_prior_mean)
+    ze = standard_normal(n, module.exp_prior_mean.shape[0], generator, module.exp_prior_mean)
+    return (module.id_prior_mean + zi @ module.id_prior_factor.T,
+            module.exp_prior_mean + ze @ module.exp_prior_factor.T)
 
 
 def check_template(mean_face: Any, faces: Any, who: str) -> tuple[np.ndarray, np.ndarray]:

@@ -48,7 +48,8 @@ from torch import Tensor
 
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models._checks import (as_faces, as_index_array, as_vertex_array, check_code,
-                                       check_vertex_batch, gaussian_fit, standard_normal)
+                                       check_vertex_batch, gaussian_fit,
+                                       register_code_priors, sample_code_priors)
 from facefactor.models.pca import CHUNK_BYTES, RANK_RTOL, fix_signs
 
 __all__ = ["BilinearConfig", "BilinearModel", "expression_grid", "hosvd_factors"]
@@ -269,10 +270,7 @@ class BilinearModel(FaceModel):
         self.register_buffer("exp_weights", torch.zeros(ne, le))
         self.register_buffer("neutral_weights", torch.zeros(le))
         self.register_buffer("gauge", torch.zeros(le))
-        self.register_buffer("id_prior_mean", torch.zeros(li))
-        self.register_buffer("id_prior_factor", torch.zeros(li, li))
-        self.register_buffer("exp_prior_mean", torch.zeros(le))
-        self.register_buffer("exp_prior_factor", torch.zeros(le, le))
+        register_code_priors(self, li, le)
         self._cache: dict[str, Any] = {}
 
     # -- fitting -------------------------------------------------------------------------------
@@ -463,7 +461,5 @@ class BilinearModel(FaceModel):
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Codes:
         """``n`` codes from the Gaussians fitted to the training identity and expression weights."""
-        zi = standard_normal(n, self.latent_id, generator, self.id_prior_mean)
-        ze = standard_normal(n, self.latent_exp, generator, self.exp_prior_mean)
-        return Codes(identity=self.id_prior_mean + zi @ self.id_prior_factor.T,
-                     expression=self.exp_prior_mean + ze @ self.exp_prior_factor.T)
+        identity, expression = sample_code_priors(self, n, generator)
+        return Codes(identity=identity, expression=expression)

@@ -37,7 +37,8 @@ from torch import Tensor
 from facefactor.data.tables import neutral_table
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models._checks import (as_faces, as_index_array, as_vertex_array, check_code,
-                                       check_vertex_batch, gaussian_fit, standard_normal)
+                                       check_vertex_batch, gaussian_fit,
+                                       register_code_priors, sample_code_priors)
 from facefactor.models.pca import SOLVERS, RowSource, principal_components
 
 __all__ = ["LinearConfig", "LinearModel", "reference_neutrals"]
@@ -126,10 +127,7 @@ class LinearModel(FaceModel):
         self.register_buffer("pinv", torch.zeros(li + le, 3 * v))
         self.register_buffer("id_variances", torch.zeros(li))
         self.register_buffer("exp_variances", torch.zeros(le))
-        self.register_buffer("id_prior_mean", torch.zeros(li))
-        self.register_buffer("id_prior_factor", torch.zeros(li, li))
-        self.register_buffer("exp_prior_mean", torch.zeros(le))
-        self.register_buffer("exp_prior_factor", torch.zeros(le, le))
+        register_code_priors(self, li, le)
 
     # -- fitting -------------------------------------------------------------------------------
     @classmethod
@@ -269,8 +267,6 @@ class LinearModel(FaceModel):
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Codes:
         """``n`` codes from the Gaussian priors (identity and expression drawn independently)."""
-        zi = standard_normal(n, self.latent_id, generator, self.id_prior_mean)
-        ze = standard_normal(n, self.latent_exp, generator, self.exp_prior_mean)
-        return Codes(identity=self.id_prior_mean + zi @ self.id_prior_factor.T,
-                     expression=self.exp_prior_mean + ze @ self.exp_prior_factor.T)
+        identity, expression = sample_code_priors(self, n, generator)
+        return Codes(identity=identity, expression=expression)
 
