@@ -15,6 +15,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from facefactor.cli._command import add_command, add_overwrite, add_seed
 from facefactor.cli._types import finite_float as _finite_float
 from facefactor.cli._types import positive_int as _positive_int
 
@@ -31,7 +32,7 @@ def _mesh_out(parser: argparse.ArgumentParser) -> None:
 def _dir_out(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="the folder to create")
     parser.add_argument("--format", choices=("obj", "ply"), default="obj", help="mesh format (default obj)")
-    parser.add_argument("--overwrite", action="store_true", help="replace DIR if it exists")
+    add_overwrite(parser, "DIR if it exists")
 
 
 def _run_arg(p: argparse.ArgumentParser) -> None:
@@ -42,27 +43,21 @@ def register(subparsers: Any) -> None:
     """Add the application commands to the CLI."""
     face_help = "a mesh file in the model's topology, STORE#index or STORE#identity/expression"
 
-    p = subparsers.add_parser("transfer", help="a face with the identity of A and the expression of B",
-                              description="Decode the identity code of A with the expression code of B.")
+    p = add_command(subparsers, "transfer", run_transfer, "a face with the identity of A and the expression of B")
     _run_arg(p)
     p.add_argument("--identity", required=True, metavar="A", help=f"the identity face ({face_help})")
     p.add_argument("--expression", required=True, metavar="B", help=f"the expression face ({face_help})")
     p.add_argument("--intensity", type=_finite_float, default=None, metavar="X",
                    help="scale the transferred expression's intensity (0 neutral, 1 as it is)")
     _mesh_out(p)
-    p.set_defaults(func=run_transfer)
 
-    p = subparsers.add_parser("neutralize", help="remove a face's expression (its identity mesh)",
-                              description="Write the neutral face of FACE as the model sees it.")
+    p = add_command(subparsers, "neutralize", run_neutralize, "remove a face's expression (its identity mesh)")
     _run_arg(p)
     p.add_argument("face", metavar="FACE", help=face_help)
     _mesh_out(p)
-    p.set_defaults(func=run_neutralize)
 
-    p = subparsers.add_parser(
-        "interpolate", help="faces from A to B along one code (identity, expression, latent, a part)",
-        description="Linear interpolation of one code from A's to B's, the other codes held at A's; "
-                    "writes DIR/step_000.obj ... (step 0 is A's reconstruction).")
+    p = add_command(subparsers, "interpolate", run_interpolate,
+                    "faces from A to B along one code (identity, expression, latent, a part)")
     _run_arg(p)
     p.add_argument("a", metavar="A", help=face_help)
     p.add_argument("b", metavar="B", help=face_help)
@@ -71,18 +66,13 @@ def register(subparsers: Any) -> None:
     p.add_argument("--steps", type=_positive_int, default=5, metavar="N",
                    help="number of faces, endpoints included (>= 2, default 5)")
     _dir_out(p)
-    p.set_defaults(func=run_interpolate)
 
-    p = subparsers.add_parser(
-        "sample", help="random faces from the model's prior",
-        description="Draw N faces from the model's prior: whole faces, or with --factor identity "
-                    "only identities (neutral faces) or --factor expression only expressions (on "
-                    "the mean face). Writes DIR/sample_000.obj ...")
+    p = add_command(subparsers, "sample", run_sample, "random faces from the model's prior")
     _run_arg(p)
     p.add_argument("-n", type=_positive_int, required=True, metavar="N", help="number of faces")
     p.add_argument("--factor", choices=("identity", "expression"), default=None,
                    help="vary only this factor")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    add_seed(p, "random seed (default 0)", metavar="S")
     p.add_argument("--intensity", type=_finite_float, default=None, metavar="X",
                    help="scale the sampled expressions' intensity (models with an expression code)")
     p.add_argument("--au", default=None, metavar="AU12=1.0,AU6=0.5",
@@ -92,26 +82,14 @@ def register(subparsers: Any) -> None:
     p.add_argument("--expression", default=None, metavar="NAME",
                    help="with --identity: generate this expression class")
     _dir_out(p)
-    p.set_defaults(func=run_sample)
 
-    p = subparsers.add_parser(
-        "recognize", help="rank-1 face identification by identity codes",
-        description="Identify each probe as the gallery identity with the most similar identity code "
-                    "(cosine). A store gallery holds each identity's first neutral; store probes are "
-                    "its samples not in the gallery. Folders: identity = the first subfolder's name, "
-                    "or a top-level file's stem before its first underscore, or labels.csv "
-                    "(path,identity).")
+    p = add_command(subparsers, "recognize", run_recognize, "rank-1 face identification by identity codes")
     _run_arg(p)
     p.add_argument("--gallery", required=True, metavar="DIR_OR_STORE", help="the gallery faces")
     p.add_argument("--probe", required=True, metavar="DIR_OR_STORE", help="the probe faces")
     p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write per-probe results here")
-    p.set_defaults(func=run_recognize)
 
-    p = subparsers.add_parser(
-        "edit", help="move a face along a principal direction of a code",
-        description="Move FACE's code along its K-th principal direction by AMOUNT standard "
-                    "deviations. The directions are the PCA of the codes of --stats, else of the "
-                    "model's training samples (RUN/config.json).")
+    p = add_command(subparsers, "edit", run_edit, "move a face along a principal direction of a code")
     _run_arg(p)
     p.add_argument("face", metavar="FACE", help=face_help)
     p.add_argument("--factor", required=True, metavar="FACTOR",
@@ -122,7 +100,6 @@ def register(subparsers: Any) -> None:
     p.add_argument("--stats", default=None, metavar="DIR_OR_STORE",
                    help="faces whose codes give the directions (default: the training samples)")
     _mesh_out(p)
-    p.set_defaults(func=run_edit)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -173,6 +150,7 @@ def _write_dir(out: Path, verts: Any, model: Any, stem: str, fmt: str, overwrite
 
 
 def run_transfer(args: argparse.Namespace) -> int:
+    """Decode the identity code of A with the expression code of B."""
     from facefactor.apps.inputs import load_faces
     from facefactor.apps.transfer import transfer_expression
 
@@ -188,6 +166,7 @@ def run_transfer(args: argparse.Namespace) -> int:
 
 
 def run_neutralize(args: argparse.Namespace) -> int:
+    """Write the neutral face of FACE as the model sees it."""
     from facefactor.apps.inputs import load_faces
     from facefactor.apps.neutralize import neutralize
 
@@ -200,6 +179,8 @@ def run_neutralize(args: argparse.Namespace) -> int:
 
 
 def run_interpolate(args: argparse.Namespace) -> int:
+    """Linear interpolation of one code from A's to B's, the other codes held at A's; writes
+    DIR/step_000.obj ... (step 0 is A's reconstruction)."""
     from facefactor.apps.inputs import load_faces
     from facefactor.apps.interpolate import interpolate, interpolation_weights
 
@@ -215,6 +196,9 @@ def run_interpolate(args: argparse.Namespace) -> int:
 
 
 def run_sample(args: argparse.Namespace) -> int:
+    """Draw N faces from the model's prior: whole faces, or with --factor identity only identities
+    (neutral faces) or --factor expression only expressions (on the mean face). Writes
+    DIR/sample_000.obj ..."""
     from facefactor.apps.controls import parse_action_units
     from facefactor.apps.sample import sample_faces
 
@@ -242,6 +226,10 @@ def run_sample(args: argparse.Namespace) -> int:
 
 
 def run_recognize(args: argparse.Namespace) -> int:
+    """Identify each probe as the gallery identity with the most similar identity code (cosine). A
+    store gallery holds each identity's first neutral; store probes are its samples not in the
+    gallery. Folders: identity = the first subfolder's name, or a top-level file's stem before its
+    first underscore, or labels.csv (path,identity)."""
     from facefactor._atomic import atomic_path
     from facefactor.apps.recognize import recognize
 
@@ -263,6 +251,9 @@ def run_recognize(args: argparse.Namespace) -> int:
 
 
 def run_edit(args: argparse.Namespace) -> int:
+    """Move FACE's code along its K-th principal direction by AMOUNT standard deviations. The
+    directions are the PCA of the codes of --stats, else of the model's training samples
+    (RUN/config.json)."""
     from facefactor.apps.edit import edit_face, parse_direction, run_code_statistics
     from facefactor.apps.factors import require_factor
     from facefactor.apps.inputs import encode_faces, load_faces

@@ -24,6 +24,8 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from facefactor.cli._command import add_command, add_overwrite, add_quiet
+
 __all__ = ["register", "add_data_command", "parse_indices", "store_summary"]
 
 
@@ -77,11 +79,11 @@ def _configure_import(p: argparse.ArgumentParser) -> None:
                    help="processes reading meshes (default 1; 0 = one per CPU)")
     p.add_argument("--skip-mismatched", action="store_true",
                    help="leave out meshes whose topology differs from the first instead of failing")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing store at OUT")
+    add_overwrite(p, "an existing store at OUT")
     p.add_argument("--name", default=None, help="the store's name (default: OUT's folder name)")
     p.add_argument("--neutral-expression", default="neutral", metavar="LABEL",
                    help="manifest: expression label of neutral samples (default 'neutral')")
-    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    add_quiet(p)
 
 
 def _run_import(args: argparse.Namespace) -> int:
@@ -243,7 +245,7 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
                        help="sample indices to export, e.g. 0 3 10-19 (default: all)")
     which.add_argument("--split", metavar="NAME:PART", default=None,
                        help="export one part of a stored split, e.g. coma_interpolation:test")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing export at OUT")
+    add_overwrite(p, "an existing export at OUT")
 
 
 def _run_export(args: argparse.Namespace) -> int:
@@ -297,9 +299,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     data.set_defaults(func=_usage)
     sub = data.add_subparsers(dest="data_command", metavar="SUBCOMMAND")
     for cmd in (*_BUILTIN, *_EXTRA_COMMANDS):
-        p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help)
-        cmd.configure(p)
-        p.set_defaults(func=cmd.run)
+        cmd.configure(add_command(sub, cmd.name, cmd.run, cmd.help, description=cmd.help))
     for name in _discovered_modules():
         module = importlib.import_module(name)
         hook = getattr(module, "register_data", None)

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from facefactor.cli._command import add_command, add_overwrite
+
 __all__ = ["register_data"]
 
 
@@ -31,6 +33,8 @@ def _scan_files(root: Path) -> list[Path]:
 
 
 def _run(args: argparse.Namespace) -> int:
+    """Register every scan in SCANDIR to STORE's template topology (non-rigid ICP) and write the
+    results as a new store OUT."""
     from facefactor.apps.register import register_scan
     from facefactor.cli.fit import load_scan_inputs, open_template
     from facefactor.data import StoreWriter
@@ -75,9 +79,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def register_data(sub: argparse._SubParsersAction) -> None:
     """Add ``register`` to the ``facefactor data`` group."""
-    p = sub.add_parser("register", help="register a folder of raw scans into a new store",
-                       description="Register every scan in SCANDIR to STORE's template topology "
-                                   "(non-rigid ICP) and write the results as a new store OUT.")
+    p = add_command(sub, "register", _run, "register a folder of raw scans into a new store")
     p.add_argument("scandir", type=Path, metavar="SCANDIR", help="folder of scans (meshes or point clouds; sub-folders name identities, NAME.lmk.txt gives landmarks)")
     p.add_argument("out", type=Path, metavar="OUT", help="the new store's directory")
     p.add_argument("--template", type=Path, required=True, metavar="STORE", help="store whose mean face is the template (its topology, landmarks and parts)")
@@ -85,5 +87,4 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--units", type=float, default=None, metavar="MM",
                    help="millimetres per scan unit (the store is in mm); default: the scans are in mm")
     p.add_argument("--max-distance", type=float, default=10.0, metavar="MM", help="template vertices farther than this from the scan count as unmatched (default 10 mm)")
-    p.add_argument("--overwrite", action="store_true", help="replace OUT if it is a store facefactor wrote")
-    p.set_defaults(func=_run)
+    add_overwrite(p, "OUT if it is a store facefactor wrote")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 
+from facefactor.cli._command import add_command, add_overwrite, add_seed
 from facefactor.cli._types import positive_int as _positive_int
 
 __all__ = ["register_data"]
@@ -28,6 +29,8 @@ def _names(text: str) -> list[str]:
 
 
 def _split(args: argparse.Namespace) -> int:
+    """Add a split to STORE's splits.json whose test identities are never trained on: name them, or
+    draw a fraction (or number) of the identities at random with --seed."""
     from facefactor.data import Store
     from facefactor.data.splits import identity_split, save_split
 
@@ -47,11 +50,8 @@ def _split(args: argparse.Namespace) -> int:
 
 
 def register_data(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "split", help="add a held-out split of identities to a store (for your own data)",
-        description="Add a split to STORE's splits.json whose test identities are never trained on: "
-                    "name them, or draw a fraction (or number) of the identities at random with --seed.",
-        epilog="example: facefactor data split stores/mine --test-fraction 0.1 --seed 0 --name heldout")
+    p = add_command(sub, "split", _split, "add a held-out split of identities to a store (for your own data)",
+                    epilog="example: facefactor data split stores/mine --test-fraction 0.1 --seed 0 --name heldout")
     p.add_argument("store", metavar="STORE", help="the dataset store directory")
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--test-identities", type=_names, metavar="A,B,...",
@@ -61,7 +61,6 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     which.add_argument("--test-count", type=_positive_int, metavar="N", help="draw N identities for test")
     p.add_argument("--val-fraction", type=_fraction, default=None, metavar="F",
                    help="also draw this fraction of the identities for a val part (default none)")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the random draw (default 0)")
+    add_seed(p, "seed of the random draw (default 0)", metavar="S")
     p.add_argument("--name", default="heldout", metavar="N", help="the split's name (default heldout)")
-    p.add_argument("--overwrite", action="store_true", help="replace a split of the same name")
-    p.set_defaults(func=_split)
+    add_overwrite(p, "a split of the same name")

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from facefactor.cli._command import add_command, add_overwrite, add_quiet, add_seed
 from facefactor.cli._types import positive_float as _positive_float
 from facefactor.cli._types import positive_int as _positive_int
 
@@ -25,6 +26,9 @@ def _nonneg_int(text: str) -> int:
 
 
 def _swap(args: argparse.Namespace) -> int:
+    """Put the nose, eyes and/or mouth of face a onto face b (Gu 2024, section 4.1.4): affine fit of
+    the part's ring, Laplacian blend. OUT ending in .obj/.ply writes one mesh (--a, --b); otherwise
+    a store."""
     import numpy as np
 
     from facefactor.data import Store
@@ -60,6 +64,8 @@ def _swap(args: argparse.Namespace) -> int:
 
 
 def _sdf(args: argparse.Namespace) -> int:
+    """Signed-distance samples of each face for implicit models, written as memory-mapped arrays
+    (needs facefactor[sdf])."""
     from facefactor.data import Store
     from facefactor.data.sdf_store import SDFConfig, write_sdf_store
 
@@ -85,10 +91,7 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     from facefactor.data.swap import BLENDS, FITS
     from facefactor.geometry.sdf import SIGN_METHODS
 
-    p = sub.add_parser("swap", help="composite faces: facial parts of one face on another (Laplacian blend)",
-                       description="Put the nose, eyes and/or mouth of face a onto face b (Gu 2024, "
-                                   "section 4.1.4): affine fit of the part's ring, Laplacian blend. "
-                                   "OUT ending in .obj/.ply writes one mesh (--a, --b); otherwise a store.")
+    p = add_command(sub, "swap", _swap, "composite faces: facial parts of one face on another (Laplacian blend)")
     p.add_argument("store", type=Path, help="store with part labels (regions.npy)")
     p.add_argument("out", type=Path, help="a store directory, or a .obj/.ply file for one composite")
     p.add_argument("--a", type=_nonneg_int, default=None, help="sample giving the parts")
@@ -101,13 +104,10 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sequential", action="store_true",
                    help="also the parts networks' targets (all three parts): template nose, then "
                         "eyes, then mouth")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random pairs (default 0)")
-    p.add_argument("--overwrite", action="store_true", help="replace OUT if facefactor wrote it")
-    p.set_defaults(func=_swap)
+    add_seed(p, "seed of the random pairs (default 0)")
+    add_overwrite(p, "OUT if facefactor wrote it")
 
-    s = sub.add_parser("sdf", help="SDF samples (surface + normals, near, uniform) of every mesh",
-                       description="Signed-distance samples of each face for implicit models, "
-                                   "written as memory-mapped arrays (needs facefactor[sdf]).")
+    s = add_command(sub, "sdf", _sdf, "SDF samples (surface + normals, near, uniform) of every mesh")
     s.add_argument("store", type=Path, help="store of meshes to sample")
     s.add_argument("out", type=Path, help="directory to create, e.g. STORE.sdf")
     s.add_argument("--surface", type=_nonneg_int, default=50_000, help="surface points per mesh (50000)")
@@ -118,7 +118,6 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--sign", choices=SIGN_METHODS, default="winding", help="inside/outside by the fast winding number (default) or the pseudo-normal")
     s.add_argument("--workers", type=_positive_int, default=1, help="processes (default 1)")
     s.add_argument("--max", type=_positive_int, default=None, help="only the first N meshes")
-    s.add_argument("--seed", type=int, default=0, help="seed of the samples (sample i uses [seed, i]; default 0)")
-    s.add_argument("--quiet", action="store_true", help="no progress lines")
-    s.add_argument("--overwrite", action="store_true", help="replace OUT if facefactor wrote it")
-    s.set_defaults(func=_sdf)
+    add_seed(s, "seed of the samples (sample i uses [seed, i]; default 0)")
+    add_quiet(s, "no progress lines")
+    add_overwrite(s, "OUT if facefactor wrote it")

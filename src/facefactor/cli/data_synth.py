@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from facefactor.cli._command import add_command, add_overwrite, add_seed
 from facefactor.cli._types import nonneg_float as _nonneg_float
 from facefactor.cli._types import positive_int as _positive_int
 
@@ -14,6 +15,8 @@ __all__ = ["register_data"]
 
 
 def _synth(args: argparse.Namespace) -> int:
+    """Generate a synthetic dataset shaped like a seed dataset (fw FaceWarehouse, bu BU-3DFE, coma
+    CoMA, scape FaceScape)."""
     from facefactor.data.synth import SynthConfig, synthesize
 
     id_modes = args.id_modes if args.id_modes is not None else (40 if args.identity == "linear" else 100)
@@ -95,16 +98,14 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     """Add synth, render and fetch-ict to the ``facefactor data`` group."""
     from facefactor.data.presets import PRESETS
 
-    p = sub.add_parser("synth", help="generate a synthetic dataset with ground truth",
-                       description="Generate a synthetic dataset shaped like a seed dataset "
-                                   "(fw FaceWarehouse, bu BU-3DFE, coma CoMA, scape FaceScape).")
+    p = add_command(sub, "synth", _synth, "generate a synthetic dataset with ground truth")
     p.add_argument("preset", choices=sorted(PRESETS), help="the dataset it imitates: " + ", ".join(sorted(PRESETS)))
     p.add_argument("out", type=Path, help="store directory to create")
     p.add_argument("--source", choices=("ict", "procedural"), default="ict",
                    help="ict: the ICT face model (default); procedural: the built-in face, no third-party data")
     p.add_argument("--ict", default=None, help="ict_face.npz or an ICT-FaceKit clone (default: $FACEFACTOR_ICT)")
     p.add_argument("--ids", type=_positive_int, default=None, help="identities (default: the preset's)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    add_seed(p, "seed of every random choice (default 0)")
     p.add_argument("--region", choices=("narrow", "full"), default="narrow",
                    help="ict: the face only (narrow, default) or with the head and neck (full)")
     p.add_argument("--id-modes", type=_positive_int, default=None,
@@ -125,10 +126,9 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=_positive_int, default=None, help="coma: frames per sequence")
     p.add_argument("--resolution", type=_positive_int, default=48, help="procedural: grid resolution")
     p.add_argument("--workers", type=_positive_int, default=1, help="processes making identities")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing store at OUT")
-    p.set_defaults(func=_synth)
+    add_overwrite(p, "an existing store at OUT")
 
-    r = sub.add_parser("render", help="render a grid of store samples to PNG")
+    r = add_command(sub, "render", _render, "render a grid of store samples to PNG")
     r.add_argument("store", type=Path, help="the dataset store directory")
     r.add_argument("--out", type=Path, required=True, help="the PNG file to write")
     r.add_argument("--select", default=None, help="indices, ranges a-b, identity=NAME, expression=NAME")
@@ -137,8 +137,6 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--color", choices=("none", "parts"), default="none", help="parts: colour the facial parts")
     r.add_argument("--size", type=_positive_int, default=192, help="pixels per cell (default 192)")
     r.add_argument("--columns", type=_positive_int, default=None, help="cells per row (default: one row per mesh)")
-    r.set_defaults(func=_render)
 
-    f = sub.add_parser("fetch-ict", help="download ICT-FaceKit (git clone) for --ict")
+    f = add_command(sub, "fetch-ict", _fetch, "download ICT-FaceKit (git clone) for --ict")
     f.add_argument("dest", type=Path, help="folder to clone ICT-FaceKit into")
-    f.set_defaults(func=_fetch)

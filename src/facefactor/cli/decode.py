@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from facefactor.cli._command import add_command
+
 __all__ = ["register", "run"]
 
 
@@ -21,9 +23,7 @@ def _positive(text: str) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("decode", help="extract the mesh of codes of an implicit model (marching cubes)",
-                       description="Evaluate an implicit model's SDF for one row of a codes file on a grid and "
-                                   "write its zero level set (marching cubes) as a mesh (.obj or .ply, mm).")
+    p = add_command(sub, "decode", run, "extract the mesh of codes of an implicit model (marching cubes)")
     p.add_argument("run", type=Path, metavar="RUN", help="run directory of an implicit model (parts-sdf)")
     p.add_argument("codes", type=Path, metavar="CODES", help="codes file (e.g. RUN/train_codes.safetensors)")
     p.add_argument("--resolution", type=_positive, default=128, metavar="R", help="grid cells per axis (default 128)")
@@ -31,10 +31,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--index", type=int, default=0, metavar="I", help="row of the codes file (default 0)")
     g.add_argument("--name", default=None, help="the face of this name in the codes file")
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    """Evaluate an implicit model's SDF for one row of a codes file on a grid and write its zero
+    level set (marching cubes) as a mesh (.obj or .ply, mm)."""
     from facefactor.io import write_mesh
     from facefactor.models import load_model
     from facefactor.models.parts_sdf_train import load_codes

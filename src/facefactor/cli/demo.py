@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from facefactor.cli._command import add_command, add_seed
+
 __all__ = ["register", "run_demo"]
 
 
@@ -85,9 +87,8 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="generate built-in data, train, evaluate and render (no downloads)")
+    p = add_command(sub, "demo", _run, "generate built-in data, train, evaluate and render (no downloads)")
     p.add_argument("--out", type=Path, required=True, help="folder for the dataset, runs and renders")
     p.add_argument("--ids", type=int, default=30, help="identities (default 30)")
     p.add_argument("--resolution", type=int, default=32, help="procedural face grid resolution")
-    p.add_argument("--seed", type=int, default=0, help="seed of the data and the models (default 0)")
-    p.set_defaults(func=_run)
+    add_seed(p, "seed of the data and the models (default 0)")

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from facefactor.cli._command import add_command, add_seed
 from facefactor.cli._runs import add_split_option, run_store_and_split
 from facefactor.cli._types import positive_int as _positive
 
@@ -15,6 +16,9 @@ __all__ = ["register"]
 
 
 def _run(args: argparse.Namespace) -> int:
+    """Reconstruction (E_avd, E_sed, per region), decomposition (E_id, E_exp, E_dis, AVD_neu),
+    rank-1 identification, generation (DIV, SP) and timings of a trained model on the test samples
+    of a split."""
     from facefactor._jsonfile import write_json
     from facefactor.data import Store
     from facefactor.metrics.protocol import evaluate, format_eval_table
@@ -40,10 +44,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("eval", help="evaluate a trained run on a store with the shared protocol",
-                       description="Reconstruction (E_avd, E_sed, per region), decomposition (E_id, E_exp, "
-                                   "E_dis, AVD_neu), rank-1 identification, generation (DIV, SP) and "
-                                   "timings of a trained model on the test samples of a split.")
+    p = add_command(sub, "eval", _run, "evaluate a trained run on a store with the shared protocol")
     p.add_argument("run", type=Path, help="run directory (facefactor train --out RUN)")
     p.add_argument("store", type=Path, nargs="?", default=None,
                    help="dataset store (default: the one the run was trained on)")
@@ -57,5 +58,4 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="sample pairs per diversity (DIV) statistic (default 10000, as the paper)")
     p.add_argument("--n-specificity", type=_positive, default=1000,
                    help="samples for specificity (SP) (default 1000, as the paper)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the samples and pair draws (default 0)")
-    p.set_defaults(func=_run)
+    add_seed(p, "seed of the samples and pair draws (default 0)")

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from facefactor.cli._command import add_command, add_overwrite, add_seed
 from facefactor.cli._types import positive_int as _positive_int
 
 __all__ = ["register", "landmark_indices_for", "load_scan_inputs"]
@@ -84,6 +85,8 @@ def _write_outputs(out: Path, result: Any, model: Any, overwrite: bool) -> None:
 
 
 def _run_fit(args: argparse.Namespace) -> int:
+    """Fit RUN's model to a raw scan (mesh of any topology, or a point cloud .xyz/.txt/.npy/.ply)
+    and write fitted.obj, codes.json, residuals.npy and summary.json into DIR."""
     from facefactor.apps.fit import fit
     from facefactor.models import load_model
 
@@ -108,6 +111,8 @@ def _run_fit(args: argparse.Namespace) -> int:
 
 
 def _run_register(args: argparse.Namespace) -> int:
+    """Deform the template (STORE's mean face, or a model fit with --model) onto SCAN by non-rigid
+    ICP (Amberg et al. 2007); write MESH and MESH.json (matched / unmatched template vertices)."""
     from facefactor._atomic import atomic_path
     from facefactor.apps.register import register_scan
     from facefactor.io import write_mesh
@@ -133,10 +138,7 @@ def _run_register(args: argparse.Namespace) -> int:
 
 def register(subparsers: Any) -> None:
     """Add ``fit`` and ``register`` to the CLI."""
-    p = subparsers.add_parser("fit", help="fit a model to a raw scan or point cloud",
-                              description="Fit RUN's model to a raw scan (mesh of any topology, or a point "
-                                          "cloud .xyz/.txt/.npy/.ply) and write fitted.obj, codes.json, "
-                                          "residuals.npy and summary.json into DIR.")
+    p = add_command(subparsers, "fit", _run_fit, "fit a model to a raw scan or point cloud")
     p.add_argument("run", type=Path, metavar="RUN", help="run directory of a model that decodes codes to vertices")
     p.add_argument("scan", type=Path, metavar="SCAN", help="mesh (.obj .ply .off .wrl) or point cloud (.xyz .txt .pts .npy, .ply without faces)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (fitted.obj, codes.json, residuals.npy, summary.json)")
@@ -148,14 +150,11 @@ def register(subparsers: Any) -> None:
                    help="millimetres per scan unit when known (1 for mm, 1000 for m); default: estimate the scale")
     p.add_argument("--iterations", type=_positive_int, default=None, help="code optimisation steps (default: the optimiser's own)")
     p.add_argument("--optimizer", choices=("gauss-newton", "adam"), default=None, help="gauss-newton (default) or adam (Tewari 2021, step 0.05)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the point subsets and of the prior's samples (default 0)")
-    p.add_argument("--overwrite", action="store_true", help="replace DIR if it exists")
-    p.set_defaults(func=_run_fit)
+    add_seed(p, "seed of the point subsets and of the prior's samples (default 0)")
+    add_overwrite(p, "DIR if it exists")
 
-    r = subparsers.add_parser("register", help="register a raw scan to a store's template by non-rigid ICP",
-                              description="Deform the template (STORE's mean face, or a model fit with "
-                                          "--model) onto SCAN by non-rigid ICP (Amberg et al. 2007); write "
-                                          "MESH and MESH.json (matched / unmatched template vertices).")
+    r = add_command(subparsers, "register", _run_register,
+                    "register a raw scan to a store's template by non-rigid ICP")
     r.add_argument("scan", type=Path, metavar="SCAN", help="mesh or point cloud to register")
     r.add_argument("--template", type=Path, required=True, metavar="STORE", help="store whose mean face is the template (its topology and landmarks)")
     r.add_argument("--out", type=Path, required=True, metavar="MESH", help="registered mesh (.obj or .ply), with MESH.json beside it")
@@ -164,8 +163,7 @@ def register(subparsers: Any) -> None:
     r.add_argument("--units", type=_positive_float, default=None, metavar="MM", help="millimetres per scan unit when known (default: estimated with the scale)")
     r.add_argument("--max-distance", type=_positive_float, default=10.0, metavar="MM",
                    help="reject correspondences farther than this (default 10 mm)")
-    r.add_argument("--overwrite", action="store_true", help="replace MESH if it exists")
-    r.set_defaults(func=_run_register)
+    add_overwrite(r, "MESH if it exists")
 
 
 def open_template(template: Path, model_dir: Path | None) -> tuple[Any, Any]:

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from facefactor.cli._command import add_command, add_seed
 from facefactor.cli._types import positive_float as _positive_float
 from facefactor.cli._types import positive_int as _positive_int
 
@@ -22,9 +23,8 @@ def register(subparsers: Any) -> None:
     from facefactor.metrics import files
     from facefactor.metrics.surface import DEFAULT_SURFACE_SAMPLES, DEFAULT_TAUS
 
-    p = subparsers.add_parser(
-        "metrics", help="reconstruction metrics between two stores or mesh folders",
-        description=files.__doc__.split("\n\n")[1].replace("\n", " ").replace("``", ""))
+    p = add_command(subparsers, "metrics", run, "reconstruction metrics between two stores or mesh folders",
+                    description=files.__doc__.split("\n\n")[1].replace("\n", " ").replace("``", ""))
     p.add_argument("pred", metavar="PRED", help="predicted meshes: a dataset store or a folder of meshes")
     p.add_argument("gt", metavar="GT", help="ground truth: a dataset store or a folder of meshes")
     p.add_argument("--json", metavar="OUT", type=Path, help="write summaries and per-sample values here")
@@ -43,8 +43,7 @@ def register(subparsers: Any) -> None:
                    help="surface samples per region and mesh (default 6000)")
     p.add_argument("--tau", type=_positive_float, nargs="+", default=list(DEFAULT_TAUS),
                    help="F-score thresholds in mm (default 1 5)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the surface samples (default 0)")
-    p.set_defaults(func=run)
+    add_seed(p, "seed of the surface samples (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -9,12 +9,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from facefactor.cli._command import add_command, add_seed
 from facefactor.cli._runs import add_split_option, run_store_and_split
 
 __all__ = ["register"]
 
 
 def _run(args: argparse.Namespace) -> int:
+    """A self-contained HTML page (images embedded) with the metric tables of the runs side by side,
+    cumulative error curves, best / median / worst reconstructions with error heatmaps and, for
+    models that disentangle, decomposition, interpolation and transfer figures."""
     from facefactor.viz.report import write_report
     if args.cell < 32 or args.cell > 1024:
         raise ValueError(f"--cell: expected 32 to 1024 pixels, got {args.cell}")
@@ -26,16 +30,11 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("report", help="an HTML report of runs: metrics, error curves and figures",
-                       description="A self-contained HTML page (images embedded) with the metric tables "
-                                   "of the runs side by side, cumulative error curves, best / median / "
-                                   "worst reconstructions with error heatmaps and, for models that "
-                                   "disentangle, decomposition, interpolation and transfer figures.")
+    p = add_command(sub, "report", _run, "an HTML report of runs: metrics, error curves and figures")
     p.add_argument("runs", nargs="+", type=Path, metavar="RUN", help="run directories")
     p.add_argument("--store", type=Path, default=None,
                    help="dataset store, its test part is used (default: the store of the first run)")
     p.add_argument("--out", required=True, type=Path, metavar="report.html", help="the HTML file to write")
     add_split_option(p, "the first run's")
     p.add_argument("--cell", type=int, default=160, help="pixels of one rendered face (default 160)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the faces picked for the figures (default 0)")
-    p.set_defaults(func=_run)
+    add_seed(p, "seed of the faces picked for the figures (default 0)")

@@ -7,6 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from facefactor.cli._command import add_command
 from facefactor.cli._types import positive_int as _positive_int
 
 __all__ = ["register", "build_server"]
@@ -37,6 +38,10 @@ def build_server(args: argparse.Namespace):
 
 
 def _run(args: argparse.Namespace) -> int:
+    """Serve a page where you pick a run, load a face from a store or upload an OBJ/PLY, see input,
+    reconstruction, edited, identity and expression meshes side by side, move sliders along each
+    code's principal directions, change the expression intensity, take the expression of a second
+    face, toggle the error heatmap and download the edited face as OBJ."""
     server = build_server(args)
     if not server.loopback:
         print(f"facefactor: warning: serving on {args.host}, not a loopback address: anyone who can reach "
@@ -52,13 +57,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "serve", help="the browser viewer: load, decompose, edit, transfer and download faces",
-        description="Serve a page where you pick a run, load a face from a store or upload an OBJ/PLY, see "
-                    "input, reconstruction, edited, identity and expression meshes side by side, move "
-                    "sliders along each code's principal directions, change the expression intensity, "
-                    "take the expression of a second face, toggle the error heatmap and download the "
-                    "edited face as OBJ.")
+    p = add_command(sub, "serve", _run, "the browser viewer: load, decompose, edit, transfer and download faces")
     p.add_argument("runs", nargs="+", type=Path, metavar="RUN", help="run directories")
     p.add_argument("--store", action="append", type=Path, default=None, metavar="STORE",
                    help="a dataset store to load faces from (repeatable)")
@@ -70,4 +69,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--directions", type=_positive_int, default=5, metavar="K",
                    help="sliders per code: its first K principal directions (default 5)")
     p.add_argument("--verbose", action="store_true", help="log each request")
-    p.set_defaults(func=_run)

@@ -11,13 +11,15 @@ import argparse
 import json
 from pathlib import Path
 
+from facefactor.cli._command import add_command, add_overwrite, add_seed
+
 __all__ = ["register", "run"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``facefactor train`` to the CLI."""
-    p = subparsers.add_parser(
-        "train", help="train a model (pca, linear, bilinear, ...) on a dataset store", intermixed=True,
+    p = add_command(
+        subparsers, "train", run, "train a model (pca, linear, bilinear, ...) on a dataset store", intermixed=True,
         description="Train a registered method on a store's split into a run directory RUN: "
                     "RUN/config.json, RUN/model.safetensors + model.json, RUN/train_summary.json. "
                     f"Methods: {', '.join(_methods())}. A method's config keys and defaults: "
@@ -33,11 +35,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help='split to train on (default: "default", else the store\'s first split)')
     p.add_argument("--part", default="train", choices=("train", "test", "val", "all"),
                    help="part of the split to train on (default train; all: every sample of the store)")
-    p.add_argument("--seed", type=int, default=None, metavar="S",
-                   help="random seed (sets the config's seed; default: the config's, else 0)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing run that holds a model")
+    add_seed(p, "random seed (sets the config's seed; default: the config's, else 0)", default=None, metavar="S")
+    add_overwrite(p, "an existing run that holds a model")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. latent=50")
-    p.set_defaults(func=run)
 
 
 def _methods() -> list[str]:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from facefactor.cli._command import add_command
+
 __all__ = ["register"]
 
 
@@ -39,10 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         return 2
 
     p.set_defaults(func=_usage)
-    lp = zs.add_parser("list", help="the recipes and whether each is built", epilog="example: facefactor zoo list")
-    lp.set_defaults(func=_list)
-    bp = zs.add_parser("build", help="build a zoo model (store, run, eval.json), or reuse it",
-                       epilog="example: facefactor zoo build linear-fw")
+    add_command(zs, "list", _list, "the recipes and whether each is built",
+                     epilog="example: facefactor zoo list")
+    bp = add_command(zs, "build", _build, "build a zoo model (store, run, eval.json), or reuse it",
+                     epilog="example: facefactor zoo build linear-fw")
     bp.add_argument("name", metavar="NAME", help="a recipe name (facefactor zoo list)")
     bp.add_argument("--rebuild", action="store_true", help="build again even if it is built")
-    bp.set_defaults(func=_build)
