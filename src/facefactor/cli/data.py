@@ -6,7 +6,7 @@ Adding more ``data`` subcommands from other modules (e.g. ``facefactor data gene
 
 - create a module ``facefactor/cli/data_<topic>.py`` defining ``register_data(subparsers)``, which
   receives the ``data`` group's subparsers and adds its own parsers (each with
-  ``parser.set_defaults(func=run)``); :func:`register` imports every ``facefactor.cli.data_*``
+  :func:`facefactor.cli._command.add_command`); :func:`register` imports every ``facefactor.cli.data_*``
   module it finds, in name order, so nothing here needs editing; or
 - call :func:`add_data_command` ``(name, configure, run, help=...)`` before the parser is built:
   ``configure(parser)`` adds the arguments, ``run(args) -> int | None`` does the work.
