@@ -159,9 +159,11 @@ def test_augment_collate_matches_expressions_and_is_reproducible(store):
         ident = np.asarray(store.identity_ids)
         same = np.flatnonzero((aug.pool_expressions == exp[i]) & (aug.pool_identities != ident[i]))
         assert same.size  # 3 identities, every expression: another identity's face is there
-        donor = aug.pool[same[g.integers(same.size)]]
-        want = aug.swapper.swap(donor, np.asarray(store.vertices[i], dtype=np.float64))
+        d = same[g.integers(same.size)]
+        want = aug.swapper.swap(aug.pool[d], np.asarray(store.vertices[i], dtype=np.float64))
         np.testing.assert_allclose(batch["vertices"][r].numpy(), want, atol=1e-4)
+        # the labels stay the base face's; the donor is reported, for a method to relabel
+        assert int(batch["part_donor"][r]) == d and int(batch["identity"][r]) == ident[i]
     fresh = PartSwapAugment.from_store(store, idx, prob=1.0, seed=1)
     np.testing.assert_array_equal(fresh.collate(items)["vertices"].numpy(),
                                   batch["vertices"].numpy())
@@ -170,6 +172,20 @@ def test_augment_collate_matches_expressions_and_is_reproducible(store):
     assert not np.array_equal(second, batch["vertices"].numpy())
     neutral = PartSwapAugment.from_store(store, neutral_only=True, prob=0.5)
     assert neutral.pool.shape == (3, store.num_vertices, 3) and neutral.pool_expressions is None
+    # draw alone gives the donors apply composites with; -1 for faces kept
+    half = PartSwapAugment.from_store(store, idx, prob=0.5, seed=2)
+    keys = np.arange(40)
+    donors = half.draw(40, indices=keys, expressions=exp[keys], identities=np.asarray(store.identity_ids)[keys])
+    again = PartSwapAugment.from_store(store, idx, prob=0.5, seed=2)
+    x = np.asarray(store.vertices[:40], dtype=np.float64)
+    out, applied = again.apply(x, indices=keys, expressions=exp[keys],
+                               identities=np.asarray(store.identity_ids)[keys])
+    np.testing.assert_array_equal(applied, donors)
+    assert 0 < (donors >= 0).sum() < 40
+    kept = donors < 0
+    np.testing.assert_array_equal(out[kept], x[kept])
+    r = int(np.flatnonzero(~kept)[0])
+    np.testing.assert_allclose(out[r], half.composite(x[r], half.pool[donors[r]]), atol=1e-12)
 
 
 def test_bad_input(store, tmp_path):

@@ -377,59 +377,89 @@ class PartSwapAugment:
         self._draws[i] = k + 1
         return np.random.default_rng([self.seed, i, k])
 
-    def __call__(self, verts: Any, indices: Any = None, expressions: Any = None,
-                 identities: Any = None) -> Any:
+    def draw(self, n: int, indices: Any = None, expressions: Any = None, identities: Any = None) -> np.ndarray:
+        """The donors of a batch of ``n`` faces, without compositing anything.
+
+        Args:
+            n: batch size.
+            indices, expressions, identities: optional (n,) store sample index, expression id
+                and identity id of each face (see the class docstring).
+
+        Returns:
+            (n,) int64: the pool row of each face's donor, -1 where the face is kept.
+        """
+        idx, exp, ide = (None if a is None else np.asarray(a.cpu().numpy() if hasattr(a, "cpu") else a
+                                                            ).reshape(-1)
+                         for a in (indices, expressions, identities))
+        for name, arr in (("indices", idx), ("expressions", exp), ("identities", ide)):
+            if arr is not None and arr.shape != (n,):
+                raise ValueError(f"PartSwapAugment: expected {n} {name}, got shape {arr.shape}")
+        donors = np.full(n, -1, dtype=np.int64)
+        if idx is None:  # one stream, in call order
+            hit = self.rng.random(n) < self.prob
+            drawn = self.rng.integers(0, self.pool.shape[0], size=n)
+            donors[hit] = drawn[hit]
+            return donors
+        for r in range(n):
+            g = self._generator(idx[r])
+            if not g.random() < self.prob:
+                continue
+            ok = np.ones(self.pool.shape[0], dtype=bool)
+            if exp is not None and self.pool_expressions is not None:
+                ok &= self.pool_expressions == exp[r]
+            if ide is not None and self.pool_identities is not None:
+                other = ok & (self.pool_identities != ide[r])
+                ok = other if other.any() else ok
+            choices = np.flatnonzero(ok)
+            donors[r] = (int(choices[g.integers(choices.size)]) if choices.size
+                         else int(g.integers(self.pool.shape[0])))
+        return donors
+
+    def composite(self, face: Any, donor: Any) -> np.ndarray:
+        """The composite of one ``face`` (V, 3) with a ``donor`` face (V, 3), as the augmentation
+        makes it: the donor's parts on the face (with ``onto_pool``, the face's parts on the
+        donor). (V, 3) float64."""
+        return (self.swapper.swap(face, donor, self.parts) if self.onto_pool
+                else self.swapper.swap(donor, face, self.parts))
+
+    def apply(self, verts: Any, indices: Any = None, expressions: Any = None,
+              identities: Any = None) -> tuple[Any, np.ndarray]:
+        """:meth:`__call__` that also returns the donors of :meth:`draw` ((B,) int64 pool rows,
+        -1 for faces kept), so that a method can give a composite the labels of a new identity."""
         is_torch = hasattr(verts, "detach")
         x = verts.detach().cpu().numpy() if is_torch else np.asarray(verts)
         if x.ndim != 3 or x.shape[1:] != (self.swapper.num_vertices, 3):
             raise ValueError(f"PartSwapAugment: expected (B, {self.swapper.num_vertices}, 3) "
                              f"vertices, got {tuple(x.shape)}")
-        b = x.shape[0]
-        idx, exp, ide = (None if a is None else np.asarray(a.cpu().numpy() if hasattr(a, "cpu") else a
-                                                            ).reshape(-1)
-                         for a in (indices, expressions, identities))
-        for name, arr in (("indices", idx), ("expressions", exp), ("identities", ide)):
-            if arr is not None and arr.shape != (b,):
-                raise ValueError(f"PartSwapAugment: expected {b} {name}, got shape {arr.shape}")
+        donors = self.draw(x.shape[0], indices, expressions, identities)
         out = np.array(x, dtype=np.float64)
-        if idx is None:  # one stream, in call order
-            hit = self.rng.random(b) < self.prob
-            donors = self.rng.integers(0, self.pool.shape[0], size=b)
-        for r in range(b):
-            if idx is not None:
-                g = self._generator(idx[r])
-                if not g.random() < self.prob:
-                    continue
-                ok = np.ones(self.pool.shape[0], dtype=bool)
-                if exp is not None and self.pool_expressions is not None:
-                    ok &= self.pool_expressions == exp[r]
-                if ide is not None and self.pool_identities is not None:
-                    other = ok & (self.pool_identities != ide[r])
-                    ok = other if other.any() else ok
-                choices = np.flatnonzero(ok)
-                d = (int(choices[g.integers(choices.size)]) if choices.size
-                     else int(g.integers(self.pool.shape[0])))
-            else:
-                if not hit[r]:
-                    continue
-                d = int(donors[r])
-            donor = self.pool[d]
-            out[r] = (self.swapper.swap(out[r], donor, self.parts) if self.onto_pool
-                      else self.swapper.swap(donor, out[r], self.parts))
+        for r in np.flatnonzero(donors >= 0):
+            out[r] = self.composite(out[r], self.pool[donors[r]])
         if is_torch:
             import torch
 
-            return torch.as_tensor(out, dtype=verts.dtype, device=verts.device)
-        return out.astype(x.dtype, copy=False)
+            return torch.as_tensor(out, dtype=verts.dtype, device=verts.device), donors
+        return out.astype(x.dtype, copy=False), donors
+
+    def __call__(self, verts: Any, indices: Any = None, expressions: Any = None,
+                 identities: Any = None) -> Any:
+        return self.apply(verts, indices, expressions, identities)[0]
 
     def collate(self, items: Sequence[dict[str, Any]]) -> dict[str, Any]:
-        """Collate store items (``StoreDataset``) and augment their ``vertices``."""
+        """Collate store items (``StoreDataset``) and augment their ``vertices``.
+
+        The batch's labels (``identity``, ``expression``, ...) are left as they were: a composite
+        is a new identity, so the batch also gets ``"part_donor"`` ((B,) int64 tensor, the pool
+        row of each face's donor, -1 for faces kept) for a method to treat its labels.
+        """
+        import torch
         from torch.utils.data import default_collate
 
         batch = default_collate(list(items))
-        batch["vertices"] = self(batch["vertices"], indices=batch.get("index"),
-                                 expressions=batch.get("expression"),
-                                 identities=batch.get("identity"))
+        batch["vertices"], donors = self.apply(batch["vertices"], indices=batch.get("index"),
+                                               expressions=batch.get("expression"),
+                                               identities=batch.get("identity"))
+        batch["part_donor"] = torch.from_numpy(donors)
         return batch
 
 
