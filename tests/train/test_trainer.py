@@ -154,6 +154,38 @@ def test_validation_best_checkpoint_and_val_every(tmp_path: Path) -> None:
     assert load_checkpoint(tmp_path / "r" / "checkpoints" / "best").state["epoch"] == result.best_epoch
 
 
+def test_validate_untrained_keeps_epoch_0_when_training_only_worsens(tmp_path: Path) -> None:
+    """With ``validate_untrained`` the model before epoch 1 is a best candidate (epoch 0): a model
+    that starts at the optimum and is pushed off it by a loss other than the validation's ends
+    as it started; without, the best of the trained epochs is kept."""
+    data = DictDataset(32)
+    runs = {}
+    for flag in (False, True):
+        model = nn.Linear(DIM, 1)
+        with torch.no_grad():  # the least-squares fit of the training data: val loss at its minimum
+            x1 = torch.cat([data.x, torch.ones(len(data.x), 1)], 1)
+            sol = torch.linalg.lstsq(x1, data.y).solution
+            model.weight.copy_(sol[:-1].T)
+            model.bias.copy_(sol[-1])
+        start = {k: v.clone() for k, v in model.state_dict().items()}
+
+        def away(m, batch, info):  # fits y + 1: every step moves the model off the optimum
+            loss = (m(batch["x"]) - batch["y"] - 1.0).square().mean()
+            return loss, {}
+
+        cfg = TrainConfig(epochs=3, batch_size=8, progress=False, tensorboard=False)
+        result = Trainer(model, data, cfg, tmp_path / str(flag), loss_fn=away,
+                         optimizers=torch.optim.SGD(model.parameters(), lr=0.05), val_data=data,
+                         val_fn=lambda m, b, i: {"loss": (m(b["x"]) - b["y"]).square().mean()},
+                         validate_untrained=flag).fit()
+        runs[flag] = result
+        best = load_checkpoint(tmp_path / str(flag) / "checkpoints" / "best")
+        assert best.state["epoch"] == result.best_epoch
+        if flag:
+            assert result.best_epoch == 0 and all(torch.equal(best.model_state[k], start[k]) for k in start)
+    assert runs[False].best_epoch == 1 and runs[True].best_value < runs[False].best_value
+
+
 def test_optimizers_step_only_their_parameters(tmp_path: Path) -> None:
     """Two optimizers, the second every other step: each updates only its parameters."""
     a, b = nn.Linear(DIM, 1), nn.Linear(DIM, 1)

@@ -28,10 +28,34 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["RESIDUALS", "LinearPrior", "zero_last_layer"]
+__all__ = ["RESIDUALS", "LinearPrior", "offset_rms", "zero_last_layer"]
 
 #: The values of every method's ``residual`` config key.
 RESIDUALS = ("none", "linear")
+
+
+def offset_rms(vertices: Any, indices: Any, mean: Any, chunk: int = 256) -> float:
+    """The root mean square of the offsets of ``vertices[indices]`` from ``mean``, over samples,
+    vertices and coordinates, read in chunks (memmap friendly).
+
+    Args:
+        vertices: (N, V, 3) float array (e.g. a store's memory-mapped vertices).
+        indices: (n,) sample indices, n >= 1 (in the order given; sort them for a memmap).
+        mean: (V, 3) float, e.g. the training mean face.
+        chunk: samples read at once.
+
+    Returns:
+        ``sqrt(mean (x - mean)^2)`` in the unit of ``vertices`` (float64 sums).
+    """
+    from facefactor._batching import batches
+
+    idx = np.asarray(indices, dtype=np.int64)
+    mean = np.asarray(mean, dtype=np.float64)
+    if idx.size == 0:
+        raise ValueError("offset_rms: no samples")
+    sq = sum(float(((np.asarray(vertices[block], dtype=np.float64) - mean) ** 2).sum())
+             for block in batches(idx, chunk))
+    return float(np.sqrt(sq / (idx.size * mean.size)))
 
 
 def zero_last_layer(module: nn.Module) -> None:

@@ -31,6 +31,18 @@ Appearance" (WACV 2023), §3.1 and §4.2-4.4. Two stages:
    generators minimise the non-saturating BCE(fake -> real) + CE(id | fake) + CE(exp | fake).
    The GAN works on codes standardised per dimension by the training codes' mean and std.
 
+``residual="linear"`` (not in the paper; ``"none"``, the default, is its SAE) builds the SAE on
+top of the closed-form linear identity + expression model fitted on the same training faces
+(:class:`facefactor.models.residual.LinearPrior`, mm, with the SAE's code sizes): with
+``c_id(X)``, ``c_exp(X)`` its standardised least-squares codes and ``P(z_id, z_exp)`` its face::
+
+    mu_id = c_id(X) + E_i(x),   mu_exp = c_exp(X) + E_e(x),
+    D(mu) = (P(mu_id, mu_exp) - mean_face) / offset_scale + D_res(mu),
+
+where the last layers of E_i, E_e and D_res start at zero, so the untrained SAE is the linear
+model (the residuals output in ``offset_scale`` units, the data's RMS spread, like the offsets).
+The classification heads, the code statistics and the cGAN work on these codes unchanged.
+
 With ``condition=au`` the AU vectors are standardised per column by the training samples' mean
 and std (buffers ``au_mean``/``au_std``; a column constant in training gets std 1) wherever they
 enter a loss or a network: the SAE's AU regression target, the discriminator's AU target and the
@@ -67,6 +79,7 @@ from torch import Tensor, nn
 
 from facefactor.models._checks import check_template
 from facefactor.models.base import Codes, FaceModel, register_model
+from facefactor.models.residual import RESIDUALS, LinearPrior, zero_last_layer
 from facefactor.nn import MLP
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
@@ -107,6 +120,22 @@ class SaeCganConfig(TrainConfig):
         gan_epochs: epochs of the GAN stage.
         gan_batch_size: its batch.
         gan_class_weight: weight of the auxiliary class terms in both GAN losses.
+        residual: ``"none"`` (the paper's SAE) or ``"linear"`` (the linear identity + expression
+            model of the training faces plus the networks' residual; see the module docstring).
+            Needs a neutral face of every training identity.
+        val_fraction: share of the training samples held out from the SAE's training for
+            validation (by ``seed``); with it the SAE is the best one on the held-out faces'
+            E_avd (``keep_best``) before the cGAN trains on its codes. Held-out identities get
+            no identity class.
+        val_by: what ``val_fraction`` holds out: ``"sample"`` (random faces) or ``"identity"``
+            (whole identities, so that early stopping measures generalisation to new faces).
+        part_swap: probability that a face of the SAE's training is replaced, batch by batch, by
+            a composite with the nose, eyes and mouth of another training identity's face of the
+            same expression, Laplacian-blended (:class:`facefactor.data.PartSwapAugment`, Gu 2024
+            §4.1.4). A composite is a new identity, of no training class: it is left out of the
+            identity cross-entropy (and of ``id_acc``) and keeps the reconstruction and expression
+            terms (the donor has its expression label). The cGAN trains on real faces' codes
+            only. 0 (default) for none; needs part labels.
         au_weight: with ``condition=au``, weight of the AU regression terms (mean squared error of
             the standardised AU vectors) in both GAN losses, in place of ``gan_class_weight``.
             Default 1: a standardised MSE is 1 for an uninformed prediction, the size of the
@@ -136,6 +165,10 @@ class SaeCganConfig(TrainConfig):
     gan_batch_size: int = 64
     gan_class_weight: float = 1.0
     au_weight: float = 1.0
+    residual: str = "none"
+    val_fraction: float = 0.0
+    val_by: str = "sample"
+    part_swap: float = 0.0
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
     gen_optimizer: OptimizerConfig = field(default_factory=_gan_optimizer)
     dis_optimizer: OptimizerConfig = field(default_factory=_gan_optimizer)
@@ -157,6 +190,14 @@ class SaeCganConfig(TrainConfig):
         for name in ("recon_weight", "id_weight", "exp_weight", "gan_class_weight", "au_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
+        if self.residual not in RESIDUALS:
+            raise ValueError(f"config residual: expected one of {list(RESIDUALS)}, got {self.residual!r}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"config val_fraction: expected a value in [0, 1), got {self.val_fraction}")
+        if self.val_by not in ("sample", "identity"):
+            raise ValueError(f"config val_by: expected 'sample' or 'identity', got {self.val_by!r}")
+        if not 0.0 <= self.part_swap <= 1.0:
+            raise ValueError(f"config part_swap: expected a probability in [0, 1], got {self.part_swap}")
         for opt in (self.optimizer, self.gen_optimizer, self.dis_optimizer):
             opt.validate()
 
@@ -176,7 +217,9 @@ class SaeCgan(FaceModel):
     Config keys (``model.json``): num_vertices, num_faces, latent_id, latent_exp,
     encoder_hidden, decoder_hidden, gen_hidden, dis_hidden, activation, noise_dim, z_id,
     id_code_dim, condition, identity_names (the identity classes, in order), expression_names,
-    au_columns (the store's "au" columns, [] without), neutral_from ("neutral" or "all").
+    au_columns (the store's "au" columns, [] without), neutral_from ("neutral" or "all"), residual
+    ("none" when absent: models saved before the switch; with "linear" also the buffers of
+    ``prior``, :class:`LinearPrior`, mm).
     """
 
     capabilities = frozenset({"reconstruct", "disentangle", "sample"})
@@ -225,6 +268,10 @@ class SaeCgan(FaceModel):
         self.dis_src = nn.Linear(trunk_out, 1)
         self.dis_id = nn.Linear(trunk_out, n_id)
         self.dis_exp = nn.Linear(trunk_out, exp_dim)
+        self.residual = str(cfg.get("residual", "none"))
+        if self.residual not in RESIDUALS:
+            raise ValueError(f"sae-cgan config: residual expected one of {list(RESIDUALS)}, got {self.residual!r}")
+        self.prior = LinearPrior(3 * v, self.latent_id, self.latent_exp) if self.residual == "linear" else None
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
                               error_msgs):
@@ -240,7 +287,8 @@ class SaeCgan(FaceModel):
               expression_names: Sequence[str], config: SaeCganConfig | None = None,
               au_columns: Sequence[str] = (), au_aliases: Mapping[str, Sequence[str]] | None = None) -> "SaeCgan":
         """A fresh model; the decoder's output layer starts at zero (an untrained model gives the
-        mean face). With ``z_id=gaussian`` the identity conditions are drawn from N(0, I) with a
+        mean face; with ``residual="linear"`` the encoders' output layers too, and the untrained
+        SAE is the linear model once :meth:`set_prior` has set it). With ``z_id=gaussian`` the identity conditions are drawn from N(0, I) with a
         generator seeded by ``config.seed``.
 
         Args:
@@ -274,6 +322,7 @@ class SaeCgan(FaceModel):
             "expression_names": [str(s) for s in expression_names],
             "au_columns": [str(s) for s in au_columns], "neutral_from": "neutral",
             "au_aliases": {str(k): [str(c) for c in v] for k, v in (au_aliases or {}).items()},
+            "residual": config.residual,
         })
         model.faces_buf.copy_(torch.from_numpy(np.array(faces)))
         model.mean_face.copy_(torch.from_numpy(mean_face))
@@ -284,7 +333,21 @@ class SaeCgan(FaceModel):
         with torch.no_grad():
             model.decoder.out.weight.zero_()
             model.decoder.out.bias.zero_()
+            if model.prior is not None:
+                zero_last_layer(model.id_encoder)
+                zero_last_layer(model.exp_encoder)
         return model
+
+    def set_prior(self, prior: LinearPrior) -> None:
+        """Copy a fitted :class:`LinearPrior` (mm, this model's vertex count and code sizes) into
+        the model (``residual="linear"``)."""
+        if self.prior is None:
+            raise ValueError("sae-cgan: set_prior needs residual='linear'")
+        if (prior.dim, prior.latent_id, prior.latent_exp) != (self.prior.dim, self.latent_id, self.latent_exp):
+            raise ValueError(f"sae-cgan: expected a prior of (dim, latent_id, latent_exp) = "
+                             f"{(self.prior.dim, self.latent_id, self.latent_exp)}, got "
+                             f"{(prior.dim, prior.latent_id, prior.latent_exp)}")
+        self.prior.load_state_dict(prior.state_dict())
 
     # -- checks ---------------------------------------------------------------------------------
     def _check_faces(self, verts: Any, who: str) -> Tensor:
@@ -302,14 +365,27 @@ class SaeCgan(FaceModel):
         """Normalised flattened offsets (B, 3V) of faces (B, V, 3) mm."""
         return ((verts - self.mean_face.to(verts.dtype)) / self.offset_scale.to(verts.dtype)).flatten(1)
 
+    def encode_offsets(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(mu_id (B, L_id), mu_exp (B, L_exp)) of normalised offsets x (B, 3V): E_i(x), E_e(x),
+        plus the linear model's codes with ``residual="linear"``."""
+        zi, ze = self.id_encoder(x), self.exp_encoder(x)
+        if self.prior is not None:
+            c_id, c_exp = self.prior.codes(self.mean_face.to(x.dtype).reshape(1, -1) + x * self.offset_scale)
+            zi, ze = zi + c_id, ze + c_exp
+        return zi, ze
+
     def encode(self, verts: Tensor) -> Codes:
         """Codes.identity = mu_id (B, L_id), Codes.expression = mu_exp (B, L_exp) of faces (B, V, 3) mm."""
-        x = self.offsets(self._check_faces(verts, "sae-cgan.encode"))
-        return Codes(identity=self.id_encoder(x), expression=self.exp_encoder(x))
+        zi, ze = self.encode_offsets(self.offsets(self._check_faces(verts, "sae-cgan.encode")))
+        return Codes(identity=zi, expression=ze)
 
     def decode_offsets(self, z_id: Tensor, z_exp: Tensor) -> Tensor:
         """The decoder's normalised offsets (B, 3V) of codes (B, L_id), (B, L_exp)."""
-        return self.decoder(torch.cat([z_id, z_exp], dim=1))
+        out = self.decoder(torch.cat([z_id, z_exp], dim=1))
+        if self.prior is not None:  # the linear face (mm) as normalised offsets
+            lin = self.prior(z_id, z_exp) - self.mean_face.to(out.dtype).reshape(1, -1)
+            out = out + lin / self.offset_scale.to(out.dtype)
+        return out
 
     def _to_mesh(self, offsets: Tensor) -> Tensor:
         return self.mean_face.to(offsets.dtype) + offsets.view(offsets.shape[0], -1, 3) * self.offset_scale

@@ -14,7 +14,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["discriminator_loss", "generator_loss", "sae_loss"]
+__all__ = ["NO_CLASS", "discriminator_loss", "generator_loss", "sae_loss"]
+
+#: The identity class of a sample of no training identity (a part-swapped composite): left out
+#: of the identity cross-entropy.
+NO_CLASS = -100
 
 
 def sae_loss(recon: Tensor, target: Tensor, id_logits: Tensor, id_class: Tensor, exp_out: Tensor,
@@ -24,7 +28,8 @@ def sae_loss(recon: Tensor, target: Tensor, id_logits: Tensor, id_class: Tensor,
 
     Args:
         recon, target: (B, D) normalised offsets; the L1 is the mean over samples and coordinates.
-        id_logits: (B, C_id); id_class: (B,) int64.
+        id_logits: (B, C_id); id_class: (B,) int64, :data:`NO_CLASS` for a sample of no training
+            identity (left out: the identity term is the mean over the others, 0 without any).
         exp_out: (B, C_exp) logits with ``exp_target`` (B,) int64 classes, or (B, K) AU
             predictions with ``exp_target`` (B, K) float (then mean squared error).
         weights: (recon, id, exp).
@@ -33,7 +38,13 @@ def sae_loss(recon: Tensor, target: Tensor, id_logits: Tensor, id_class: Tensor,
         (total, {"l1", "id_ce", "exp"}).
     """
     l1 = (recon - target).abs().mean()
-    id_ce = F.cross_entropy(id_logits, id_class)
+    known = id_class != NO_CLASS
+    if bool(known.all()):
+        id_ce = F.cross_entropy(id_logits, id_class)
+    elif bool(known.any()):
+        id_ce = F.cross_entropy(id_logits[known], id_class[known])
+    else:
+        id_ce = id_logits.sum() * 0.0
     exp = _exp_loss(exp_out, exp_target)
     total = weights[0] * l1 + weights[1] * id_ce + weights[2] * exp
     return total, {"l1": l1, "id_ce": id_ce, "exp": exp}

@@ -11,14 +11,18 @@ import torch
 from torch import Tensor
 
 from facefactor._batching import batches
-from facefactor.models.sae_cgan_losses import discriminator_loss, generator_loss, sae_loss
-from facefactor.train import Stage, run_stages
+from facefactor.models.residual import offset_rms
+from facefactor.models.sae_cgan_losses import NO_CLASS, discriminator_loss, generator_loss, sae_loss
+from facefactor.train import Stage, holdout, restore_best, run_stages
 from facefactor.train.trainer import StepContext
 
 if TYPE_CHECKING:
     from facefactor.models.sae_cgan import SaeCgan, SaeCganConfig
 
 __all__ = ["train_sae_cgan"]
+
+#: SAE-cGAN's random stream of the validation hold-out (facefactor.train.holdout).
+_HOLDOUT_STREAM = 0x5AE
 
 
 def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConfig, run_dir: Path) -> "SaeCgan":
@@ -31,6 +35,8 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
     if idx.size < 1:
         raise ValueError("sae-cgan: no training samples")
     samples = store.samples
+    groups = np.asarray(samples.identity)[idx] if config.val_by == "identity" else None
+    idx, val_idx = holdout(idx, config.val_fraction, config.seed, _HOLDOUT_STREAM, "sae-cgan", groups=groups)
     identity = np.asarray(samples.identity).astype(str)[idx]
     expression = np.asarray(samples.expression).astype(str)[idx]
     id_names, id_class = np.unique(identity, return_inverse=True)
@@ -46,11 +52,14 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
         raise ValueError(f"sae-cgan: condition=au but store {store.path} has no 'au' label "
                          f"(it has: {store.label_names})")
     mean_face = store.mean_face(idx)
-    sq = sum(float(((np.asarray(store.vertices[block], dtype=np.float64) - mean_face) ** 2).sum())
-             for block in batches(idx, 256))
-    rms = float(np.sqrt(sq / (idx.size * mean_face.size)))
+    rms = offset_rms(store.vertices, idx, mean_face)
     model = cls.build(mean_face, store.faces, rms if rms > 0 else 1.0, id_names.tolist(), exp_names.tolist(),
                       config, au_columns, au_aliases)
+    if config.residual == "linear":
+        from facefactor.models.residual import LinearPrior
+
+        model.set_prior(LinearPrior.fit(store.vertices, samples.identity, samples.is_neutral, idx, config.latent_id,
+                                        config.latent_exp, seed=config.seed))
     if au_columns:
         table = np.zeros((len(exp_names), len(au_columns)), dtype=np.float64)
         np.add.at(table, exp_class, au)
@@ -67,13 +76,26 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
 
     def sae_step(m: SaeCgan, batch: dict[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
         x = m.offsets(batch["vertices"])
-        zi, ze = m.id_encoder(x), m.exp_encoder(x)
+        zi, ze = m.encode_offsets(x)
         target = m.standardize_au(batch["au"]) if use_au else batch["exp_class"]
-        loss, logs = sae_loss(m.decode_offsets(zi, ze), x, m.id_head(zi), batch["id_class"], m.exp_head(ze),
+        id_class = batch["id_class"]
+        if "part_donor" in batch:  # a composite is a new identity, of no training class
+            id_class = torch.where(batch["part_donor"] >= 0, torch.full_like(id_class, NO_CLASS), id_class)
+        loss, logs = sae_loss(m.decode_offsets(zi, ze), x, m.id_head(zi), id_class, m.exp_head(ze),
                               target, weights)
         with torch.no_grad():
-            logs["id_acc"] = (m.id_head(zi).argmax(1) == batch["id_class"]).float().mean()
+            known = id_class != NO_CLASS
+            hits = (m.id_head(zi).argmax(1) == id_class) & known
+            logs["id_acc"] = hits.float().sum() / known.sum().clamp_min(1)
         return loss, logs
+
+    @torch.no_grad()
+    def sae_validate(m: SaeCgan, batch: dict[str, Any], info: Any) -> dict[str, Tensor]:
+        # held-out faces may be of identities (and expressions) without a class: reconstruction only
+        x = m.offsets(batch["vertices"])
+        recon = m.decode_offsets(*m.encode_offsets(x))
+        v2v = (recon - x).view(x.shape[0], -1, 3).norm(dim=-1).mean() * m.offset_scale
+        return {"l1": (recon - x).abs().mean(), "v2v_mm": v2v}
 
     def gan_data() -> _CodeDataset:
         # the codes of the training set, the neutral code and the GAN's standardisation
@@ -82,8 +104,25 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
         return _CodeDataset(z_std, torch.from_numpy(id_class.astype(np.int64)), exp_target,
                             torch.from_numpy(exp_class.astype(np.int64)))
 
+    has_val = val_idx.size > 0
+    sae_kwargs: dict[str, Any] = {}
+    if has_val:
+        # the untrained residual SAE is the linear model: a candidate of the early stopping
+        sae_kwargs.update(val_data=store.torch_dataset(val_idx), val_fn=sae_validate, best_metric="val/v2v_mm",
+                          validate_untrained=config.residual == "linear")
+    if config.part_swap > 0:
+        from facefactor.data.swap import PartSwapAugment
+
+        if store.regions is None:
+            raise ValueError(f"sae-cgan: part_swap={config.part_swap} needs part labels (regions.npy) in the store")
+        sae_kwargs["collate_fn"] = PartSwapAugment.from_store(store, idx, prob=config.part_swap,
+                                                              seed=config.seed).collate
+    # the SAE, restored to its best epoch on the held-out faces, before the cGAN learns its codes
+    sae = run_stages(model, config, run_dir, [
+        Stage("sae", data, (model.sae_parameters, config.optimizer), loss_fn=sae_step, trainer_kwargs=sae_kwargs)])
+    if "sae" in sae:
+        restore_best(model, run_dir / "sae", sae["sae"], has_val and config.keep_best)
     run_stages(model, config, run_dir, [
-        Stage("sae", data, (model.sae_parameters, config.optimizer), loss_fn=sae_step),
         Stage("gan", gan_data, {"dis": (model.discriminator_parameters, config.dis_optimizer),
                                 "gen": (model.generator_parameters, config.gen_optimizer)},
               step=_GanStep(config.gan_class_weight, config.au_weight),

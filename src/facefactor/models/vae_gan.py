@@ -32,6 +32,28 @@ global mean face. Coordinates are normalised inside the model, ``(x - center) / 
 training mean face fitting a sphere of diameter 1 (Gu §3.2.1), so the loss weights do not depend
 on the unit; the model's inputs and outputs are millimetres.
 
+``residual="linear"`` (not in the thesis; ``"none"``, the default, is its model) builds both
+branches on top of the closed-form linear identity + expression model fitted on the same training
+faces (:class:`facefactor.models.residual.LinearPrior`, in millimetres): with ``c_id(X)``,
+``c_exp(X)`` its standardised least-squares codes, ``M + B_id (sd_id z)`` its identity mesh and
+``B_exp (sd_exp z)`` its expression offset, and ``n(.)`` the model's normalisation::
+
+    mu_id = c_id(X) + PointNet_mu_id(X),          mu_exp = c_exp(X) + PointNet_mu_exp(X),
+    X_hat_id = n(M + B_id (sd_id z_id)) + s MLP_id(z_id),   dX_hat = B_exp (sd_exp z_exp) / scale + s MLP_exp(z_exp),
+
+where the encoder's output layer and the decoders' last layers start at zero, so the untrained
+model (posterior means) is the linear model. ``s`` (buffer ``residual_scale``) is the RMS offset
+of the training faces from their mean over ``scale``: the residual networks output in units of
+the data's spread (a few mm), not of the face's diameter (the normalised unit, ~50x more), so an
+optimizer step moves the face by as little as it does in CoMA's per-vertex normalised units (on
+the test store, tiny config: held-out error 0.652 -> 0.643 mm at the best of four epochs with
+it, 1.71 without). The log-variances start at :data:`RESIDUAL_LOGVAR_INIT` (a posterior sd of 5%
+of the training codes' spread, whose samples move the face by little beside its
+reconstruction), and the KL of eq. 3.6 then has the linear
+codes, standardised, under its N(0, I) prior. The losses, D_ID and the interface are unchanged.
+The linear codes need vertex correspondence, so such a model encodes registered faces only
+(:meth:`VaeGan.encode_points` raises).
+
 Codes: ``Codes.identity`` = mu_id (B, L_id), ``Codes.expression`` = mu_exp (B, L_exp), the
 posterior means (deterministic). ``identity_mesh`` is X_hat_id; ``expression_mesh`` places dX_hat
 on the training mean face. :meth:`VaeGan.encode_points` encodes raw point clouds of any size
@@ -51,6 +73,7 @@ from torch import Tensor, nn
 from facefactor._batching import batches
 from facefactor.models._checks import check_template
 from facefactor.models.base import Codes, FaceModel, register_model
+from facefactor.models.residual import RESIDUALS, LinearPrior
 from facefactor.models.vae_gan_losses import LOGVAR_RANGE, LossWeights
 from facefactor.nn import MLP
 from facefactor.nn.pointnet import ACTIVATIONS, NORMS, PointNet
@@ -64,10 +87,13 @@ __all__ = [
     "MLPDecoder",
     "point_cloud_errors",
     "EXP_TARGET_KEYS",
+    "RESIDUAL_LOGVAR_INIT",
 ]
 
 #: How samples are grouped for the mean-face expression targets without neutral ground truth.
 EXP_TARGET_KEYS = ("expression", "expression_intensity")
+#: ``residual="linear"``: the encoder's log-variances at the start (posterior sd e^-3 ~ 0.05).
+RESIDUAL_LOGVAR_INIT = -6.0
 
 
 def _gu_optimizer() -> OptimizerConfig:
@@ -108,7 +134,21 @@ class VaeGanConfig(TrainConfig):
         dis_pretrain_epochs: epochs of D_ID pretraining before the joint training (Gu: 50 CoMA,
             100 BU-3DFE and FaceScape); 0 for none.
         dis_pretrain_batch_size: its batch (Gu: 32).
-        val_fraction: share of the training samples held out for validation (by ``seed``).
+        residual: ``"none"`` (the thesis's networks) or ``"linear"`` (the linear identity +
+            expression model of the training faces plus the networks' residual; see the module
+            docstring). Needs a neutral face of every training identity.
+        val_fraction: share of the training samples held out for validation (by ``seed``); with
+            it the returned model is the best one on the held-out faces' E_avd (``keep_best``).
+        val_by: what ``val_fraction`` holds out: ``"sample"`` (random faces) or ``"identity"``
+            (whole identities, so that early stopping measures generalisation to new faces).
+        part_swap: probability that a face of the joint training is replaced, batch by batch, by
+            a composite with the nose, eyes and mouth of another training identity's face of the
+            same expression, Laplacian-blended (:class:`facefactor.data.PartSwapAugment`, Gu 2024
+            §4.1.4). A composite is a new identity: its D_ID partner is the composite of the same
+            donor identity onto the partner face (of the partner's expression; the composite itself
+            when the donor has no such face), and with ``neutral_gt`` its expression target is the
+            composite minus the composite of the two identities' neutrals. D_ID's pretraining sees
+            real scans only. 0 (default) for none; needs part labels.
         optimizer: the generator's optimizer and schedule.
         dis_optimizer: D_ID's optimizer and schedule (pretraining and joint training).
     """
@@ -138,7 +178,10 @@ class VaeGanConfig(TrainConfig):
     lap_only_without_neutral_gt: bool = True
     dis_pretrain_epochs: int = 100
     dis_pretrain_batch_size: int = 32
+    residual: str = "none"
     val_fraction: float = 0.0
+    val_by: str = "sample"
+    part_swap: float = 0.0
     optimizer: OptimizerConfig = field(default_factory=_gu_optimizer)
     dis_optimizer: OptimizerConfig = field(default_factory=_gu_optimizer)
 
@@ -176,6 +219,12 @@ class VaeGanConfig(TrainConfig):
             raise ValueError(f"config dis_pretrain_epochs: expected >= 0, got {self.dis_pretrain_epochs}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"config val_fraction: expected a value in [0, 1), got {self.val_fraction}")
+        if self.residual not in RESIDUALS:
+            raise ValueError(f"config residual: expected one of {list(RESIDUALS)}, got {self.residual!r}")
+        if self.val_by not in ("sample", "identity"):
+            raise ValueError(f"config val_by: expected 'sample' or 'identity', got {self.val_by!r}")
+        if not 0.0 <= self.part_swap <= 1.0:
+            raise ValueError(f"config part_swap: expected a probability in [0, 1], got {self.part_swap}")
         self.optimizer.validate()
         self.dis_optimizer.validate()
 
@@ -247,7 +296,10 @@ class VaeGan(FaceModel):
     Config keys (``model.json``): num_vertices, num_faces, latent_id, latent_exp,
     encoder_point_channels, encoder_head_channels, decoder_hidden, dis_point_channels,
     dis_head_channels, norm, activation, id_dis (whether the discriminator is part of the model),
-    neutral_gt (how it was trained; informative).
+    neutral_gt (how it was trained; informative), residual ("none" when absent: models saved
+    before the switch). With ``residual="linear"`` also the buffers of ``prior``
+    (:class:`LinearPrior`: mean, basis_id, basis_exp, pinv, sd_id, sd_exp; mm) and
+    ``residual_scale`` ().
     """
 
     capabilities = frozenset({"reconstruct", "disentangle", "sample"})
@@ -270,6 +322,12 @@ class VaeGan(FaceModel):
         self.exp_decoder = MLPDecoder(self.latent_exp, v, cfg["decoder_hidden"], act)
         self.discriminator = (PointNet(6, cfg["dis_point_channels"], cfg["dis_head_channels"], out_channels=1,
                                        norm=norm, activation=act) if cfg.get("id_dis", True) else None)
+        self.residual = str(cfg.get("residual", "none"))
+        if self.residual not in RESIDUALS:
+            raise ValueError(f"vae-gan config: residual expected one of {list(RESIDUALS)}, got {self.residual!r}")
+        self.prior = LinearPrior(3 * v, self.latent_id, self.latent_exp) if self.residual == "linear" else None
+        if self.prior is not None:
+            self.register_buffer("residual_scale", torch.ones(()))
 
     # -- construction ---------------------------------------------------------------------------
     @classmethod
@@ -280,7 +338,10 @@ class VaeGan(FaceModel):
         normalised mean face, so an untrained model predicts the mean face as everybody's
         identity and no expression (with torch's default output initialisation the untrained
         decoders would start tens of millimetres off); the rest is torch's default
-        initialisation (seed it for reproducibility).
+        initialisation (seed it for reproducibility). With ``residual="linear"`` the identity
+        decoder's bias is zero too (the prior gives the mean), the encoder's output layer is zero
+        but for the log-variances' bias (:data:`RESIDUAL_LOGVAR_INIT`), and the prior's buffers
+        are to be set (:meth:`set_prior`) before the model is used.
 
         Args:
             mean_face: (V, 3) float, mm.
@@ -300,6 +361,7 @@ class VaeGan(FaceModel):
             "dis_head_channels": [int(c) for c in config.dis_head_channels],
             "norm": config.norm, "activation": config.activation,
             "id_dis": bool(config.id_dis), "neutral_gt": bool(config.neutral_gt),
+            "residual": config.residual,
         }
         model = cls(model_config)
         center = mean_face.mean(axis=0)
@@ -313,24 +375,57 @@ class VaeGan(FaceModel):
             for dec in (model.id_decoder, model.exp_decoder):
                 dec.out.weight.zero_()
                 dec.out.bias.zero_()
-            model.id_decoder.out.bias.copy_(model.normalize(model.mean_face[None])[0].reshape(-1))
+            if model.prior is None:
+                model.id_decoder.out.bias.copy_(model.normalize(model.mean_face[None])[0].reshape(-1))
+            else:  # the untrained model is the linear one (posterior means)
+                out = model.encoder.out
+                out.weight.zero_()
+                out.bias.zero_()
+                li, le = model.latent_id, model.latent_exp
+                out.bias[li:2 * li].fill_(RESIDUAL_LOGVAR_INIT)
+                out.bias[2 * li + le:].fill_(RESIDUAL_LOGVAR_INIT)
         return model
+
+    def set_prior(self, prior: LinearPrior, residual_mm: float) -> None:
+        """Copy a fitted :class:`LinearPrior` (mm, this model's vertex count and code sizes) into
+        the model (``residual="linear"``), with ``residual_mm`` > 0 the millimetres of one unit of
+        the decoders' residual networks (the RMS offset of the training faces from their mean)."""
+        if not residual_mm > 0:
+            raise ValueError(f"vae-gan: expected residual_mm > 0, got {residual_mm}")
+        if self.prior is None:
+            raise ValueError("vae-gan: set_prior needs residual='linear'")
+        if (prior.dim, prior.latent_id, prior.latent_exp) != (self.prior.dim, self.latent_id, self.latent_exp):
+            raise ValueError(f"vae-gan: expected a prior of (dim, latent_id, latent_exp) = "
+                             f"{(self.prior.dim, self.latent_id, self.latent_exp)}, got "
+                             f"{(prior.dim, prior.latent_id, prior.latent_exp)}")
+        self.prior.load_state_dict(prior.state_dict())
+        self.residual_scale.fill_(float(residual_mm) / float(self.scale))
 
     # -- normalised maths -------------------------------------------------------------------------
     def encode_normalized(self, points: Tensor) -> Posterior:
-        """Posteriors of normalised point sets (B, P, 3), P any (V for registered faces)."""
+        """Posteriors of normalised point sets (B, P, 3), P any (V for registered faces; with
+        ``residual="linear"`` registered faces only: the linear codes are added to the means)."""
         out = self.encoder(points)
         li, le = self.latent_id, self.latent_exp
         mu_id, logvar_id, mu_exp, logvar_exp = torch.split(out, [li, li, le, le], dim=1)
+        if self.prior is not None:  # the prior's codes of the faces in mm
+            c_id, c_exp = self.prior.codes(self.denormalize(points))
+            mu_id, mu_exp = mu_id + c_id, mu_exp + c_exp
         return Posterior(mu_id, logvar_id, mu_exp, logvar_exp)
 
     def decode_identity_normalized(self, z_id: Tensor) -> Tensor:
         """X_hat_id (B, V, 3), normalised, of z_id (B, L_id)."""
-        return self.id_decoder(z_id)
+        out = self.id_decoder(z_id)
+        if self.prior is not None:  # the linear identity mesh (mm), normalised
+            out = self.normalize(self.prior.identity(z_id).view(out.shape)) + self.residual_scale * out
+        return out
 
     def decode_deformation_normalized(self, z_exp: Tensor) -> Tensor:
         """dX_hat (B, V, 3), in normalised units, of z_exp (B, L_exp)."""
-        return self.exp_decoder(z_exp)
+        out = self.exp_decoder(z_exp)
+        if self.prior is not None:  # an offset: scaled only
+            out = self.prior.expression(z_exp).view(out.shape) / self.scale.to(z_exp.dtype) + self.residual_scale * out
+        return out
 
     def generate(self, x: Tensor, sample: bool | None = None) -> GeneratorOutput:
         """Encode normalised faces x (B, V, 3) and decode both branches.
@@ -390,6 +485,9 @@ class VaeGan(FaceModel):
                              f"got {tuple(points.shape)}")
         if not points.is_floating_point():
             raise TypeError(f"vae-gan.encode_points: expected floating-point points, got {points.dtype}")
+        if self.prior is not None:
+            raise ValueError("vae-gan.encode_points: a residual='linear' model adds the linear model's codes, "
+                             "which need registered vertices in the template's order: use encode")
         post = self.encode_normalized(self.normalize(points))
         return Codes(identity=post.mu_id, expression=post.mu_exp)
 

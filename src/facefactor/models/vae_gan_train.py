@@ -22,7 +22,7 @@ from facefactor.train.trainer import StepContext
 if TYPE_CHECKING:
     from facefactor.models.vae_gan import GeneratorOutput, VaeGan, VaeGanConfig
 
-__all__ = ["DiscriminatorPretrainStep", "PairDataset", "VaeGanStep", "train_vae_gan"]
+__all__ = ["DiscriminatorPretrainStep", "PairDataset", "PairSwapCollate", "VaeGanStep", "train_vae_gan"]
 
 #: VAE-GAN's random stream of the validation hold-out (facefactor.train.holdout).
 _HOLDOUT_STREAM = 0x6A9
@@ -38,17 +38,28 @@ def train_vae_gan(cls: Any, store: Any, train_indices: Any, config: VaeGanConfig
     idx = as_index_array(train_indices, len(store), "train_indices")
     if idx.size < 1:
         raise ValueError("vae-gan: no training samples")
-    fit_idx, val_idx = holdout(idx, config.val_fraction, config.seed, _HOLDOUT_STREAM, "vae-gan")
-    n_val = val_idx.size
-
     samples = store.samples
     identity = np.asarray(samples.identity)
+    groups = identity[idx] if config.val_by == "identity" else None
+    fit_idx, val_idx = holdout(idx, config.val_fraction, config.seed, _HOLDOUT_STREAM, "vae-gan", groups=groups)
+    n_val = val_idx.size
     if config.id_dis and np.unique(identity[fit_idx]).size < 2:
         raise ValueError("vae-gan: the identity discriminator (id_dis=true) needs at least two training "
                          f"identities, got {np.unique(identity[fit_idx]).size}")
     mean_face = store.mean_face(fit_idx)
     model = cls.build(mean_face, store.faces, config)
+    if config.residual == "linear":
+        from facefactor.models.residual import LinearPrior, offset_rms
+
+        model.set_prior(LinearPrior.fit(store.vertices, identity, samples.is_neutral, fit_idx, config.latent_id,
+                                        config.latent_exp, seed=config.seed),
+                        offset_rms(store.vertices, fit_idx, mean_face) or 1.0)
     targets = _expression_targets(store, fit_idx, config)
+    joint_kwargs: dict[str, Any] = {}
+    if config.part_swap > 0:
+        if store.regions is None:
+            raise ValueError(f"vae-gan: part_swap={config.part_swap} needs part labels (regions.npy) in the store")
+        joint_kwargs["collate_fn"] = PairSwapCollate(store, fit_idx, targets, config.part_swap, config.seed)
     val_targets = _expression_targets(store, val_idx, config, like=(fit_idx, targets)) if n_val else None
 
     def dataset(indices: np.ndarray, tg: dict[str, Any], same: bool, other: bool) -> PairDataset:
@@ -70,7 +81,10 @@ def train_vae_gan(cls: Any, store: Any, train_indices: Any, config: VaeGanConfig
     stages.append(Stage("", dataset(fit_idx, targets, config.id_dis, False), optimizers, step=step,
                         trainer_kwargs={"val_data": dataset(val_idx, val_targets, False, False) if n_val else None,
                                         "val_fn": step.validate if n_val else None,
-                                        "best_metric": "val/v2v_mm" if n_val else "train/gen/v2v_mm"}))
+                                        "best_metric": "val/v2v_mm" if n_val else "train/gen/v2v_mm",
+                                        # the untrained residual model is the linear one: a candidate
+                                        "validate_untrained": config.residual == "linear",
+                                        **joint_kwargs}))
     result = run_stages(model, config, run_dir, stages)[""]
     restore_best(model, run_dir, result, bool(n_val) and config.keep_best)
     return model.cpu().eval()
@@ -127,7 +141,8 @@ class PairDataset(torch.utils.data.Dataset):
     Item ``k`` (store row ``i = indices[k]``) is a dict of float32 tensors in mm:
     ``"vertices"`` (V, 3), ``"exp_target"`` (V, 3) (``X - X_neutral`` or the mean-face
     expression), and, when asked, ``"same"`` (V, 3) a uniformly drawn sample of the same identity
-    among ``indices`` (possibly ``i`` itself: Gu allows j1 = j2) and ``"other"`` (V, 3) one of
+    among ``indices`` (possibly ``i`` itself: Gu allows j1 = j2; its store row ``"same_index"``)
+    and ``"other"`` (V, 3) one of
     another identity; plus ``"index"`` and ``"identity"`` (int). Partners are drawn with torch's
     global generator (seeded and checkpointed by the Trainer; per worker by its init function).
 
@@ -185,11 +200,88 @@ class PairDataset(torch.utils.data.Dataset):
         if self.same:
             pos = self.order[self.starts[g] + int(torch.randint(int(self.counts[g]), ()))]
             item["same"] = torch.from_numpy(self._row(int(self.indices[pos])))
+            item["same_index"] = int(self.indices[pos])
         if self.other:
             r = int(torch.randint(len(self.indices) - int(self.counts[g]), ()))
             r = r + int(self.counts[g]) if r >= self.starts[g] else r
             item["other"] = torch.from_numpy(self._row(int(self.indices[self.order[r]])))
         return item
+
+
+class PairSwapCollate:
+    """``part_swap`` for the VAE-GAN's pairs: a DataLoader collate function of :class:`PairDataset`
+    items that replaces faces by part-swapped composites (:class:`facefactor.data.PartSwapAugment`,
+    Gu 2024 §4.1.4: the nose, eyes and mouth of a training face of another identity and the same
+    expression, Laplacian-blended) and gives each composite the labels of the new identity it is.
+
+    For a composite C of donor identity d's parts on face X of identity i:
+
+    - ``same`` (D_ID's real partner, a scan of the same identity) becomes d's face of the
+      partner's expression put on the partner the same way: a second scan of the composite
+      identity. When d has no face of that expression the partner is C itself (Gu allows j1 = j2).
+    - ``exp_target`` with neutral ground truth becomes ``C - N_C``, ``N_C`` the composite of d's
+      neutral onto i's neutral (the composite identity's neutral); the mean-face targets
+      (``neutral_gt=false``) depend on the expression label only, which the donor shares.
+    - ``identity`` (the dataset's identity index, informative) becomes -1; ``part_donor`` holds
+      the donor's pool row (-1 for faces kept).
+
+    Args:
+        store: the training store (with part labels).
+        fit_idx: (n,) the training faces: the donors' pool.
+        targets: :func:`_expression_targets` of ``fit_idx``.
+        prob, seed: as :class:`PartSwapAugment`.
+    """
+
+    def __init__(self, store: Any, fit_idx: np.ndarray, targets: dict[str, Any], prob: float, seed: int):
+        from facefactor.data.swap import PartSwapAugment
+
+        self.augment = PartSwapAugment.from_store(store, fit_idx, prob=prob, seed=seed)
+        self.pool_rows = np.sort(np.asarray(fit_idx, dtype=np.int64))  # from_store's pool order
+        self.identity_ids = np.asarray(store.identity_ids)
+        self.expression_ids = np.asarray(store.expression_ids)
+        self.neutral = targets.get("neutral")
+        self.path = Path(store.path)
+        self._vertices: np.ndarray | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_vertices"] = None
+        return state
+
+    def _row(self, i: int) -> np.ndarray:
+        if self._vertices is None:
+            self._vertices = np.load(self.path / "vertices.npy", mmap_mode="r")
+        return np.array(self._vertices[i], dtype=np.float64)
+
+    def _donor_face(self, donor: int, expression: int) -> np.ndarray | None:
+        """The pool face of the donor's identity with ``expression``, or None."""
+        pool = self.augment
+        rows = np.flatnonzero((pool.pool_identities == pool.pool_identities[donor])
+                              & (pool.pool_expressions == expression))
+        return pool.pool[rows[0]] if rows.size else None
+
+    def __call__(self, items: list[dict[str, Any]]) -> dict[str, Any]:
+        from torch.utils.data import default_collate
+
+        batch = default_collate(list(items))
+        index = batch["index"].numpy()
+        x, donors = self.augment.apply(batch["vertices"], indices=index, expressions=self.expression_ids[index],
+                                       identities=self.identity_ids[index])
+        batch["vertices"] = x
+        for r in np.flatnonzero(donors >= 0):
+            d = int(donors[r])
+            if "same" in batch:
+                j = int(batch["same_index"][r])
+                face = self._donor_face(d, int(self.expression_ids[j]))
+                batch["same"][r] = (x[r] if face is None else
+                                    torch.as_tensor(self.augment.composite(self._row(j), face), dtype=x.dtype))
+            if self.neutral is not None:
+                n_d = self._row(int(self.neutral[self.pool_rows[d]]))
+                n_c = self.augment.composite(self._row(int(self.neutral[index[r]])), n_d)
+                batch["exp_target"][r] = x[r] - torch.as_tensor(n_c, dtype=x.dtype)
+        batch["identity"][donors >= 0] = -1
+        batch["part_donor"] = torch.from_numpy(donors)
+        return batch
 
 
 @contextlib.contextmanager

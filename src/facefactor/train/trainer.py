@@ -410,6 +410,10 @@ class Trainer:
             with validation data, else ``"train/loss"``.
         collate_fn: DataLoader collate function (default torch's ``default_collate``).
         on_epoch_end: optional ``fn(trainer, row)`` after each epoch's log row (every process).
+        validate_untrained: with validation data, also validate the model before the first
+            epoch (of a run from scratch) and count it as epoch 0 for ``checkpoints/best``, so
+            that early stopping can keep the untrained model (a ``residual="linear"`` model
+            starts as the linear model, which training may only make worse on new faces).
 
     Raises:
         ValueError: for inconsistent arguments (both or neither of loss_fn and step, an empty
@@ -423,7 +427,7 @@ class Trainer:
                  val_fn: Callable[[nn.Module, Batch, StepInfo], Mapping[str, Any]] | None = None,
                  best_metric: str | None = None, collate_fn: Callable | None = None,
                  on_epoch_end: Callable[["Trainer", dict[str, Any]], None] | None = None,
-                 label: str = ""):
+                 label: str = "", validate_untrained: bool = False):
         if (loss_fn is None) == (step is None):
             raise ValueError("give the Trainer exactly one of loss_fn and step")
         config.validate()
@@ -457,6 +461,7 @@ class Trainer:
         self.best_metric = best_metric or ("val/loss" if val_data is not None else "train/loss")
         self.collate_fn = collate_fn
         self.on_epoch_end = on_epoch_end
+        self.validate_untrained = bool(validate_untrained)
         if len(train_data) == 0:
             raise ValueError("the training dataset is empty")
         self.dist = dist_utils.info()
@@ -577,6 +582,12 @@ class Trainer:
             seed_everything(cfg.seed + 1_000_003 * self.dist.rank)
         self.model.to(self.device)
         dist_utils.broadcast_module(self.model)
+        if resumed_from is None and self.validate_untrained and self.val_data is not None and cfg.val_every:
+            value = {f"val/{k}": v for k, v in self.validate().items()}.get(self.best_metric)
+            if value is not None and math.isfinite(value):
+                self.best_value, self.best_epoch = float(value), 0
+                if self.dist.is_main and cfg.keep_best:
+                    save_checkpoint(self.checkpoint_dir / "best", self.model, self._state())
 
         epochs_log = CsvLog(self.run_dir / "log.csv", leading=("epoch", "step")) if main else None
         steps_log = CsvLog(self.run_dir / "steps.csv", leading=("epoch", "step")) if main and cfg.log_every else None
