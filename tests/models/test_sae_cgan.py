@@ -18,7 +18,7 @@ from facefactor.data import Store
 from facefactor.models import load_model
 from facefactor.models.base import Codes
 from facefactor.models.sae_cgan import SaeCgan, SaeCganConfig
-from facefactor.models.sae_cgan_losses import discriminator_loss, generator_loss, sae_loss
+from facefactor.models.sae_cgan_losses import NO_CLASS, discriminator_loss, generator_loss, sae_loss
 
 TINY = Path(__file__).resolve().parents[2] / "configs" / "sae-cgan-tiny.yaml"
 
@@ -76,6 +76,13 @@ def test_sae_loss_matches_a_naive_sum():
     ref = 2.0 * l1 + 0.5 * ce(id_logits.tolist(), id_class.tolist()) + 3.0 * ce(exp_logits.tolist(), exp_class.tolist())
     assert float(total) == pytest.approx(ref, rel=1e-5)
     assert float(logs["l1"]) == pytest.approx(l1, rel=1e-5)
+    # samples of no class (part-swapped composites) are left out of the identity term only
+    unknown = torch.tensor([0, NO_CLASS, 1, NO_CLASS])
+    _, logs = sae_loss(recon, target, id_logits, unknown, exp_logits, exp_class)
+    assert float(logs["id_ce"]) == pytest.approx(ce([id_logits.tolist()[0], id_logits.tolist()[2]], [0, 1]), rel=1e-5)
+    assert float(logs["l1"]) == pytest.approx(l1, rel=1e-5)
+    _, logs = sae_loss(recon, target, id_logits, torch.full((4,), NO_CLASS), exp_logits, exp_class)
+    assert float(logs["id_ce"]) == 0.0 and math.isfinite(float(logs["exp"]))
     # AU vectors: mean squared error
     au_pred, au = torch.randn(4, 2, generator=g), torch.rand(4, 2, generator=g)
     _, logs = sae_loss(recon, target, id_logits, id_class, au_pred, au)
@@ -384,3 +391,89 @@ def test_samples_stay_in_the_data_bounding_box(run_class, store_path) -> None:
     factors = (None, "identity", "expression") if model.supports("disentangle") else (None,)
     for factor in factors:
         assert not samples_outside_box(sample_faces(model, 32, factor=factor, seed=0), lo, hi).any(), factor
+
+
+# -- residual=linear, val_by, part_swap ---------------------------------------------------------------
+def _avd(model, store: Store, rows) -> float:
+    x = torch.as_tensor(np.asarray(store.vertices[rows]), dtype=torch.float32)
+    with torch.no_grad():
+        return float((model.decode(model.encode(x)).double() - x.double()).norm(dim=-1).mean())
+
+
+def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the_best(store_path, run_class,
+                                                                                      tmp_path):
+    import json
+    import shutil
+
+    from facefactor.config import resolve_config
+    from facefactor.models.linear import LinearConfig, LinearModel
+    from facefactor.models.residual import LinearPrior, offset_rms
+    from facefactor.models.sae_cgan_train import _HOLDOUT_STREAM
+    from facefactor.train import holdout
+
+    store = Store.open(store_path)
+    train, test = np.sort(store.split("default").train), np.asarray(store.split("default").test)
+    identity = np.asarray(store.samples.identity)
+    cfg = resolve_config(SaeCganConfig, TINY, ["residual=linear", "val_fraction=0.2", "val_by=identity",
+                                                "epochs=4", "gan_epochs=2"])
+    fit, val = holdout(train, 0.2, cfg.seed, _HOLDOUT_STREAM, "sae-cgan", groups=identity[train])
+    assert set(identity[val]).isdisjoint(identity[fit]) and len(np.unique(identity[val])) == 1
+    n_fit = len(np.unique(identity[fit]))
+    # the untrained SAE reconstructs as the linear model of the same faces (identity rank n_fit - 1)
+    lin = LinearModel.fit(store.vertices, store.faces, identity, store.samples.is_neutral,
+                          LinearConfig(latent_id=min(cfg.latent_id, n_fit - 1), latent_exp=cfg.latent_exp), fit,
+                          truncate_exp=True)
+    mean = store.mean_face(fit)
+    fresh = SaeCgan.build(mean, store.faces, offset_rms(store.vertices, fit, mean),
+                          sorted(set(identity[fit].astype(str))), sorted(set(np.asarray(store.samples.expression)
+                                                                                .astype(str)[fit])), cfg)
+    fresh.set_prior(LinearPrior.fit(store.vertices, identity, store.samples.is_neutral, fit, cfg.latent_id,
+                                    cfg.latent_exp))
+    for rows in (fit, val, test):
+        x = torch.as_tensor(np.asarray(store.vertices[rows]), dtype=torch.float32)
+        with torch.no_grad():
+            # measured: at most 1.5e-5 mm apart, float32 rounding of one least-squares projection
+            # computed in two orders (two ulps of a 94 mm coordinate); 1e-4 mm is seven times that,
+            # far below what a wrong offset_scale or mean would make
+            torch.testing.assert_close(fresh.decode(fresh.encode(x)), lin.decode(lin.encode(x)).float(),
+                                       rtol=0, atol=1e-4)
+    untrained = _avd(fresh, store, val)
+    model = SaeCgan.train_model(store, train, cfg, tmp_path / "run")
+    rows = _log(tmp_path / "run" / "sae" / "log.csv")
+    # early stopping on the held-out identity, the untrained SAE (epoch 0) a candidate: the SAE the
+    # cGAN learnt from is the best of them, never worse than the linear model there
+    candidates = [untrained] + [float(r["val/v2v_mm"]) for r in rows]
+    final = _avd(model, store, val)
+    assert final <= untrained + 1e-6 and final == pytest.approx(min(candidates), rel=1e-4)
+    assert model.identity_names == sorted(set(identity[fit].astype(str)))  # held-out identities: no class
+    # saved, reloaded (the prior is in the checkpoint) identical; a model.json of before the switch loads
+    model.save(tmp_path / "saved")
+    again = load_model(tmp_path / "saved")
+    x = torch.as_tensor(np.asarray(store.vertices[test]), dtype=torch.float32)
+    with torch.no_grad():
+        assert torch.equal(again.decode(again.encode(x)), model.decode(model.encode(x)))
+    plain = load_model(run_class)
+    old = tmp_path / "old"
+    shutil.copytree(run_class, old, ignore=shutil.ignore_patterns("sae", "gan"))
+    doc = json.loads((old / "model.json").read_text())
+    del doc["config"]["residual"]
+    (old / "model.json").write_text(json.dumps(doc))
+    legacy = load_model(old)
+    assert legacy.residual == "none" and legacy.prior is None
+    with torch.no_grad():
+        assert torch.equal(legacy.decode(legacy.encode(x)), plain.decode(plain.encode(x)))
+    with pytest.raises(ValueError, match="config residual: expected one of"):
+        resolve_config(SaeCganConfig, TINY, ["residual=pca"])
+
+
+def test_part_swap_composites_are_left_out_of_the_identity_term(store_path, tmp_path):
+    from facefactor.workflow import train_run
+
+    # every face a composite (another identity's nose, eyes and mouth): a new identity, no class
+    run = train_run("sae-cgan", store_path, tmp_path / "swap", config_yaml=TINY,
+                    overrides=["epochs=2", "gan_epochs=1", "part_swap=1.0"])
+    rows = _log(run / "sae" / "log.csv")
+    assert all(float(r["train/id_ce"]) == 0.0 and float(r["train/id_acc"]) == 0.0 for r in rows)
+    assert all(math.isfinite(float(r["train/l1"])) and float(r["train/exp"]) > 0 for r in rows)
+    with pytest.raises(ValueError, match="config part_swap: expected a probability"):
+        SaeCganConfig(part_swap=2.0).validate()

@@ -346,3 +346,130 @@ def test_samples_stay_in_the_data_bounding_box(trained, store_path) -> None:
     lo, hi = Store.open(store_path).bounding_box()
     for factor in (None, "identity", "expression"):
         assert not samples_outside_box(sample_faces(model, 32, factor=factor, seed=0), lo, hi).any(), factor
+
+
+# -- residual=linear, val_by, part_swap ---------------------------------------------------------------
+def _avd(model, store: Store, rows) -> float:
+    x = torch.as_tensor(np.asarray(store.vertices[rows]), dtype=torch.float32)
+    with torch.no_grad():
+        return float((model.decode(model.encode(x)).double() - x.double()).norm(dim=-1).mean())
+
+
+def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the_best(store_path, tmp_path) -> None:
+    from facefactor.models.linear import LinearConfig, LinearModel
+    from facefactor.models.residual import LinearPrior, offset_rms
+    from facefactor.models.vae_gan_train import _HOLDOUT_STREAM
+    from facefactor.train import holdout
+
+    store = Store.open(store_path)
+    train, test = np.asarray(store.split("default").train), np.asarray(store.split("default").test)
+    identity = np.asarray(store.samples.identity)
+    cfg = resolve_config(VaeGanConfig, TINY, ["residual=linear", "val_fraction=0.2", "val_by=identity"])
+    # val_by=identity: the training's hold-out is one whole identity of the five
+    fit, val = holdout(train, 0.2, cfg.seed, _HOLDOUT_STREAM, "vae-gan", groups=identity[train])
+    assert set(identity[val]).isdisjoint(identity[fit]) and len(val) == 5
+    # the untrained model (posterior means) reconstructs as the linear model of the same faces: 4
+    # training neutrals give an identity rank of 3, the expressions a rank of 3 (of latent 4)
+    lin = LinearModel.fit(store.vertices, store.faces, identity, store.samples.is_neutral,
+                          LinearConfig(latent_id=3, latent_exp=4), fit, truncate_exp=True)
+    fresh = VaeGan.build(store.mean_face(fit), store.faces, cfg)
+    fresh.set_prior(LinearPrior.fit(store.vertices, identity, store.samples.is_neutral, fit, 4, 4),
+                    offset_rms(store.vertices, fit, store.mean_face(fit)))
+    fresh.eval()
+    for rows in (fit, val, test):
+        x = torch.as_tensor(np.asarray(store.vertices[rows]), dtype=torch.float32)
+        with torch.no_grad():
+            # measured: at most 9e-6 mm apart, float32 rounding (coordinates up to 60 mm: an ulp is
+            # 4e-6 mm) of one least-squares projection computed in two orders; 1e-4 mm is ten times
+            # that and a thousandth of the smallest error a wrong unit or normalisation would make
+            torch.testing.assert_close(fresh.decode(fresh.encode(x)), lin.decode(lin.encode(x)).float(),
+                                       rtol=0, atol=1e-4)
+    untrained = _avd(fresh, store, val)
+    assert untrained > 0.1  # the held-out identity lies partly outside the span of four neutrals
+    # training with early stopping on the held-out identity: the best epoch, the untrained one
+    # (epoch 0) a candidate, so never worse than the linear model there
+    model = VaeGan.train_model(store, train, cfg, tmp_path / "run")
+    rows = _log(tmp_path / "run" / "log.csv")
+    candidates = [untrained] + [r["val/v2v_mm"] for r in rows]
+    final = _avd(model, store, val)
+    assert final <= untrained + 1e-6 and final == pytest.approx(min(candidates), rel=1e-4)
+    # saved and reloaded (the prior is in the checkpoint), identical; raw clouds cannot have linear codes
+    model.save(tmp_path / "saved")
+    again = load_model(tmp_path / "saved")
+    assert again.config["residual"] == "linear" and again.prior is not None
+    x = torch.as_tensor(np.asarray(store.vertices[test]), dtype=torch.float32)
+    with torch.no_grad():
+        assert torch.equal(again.decode(again.encode(x)), model.decode(model.encode(x)))
+    with pytest.raises(ValueError, match="registered vertices"):
+        again.encode_points(x)
+    with pytest.raises(ValueError, match="config residual: expected one of"):
+        resolve_config(VaeGanConfig, TINY, ["residual=pca"])
+    with pytest.raises(ValueError, match="config val_by"):
+        resolve_config(VaeGanConfig, TINY, ["val_by=expression"])
+
+
+def test_models_saved_before_the_residual_switch_load(trained, store_path, tmp_path) -> None:
+    import json
+    import shutil
+
+    run, model = trained
+    old = tmp_path / "old"
+    shutil.copytree(run, old, ignore=shutil.ignore_patterns("pretrain_dis", "checkpoints"))
+    doc = json.loads((old / "model.json").read_text())
+    del doc["config"]["residual"]
+    (old / "model.json").write_text(json.dumps(doc))
+    legacy = load_model(old)
+    assert legacy.residual == "none" and legacy.prior is None
+    x = torch.from_numpy(np.array(Store.open(store_path).vertices[:4]))
+    with torch.no_grad():
+        assert torch.equal(legacy.decode(legacy.encode(x)), model.decode(model.encode(x)))
+
+
+@pytest.fixture(scope="module")
+def parts_store(tmp_path_factory, one_torch_thread) -> Path:
+    """A procedural store with part labels (4 identities, every expression, neutrals)."""
+    from facefactor.data.synth import SynthConfig, synthesize
+
+    path = tmp_path_factory.mktemp("vaegan-parts") / "store"
+    synthesize(SynthConfig(preset="bu", source="procedural", ids=4, resolution=24), path, progress=lambda m: None)
+    return path
+
+
+def test_part_swap_composites_get_the_labels_of_a_new_identity(parts_store, store_path, tmp_path) -> None:
+    from facefactor.data.swap import PartSwapAugment
+    from facefactor.models.vae_gan_train import PairSwapCollate
+    from facefactor.workflow import train_run
+
+    store = Store.open(parts_store)
+    train = np.asarray(store.split("default").train)
+    identity, verts = np.asarray(store.samples.identity), np.asarray(store.vertices, dtype=np.float64)
+    exp_ids, id_ids = np.asarray(store.expression_ids), np.asarray(store.identity_ids)
+    targets = _expression_targets(store, train, VaeGanConfig(neutral_gt=True))
+    ds = PairDataset(store.path, train, identity, targets, same=True, other=False)
+    torch.manual_seed(0)
+    picks = np.random.default_rng(0).choice(len(ds), size=6, replace=False)
+    batch = PairSwapCollate(store, train, targets, prob=1.0, seed=4)([ds[int(k)] for k in picks])
+    ref = PartSwapAugment.from_store(store, train, prob=1.0, seed=4)  # the same draws
+    index, same = batch["index"].numpy(), batch["same_index"].numpy()
+    donors = ref.draw(6, indices=index, expressions=exp_ids[index], identities=id_ids[index])
+    np.testing.assert_array_equal(batch["part_donor"].numpy(), donors)
+    assert (donors >= 0).all() and (batch["identity"] == -1).all()
+    for r, (i, j, d) in enumerate(zip(index, same, donors)):
+        d_id = ref.pool_identities[d]
+        assert d_id != id_ids[i] and ref.pool_expressions[d] == exp_ids[i]  # another person, same expression
+        composite = ref.composite(verts[i], ref.pool[d])
+        np.testing.assert_allclose(batch["vertices"][r].numpy(), composite, atol=1e-4)
+        # D_ID's real partner: the donor identity's face of the partner's expression on the partner
+        partner = ref.pool[np.flatnonzero((ref.pool_identities == d_id) & (ref.pool_expressions == exp_ids[j]))[0]]
+        np.testing.assert_allclose(batch["same"][r].numpy(), ref.composite(verts[j], partner), atol=1e-4)
+        # the expression target: the composite minus the composite identity's neutral
+        n_i = verts[store.neutral_index(identity[i])]
+        n_d = verts[store.neutral_index(str(identity[train][id_ids[train] == d_id][0]))]
+        np.testing.assert_allclose(batch["exp_target"][r].numpy(), composite - ref.composite(n_i, n_d), atol=1e-4)
+    # it trains, and a store without part labels is refused
+    run = train_run("vae-gan", parts_store, tmp_path / "run", config_yaml=TINY,
+                    overrides=["epochs=1", "dis_pretrain_epochs=1", "part_swap=0.2"])
+    assert math.isfinite(_log(run / "log.csv")[0]["train/gen/full"])
+    with pytest.raises(ValueError, match=r"part_swap=0.5 needs part labels \(regions.npy\)"):
+        train_run("vae-gan", store_path, tmp_path / "no", config_yaml=TINY,
+                  overrides=["epochs=1", "dis_pretrain_epochs=1", "part_swap=0.5"])
