@@ -70,7 +70,11 @@ def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool) -> list[t
         ("dr-vae", "w/o DR", dr_cfg, epochs["dr-vae"] + ["representation=euclidean"]),
         ("vae-gan", "+ne-gt +id-dis", cfg("vae-gan"), epochs["vae-gan"] + ["neutral_gt=true", "id_dis=true"]),
         ("vae-gan", "-ne-gt -id-dis", cfg("vae-gan"), epochs["vae-gan"] + ["neutral_gt=false", "id_dis=false"]),
+        ("vae-gan", "residual=linear", cfg("vae-gan"),
+         epochs["vae-gan"] + ["neutral_gt=true", "id_dis=true", "residual=linear", "val_fraction=0.1", "val_by=identity"]),
         ("sae-cgan", "full", cfg("sae-cgan"), epochs["sae-cgan"]),
+        ("sae-cgan", "residual=linear", cfg("sae-cgan"),
+         epochs["sae-cgan"] + ["residual=linear", "val_fraction=0.1", "val_by=identity"]),
     ]
 
 
@@ -292,7 +296,9 @@ def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
         for n, split in zip(prof["sizes"], names):
             latent_id = str(min(50, n - 1))
             for method, variant, config, overrides in _methods(prof["epochs"], latent_id, prof["tiny"]):
-                if method == "pca" or (method, variant) in (("dr-vae", "w/o DR"), ("vae-gan", "-ne-gt -id-dis")):
+                if method == "pca" or (method, variant) in (("dr-vae", "w/o DR"), ("vae-gan", "-ne-gt -id-dis"),
+                                                            ("vae-gan", "residual=linear"),
+                                                            ("sae-cgan", "residual=linear")):
                     continue
                 if args.methods and method not in args.methods:
                     continue

@@ -29,3 +29,13 @@ dis_optimizer:
   name: adam
   lr: 2.0e-4
   betas: [0.5, 0.999]
+# residual: none (the paper's SAE) or linear (the linear identity + expression model of the
+# training faces plus the networks' zero-initialised residual; needs a neutral per identity)
+residual: none
+# val_fraction / val_by: faces held out from the SAE for early stopping (val/v2v_mm), by sample or
+# by identity; the cGAN then learns the best SAE's codes
+val_fraction: 0.0
+val_by: sample
+# part_swap: probability of a part-swapped composite per SAE training face (a new identity: left
+# out of the identity cross-entropy; needs part labels)
+part_swap: 0.0

@@ -18,3 +18,12 @@ lambda5: 0.0
 dis_pretrain_epochs: 100
 dis_pretrain_batch_size: 32
 exp_target_key: expression_intensity
+# residual: none (the thesis's networks) or linear (the linear identity + expression model of the
+# training faces plus the networks' zero-initialised residual; needs a neutral per identity)
+residual: none
+# val_fraction / val_by: faces held out for early stopping (val/v2v_mm), by sample or by identity
+val_fraction: 0.0
+val_by: sample
+# part_swap: probability of a part-swapped composite (a new identity) per face of the joint
+# training (needs part labels)
+part_swap: 0.0
