@@ -288,8 +288,8 @@ class SaeCgan(FaceModel):
               au_columns: Sequence[str] = (), au_aliases: Mapping[str, Sequence[str]] | None = None) -> "SaeCgan":
         """A fresh model; the decoder's output layer starts at zero (an untrained model gives the
         mean face; with ``residual="linear"`` the encoders' output layers too, and the untrained
-        SAE is the linear model once :meth:`set_prior` has set it). With ``z_id=gaussian`` the identity conditions are drawn from N(0, I) with a
-        generator seeded by ``config.seed``.
+        SAE is the linear model once :meth:`set_prior` has set it). With ``z_id=gaussian`` the
+        identity conditions are drawn from N(0, I) with a generator seeded by ``config.seed``.
 
         Args:
             mean_face: (V, 3) float mm, the training mean face.
