@@ -79,7 +79,7 @@ from torch import Tensor, nn
 
 from facefactor.models._checks import check_template
 from facefactor.models.base import Codes, FaceModel, register_model
-from facefactor.models.residual import RESIDUALS, LinearPrior, zero_last_layer
+from facefactor.models.residual import RESIDUALS, LinearPrior, check_residual_optimizer, zero_last_layer
 from facefactor.nn import MLP
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
@@ -192,6 +192,8 @@ class SaeCganConfig(TrainConfig):
                 raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
         if self.residual not in RESIDUALS:
             raise ValueError(f"config residual: expected one of {list(RESIDUALS)}, got {self.residual!r}")
+        if self.residual == "linear":
+            check_residual_optimizer(self.optimizer, "sae-cgan")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"config val_fraction: expected a value in [0, 1), got {self.val_fraction}")
         if self.val_by not in ("sample", "identity"):

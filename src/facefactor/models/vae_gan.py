@@ -73,7 +73,7 @@ from torch import Tensor, nn
 from facefactor._batching import batches
 from facefactor.models._checks import check_template
 from facefactor.models.base import Codes, FaceModel, register_model
-from facefactor.models.residual import RESIDUALS, LinearPrior
+from facefactor.models.residual import RESIDUALS, LinearPrior, check_residual_optimizer
 from facefactor.models.vae_gan_losses import LOGVAR_RANGE, LossWeights
 from facefactor.nn import MLP
 from facefactor.nn.pointnet import ACTIVATIONS, NORMS, PointNet
@@ -221,6 +221,8 @@ class VaeGanConfig(TrainConfig):
             raise ValueError(f"config val_fraction: expected a value in [0, 1), got {self.val_fraction}")
         if self.residual not in RESIDUALS:
             raise ValueError(f"config residual: expected one of {list(RESIDUALS)}, got {self.residual!r}")
+        if self.residual == "linear":
+            check_residual_optimizer(self.optimizer, "vae-gan")
         if self.val_by not in ("sample", "identity"):
             raise ValueError(f"config val_by: expected 'sample' or 'identity', got {self.val_by!r}")
         if not 0.0 <= self.part_swap <= 1.0:
