@@ -31,24 +31,46 @@ def test_csv_columns_grow_and_reopen(tmp_path: Path) -> None:
 
 def test_progress_plain_lines_at_tenths() -> None:
     out = io.StringIO()
-    bar = Progress(20, desc="epoch 1/3", stream=out)
+    bar = Progress(20, desc="epoch 1/3", unit="batches", stream=out, lines=10)
     for _ in range(20):
         bar.update(1, "loss 0.1")
     bar.close("loss 0.05")
-    lines = out.getvalue().splitlines()
+    text = out.getvalue()
+    lines = text.splitlines()
+    assert "\r" not in text and "\x1b" not in text  # not a terminal: whole lines only, no redraws
     assert len(lines) == 9 + 1  # 2/20, 4/20, ..., 18/20, then the summary
-    assert lines[0].startswith("epoch 1/3 [##") and "2/20 loss 0.1" in lines[0] and "<" in lines[0]
-    assert lines[-1].startswith("epoch 1/3 loss 0.05 (")
+    # tqdm's text of the bar: name, percentage, bar, count, elapsed<ETA, rate, the running loss
+    assert lines[0].startswith("epoch 1/3:  10%|#") and "| 2/20 [00:00<00:00," in lines[0]
+    assert lines[0].endswith("batches/s, loss 0.1]")
+    assert lines[4].startswith("epoch 1/3:  50%|#####") and "| 10/20 [" in lines[4]
+    assert lines[-1].startswith("epoch 1/3: 20/20 batches in ") and lines[-1].endswith(" s  loss 0.05")
 
 
-def test_progress_on_a_terminal_redraws_one_line() -> None:
+def test_progress_on_a_terminal_is_a_tqdm_bar() -> None:
     out = io.StringIO()
-    bar = Progress(3, desc="e", stream=out, tty=True, min_interval=0.0)
+    bar = Progress(3, desc="e", unit="batches", stream=out, tty=True, min_interval=0.0, lines=10)
     for _ in range(3):
         bar.update(1, "loss 1")
     bar.close("done")
     text = out.getvalue()
-    assert text.count("\r") == 4 and text.count("\n") == 1 and "[" + "#" * 20 + "] 3/3" in text
+    assert "\r" in text and "| 3/3 [" in text and "loss 1" in text  # redrawn in place by tqdm
+    assert text.count("\n") == 1 and text.endswith("e: 3/3 batches in 0.0 s  done\n")
+
+
+def test_progress_quiet_and_interval_lines(monkeypatch) -> None:
+    out = io.StringIO()
+    monkeypatch.setenv("FACEFACTOR_QUIET", "1")
+    bar = Progress(5, desc="q", stream=out, tty=True, lines=10)
+    for _ in range(5):
+        bar.update(1)
+    bar.close("x")
+    assert out.getvalue() == ""
+    monkeypatch.delenv("FACEFACTOR_QUIET")
+    bar = Progress(None, desc="import", unit="meshes", stream=out, interval=0.0)  # no total: no ETA
+    bar.update(2)
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert lines[0].startswith("import: 2meshes [") and lines[1].startswith("import: 2 meshes in ")
 
 
 def test_format_duration_and_disabled_tensorboard(tmp_path: Path) -> None:

@@ -258,8 +258,9 @@ def test_progress_goes_to_stderr_as_plain_lines(tmp_path: Path, capsys) -> None:
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
     assert "\r" not in err  # not a terminal: no redraws
-    assert any(line.startswith("epoch 1/2 [") and "loss" in line for line in lines)
-    assert lines[-1].startswith("epoch 2/2 ") and "samples/s" in lines[-1] and "run ETA 00:00" in lines[-1]
+    assert any(line.startswith("epoch 1/2:  10%|#") and "| 1/10 [" in line and "loss" in line for line in lines)
+    assert lines[-1].startswith("epoch 2/2: 10/10 batches in ") and "samples/s" in lines[-1]
+    assert "run ETA 00:00" in lines[-1]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -45,7 +45,6 @@ import os
 import pickle
 import re
 import sys
-import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath, PureWindowsPath
@@ -56,6 +55,7 @@ import numpy as np
 from facefactor.data.splits import coma_extrapolation_splits, coma_interpolation_split
 from facefactor.data.store import Split, Store
 from facefactor.data.store_writer import StoreWriter
+from facefactor.progress import Progress
 
 __all__ = [
     "LAYOUTS",
@@ -598,31 +598,6 @@ def _ordered_loads(paths: Sequence[Path], ctx: _LoadContext, workers: int) -> It
         executor.shutdown(wait=True, cancel_futures=True)
 
 
-class _Progress:
-    """Reports ``done/total`` on stderr at most every ``interval`` seconds."""
-
-    def __init__(self, total: int, label: str, enabled: bool, interval: float = _PROGRESS_INTERVAL) -> None:
-        self.total, self.label, self.enabled, self.interval = total, label, enabled, interval
-        self.start = self.last = time.monotonic()
-        self.printed = False
-
-    def update(self, done: int) -> None:
-        now = time.monotonic()
-        if not self.enabled or now - self.last < self.interval:
-            return
-        self.last = now
-        rate = done / max(now - self.start, 1e-9)
-        eta = (self.total - done) / rate if rate > 0 else float("inf")
-        print(f"facefactor: {self.label}: {done}/{self.total} meshes, {rate:.1f}/s, about {eta:.0f} s left",
-              file=sys.stderr, flush=True)
-        self.printed = True
-
-    def finish(self, done: int) -> None:
-        if self.enabled and self.printed:
-            print(f"facefactor: {self.label}: {done}/{self.total} meshes in {time.monotonic() - self.start:.1f} s",
-                  file=sys.stderr, flush=True)
-
-
 def _stderr_log(message: str) -> None:
     print(f"facefactor: {message}", file=sys.stderr, flush=True)
 
@@ -668,7 +643,7 @@ def import_meshes(entries: Sequence[ImportEntry], out: str | os.PathLike, *, nam
         skip_mismatched: leave out meshes whose topology differs from the first instead of failing.
         overwrite: replace an existing store at ``out`` (only a store facefactor wrote, holding
             nothing else, and neither a source folder nor above one).
-        progress: print progress to stderr every few seconds.
+        progress: show progress on stderr (a bar on a terminal, a line every few seconds otherwise).
         log: where notes (skipped meshes) go; default stderr.
         splits: computes ``{name: Split}`` from the entries actually imported (store order).
         extra_meta: merged into meta.json (``provenance`` merged into the provenance).
@@ -723,7 +698,8 @@ def import_meshes(entries: Sequence[ImportEntry], out: str | os.PathLike, *, nam
     }
     if alignment is not None:
         provenance["alignment"] = alignment
-    report = _Progress(len(entries), f"import {importer}", progress)
+    # plain lines every few seconds in a log, a tqdm bar on a terminal (facefactor.progress)
+    report = Progress(len(entries), f"import {importer}", "meshes", enabled=progress, interval=_PROGRESS_INTERVAL)
     kept: list[ImportEntry] = []
     mismatched: list[tuple[ImportEntry, _Loaded]] = []
     protect = ([source] if source is not None else []) + [e.path for e in entries]  # never replace a source
@@ -736,8 +712,8 @@ def import_meshes(entries: Sequence[ImportEntry], out: str | os.PathLike, *, nam
                 writer.add(loaded.vertices, entry.identity, entry.expression, intensity=entry.intensity,
                            is_neutral=entry.is_neutral, source=entry.source or str(entry.path))
                 kept.append(entry)
-            report.update(k + 1)
-        report.finish(len(entries))
+            report.update(1)
+        report.close()
         if mismatched:
             message = _mismatch_message(mismatched, entries[0], nv, nf, len(entries))
             if not skip_mismatched:

@@ -619,11 +619,10 @@ class Trainer:
         cfg, epoch = self.config, self.epoch
         sampler.set_epoch(epoch)
         sizes = sampler.global_sizes(epoch)
-        from facefactor.progress import is_quiet
-
         prefix = f"{self.label}: " if self.label else ""
-        progress = Progress(len(sizes), desc=f"{prefix}epoch {epoch + 1}/{cfg.epochs}",
-                            enabled=cfg.progress and self.dist.is_main and not is_quiet())
+        # a tqdm bar on a terminal; in a log, a line at every tenth of the epoch (facefactor.progress)
+        progress = Progress(len(sizes), desc=f"{prefix}epoch {epoch + 1}/{cfg.epochs}", unit="batches",
+                            enabled=cfg.progress and self.dist.is_main, lines=10)
         meter = _Meter()
         t0 = time.perf_counter()
         self.model.train()
