@@ -2,10 +2,11 @@
 
 No weights are downloaded: a recipe names a store preset (built-in procedural face, so no
 third-party data), a method, its config and a seed; :func:`build` makes the store, trains the
-run, evaluates it with the shared protocol and keeps all three under
+run, evaluates it with the shared protocol and keeps the run and its ``eval.json`` under
 ``~/.cache/facefactor/zoo/NAME`` (or ``$FACEFACTOR_ZOO``), with the recipe beside them. A later
 :func:`build` or :func:`load` of the same recipe version reuses them; a changed recipe (a new
-version) is rebuilt.
+version) is rebuilt. Recipes with the same store (preset, face, identities, resolution, seed)
+share it: it is made once under ``ZOO/stores/`` and reused while its generator config is the same.
 
 ``facefactor zoo list`` / ``facefactor zoo build NAME`` / ``facefactor.zoo.load(NAME)``.
 """
@@ -20,7 +21,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["RECIPES", "Recipe", "build", "load", "zoo_dir"]
+__all__ = ["RECIPES", "Recipe", "build", "is_built", "load", "run_dir", "store_dir", "zoo_dir"]
 
 ZOO_ENV = "FACEFACTOR_ZOO"
 
@@ -82,6 +83,37 @@ def _doc(recipe: Recipe) -> dict[str, Any]:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(recipe).items()}
 
 
+def run_dir(name: str) -> Path:
+    """The run folder of zoo model ``name`` (built or not)."""
+    _recipe(name)
+    return zoo_dir() / name / "run"
+
+
+def _synth_config(recipe: Recipe) -> Any:
+    from facefactor.data.synth import SynthConfig
+
+    return SynthConfig(preset=recipe.preset, source=recipe.source, ids=recipe.ids,
+                       resolution=recipe.resolution, seed=recipe.seed)
+
+
+def store_dir(name: str) -> Path:
+    """The store zoo model ``name`` is trained and evaluated on, shared by recipes of the same
+    store: ``ZOO/stores/PRESET-SOURCE-IDSids-rRESOLUTION-sSEED``."""
+    r = _recipe(name)
+    return zoo_dir() / "stores" / f"{r.preset}-{r.source}-{r.ids}ids-r{r.resolution}-s{r.seed}"
+
+
+def _store_is_current(path: Path, config: Any) -> bool:
+    meta = path / "meta.json"
+    if not meta.is_file():
+        return False
+    try:
+        generator = json.loads(meta.read_text()).get("provenance", {}).get("generator", {})
+    except (OSError, ValueError):
+        return False
+    return generator.get("config") == asdict(config)
+
+
 def is_built(name: str) -> bool:
     """Whether ``name`` is built at its current recipe version."""
     recipe = _recipe(name)
@@ -90,15 +122,18 @@ def is_built(name: str) -> bool:
         (zoo_dir() / name / "run" / "model.json").is_file()
 
 
-def build(name: str, *, rebuild: bool = False, say: Any = print) -> Path:
+def build(name: str, *, rebuild: bool = False, say: Any = print, table: bool = True) -> Path:
     """Build zoo model ``name`` (store, run, eval.json) unless it is built already; returns the run.
+
+    ``say`` gets each step's line; ``table``: also the eval table. ``rebuild`` remakes the run
+    (and the store, if its generator config changed).
 
     Raises:
         ValueError: an unknown name.
     """
     from facefactor._atomic import atomic_path
     from facefactor.data import Store
-    from facefactor.data.synth import SynthConfig, synthesize
+    from facefactor.data.synth import synthesize
     from facefactor.metrics.protocol import evaluate, format_eval_table
     from facefactor.models import load_model
     from facefactor.workflow import train_run
@@ -113,24 +148,27 @@ def build(name: str, *, rebuild: bool = False, say: Any = print) -> Path:
     home.mkdir(parents=True)
     t0 = time.perf_counter()
     say(f"zoo {name} v{recipe.version}: {recipe.about} (stated time {recipe.stated_time})")
-    say(f"1/3 store: {recipe.preset} preset, {recipe.source} face, {recipe.ids} identities")
-    synthesize(SynthConfig(preset=recipe.preset, source=recipe.source, ids=recipe.ids,
-                           resolution=recipe.resolution, seed=recipe.seed), home / "store",
-               progress=lambda m: None)
+    store, synth = store_dir(name), _synth_config(recipe)
+    if _store_is_current(store, synth):
+        say(f"1/3 store: {store} (reused)")
+    else:
+        say(f"1/3 store: {recipe.preset} preset, {recipe.source} face, {recipe.ids} identities -> {store}")
+        synthesize(synth, store, overwrite=True, progress=lambda m: None)
     config = None
     if recipe.config_yaml:
         config = Path(__file__).resolve().parents[2] / "configs" / recipe.config_yaml
         if not config.is_file():
             raise FileNotFoundError(f"zoo {name}: no config {config} (a source checkout has configs/)")
     say(f"2/3 train {recipe.method}")
-    run = train_run(recipe.method, home / "store", home / "run", config_yaml=config,
+    run = train_run(recipe.method, store, home / "run", config_yaml=config,
                     overrides=list(recipe.overrides), seed=recipe.seed)
     say("3/3 evaluate on the held-out identities")
-    doc = evaluate(load_model(run), Store.open(home / "store"), n_pairs=recipe.eval_pairs,
+    doc = evaluate(load_model(run), Store.open(store), n_pairs=recipe.eval_pairs,
                    n_specificity=recipe.eval_specificity, seed=recipe.seed)
     with atomic_path(run / "eval.json") as tmp:
         tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    say(format_eval_table([doc], [name]))
+    if table:
+        say(format_eval_table([doc], [name]))
     with atomic_path(home / "recipe.json") as tmp:  # last: marks the build complete
         tmp.write_text(json.dumps(_doc(recipe), indent=2) + "\n")
     say(f"zoo {name}: built in {time.perf_counter() - t0:.0f} s -> {home}")

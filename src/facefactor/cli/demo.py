@@ -1,9 +1,11 @@
-"""``facefactor demo --out DIR``: the main job end to end on built-in data.
+"""``facefactor demo --out DIR``: the main job end to end on built-in data, through the model zoo.
 
-Makes a FaceWarehouse-like dataset from the built-in procedural face (no third-party data),
-trains the linear identity + expression baseline and the bilinear model on its training
-identities, evaluates both on the held-out identities with the shared protocol, prints the table
-and renders a few test faces with their reconstructions.
+Builds (or reuses) two zoo models, ``linear-fw`` (the linear identity + expression baseline) and
+``bilinear-fw`` (the bilinear model): the zoo makes a FaceWarehouse-like dataset from the built-in
+procedural face (no third-party data), trains each on its training identities and evaluates it on
+the held-out identities with the shared protocol (facefactor.zoo). The demo prints their tables
+side by side and renders a few test faces with their reconstructions (coloured by error) and
+identity meshes. A second demo reuses the built models and only renders.
 """
 
 from __future__ import annotations
@@ -11,83 +13,84 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-__all__ = ["register", "run_demo"]
+__all__ = ["DEMO_MODELS", "register", "run_demo"]
+
+#: The zoo models the demo shows: the first is rendered.
+DEMO_MODELS = ("linear-fw", "bilinear-fw")
 
 
-def run_demo(out: Path, ids: int = 30, resolution: int = 32, seed: int = 0) -> dict:
+def run_demo(out: Path, models: tuple[str, ...] | list[str] = DEMO_MODELS, rebuild: bool = False) -> dict:
     import json
 
     import numpy as np
     import torch
 
-    from facefactor._atomic import atomic_path
+    from facefactor import zoo
     from facefactor.data import Store
-    from facefactor.data.synth import SynthConfig, synthesize
-    from facefactor.metrics.protocol import evaluate, format_eval_table
+    from facefactor.data.procedural import ProceduralFace
+    from facefactor.metrics.protocol import format_eval_table
     from facefactor.models import load_model
-    from facefactor.workflow import train_run
     from facefactor.viz.render import add_colorbar, render_grid, save_png
 
+    models = list(models)
+    if not models:
+        raise ValueError("demo: --models names no zoo model (facefactor zoo list)")
+    for name in models:
+        zoo.run_dir(name)  # an unknown name: the zoo's one-line error, before anything is built
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    store_path = out / "fw-procedural"
-    print(f"1. dataset: fw preset from the procedural face, {ids} identities -> {store_path}")
-    synthesize(SynthConfig(preset="fw", source="procedural", ids=ids, resolution=resolution, seed=seed),
-               store_path, overwrite=True, progress=lambda msg: None)
-    store = Store.open(store_path)
+    print(f"1. zoo models {', '.join(models)} in {zoo.zoo_dir()} (built once, reused afterwards)")
+    docs = []
+    for name in models:
+        run = zoo.build(name, rebuild=rebuild, say=lambda line: print(f"   {line}"), table=False)
+        docs.append(json.loads((run / "eval.json").read_text()))
+    print("2. evaluation on the test identities (mm):")
+    print(format_eval_table(docs, models))
+    first = zoo.RECIPES[models[0]]
+    store = Store.open(zoo.store_dir(models[0]))
     split = store.split("default")
-    print(f"   {len(store)} meshes, {store.num_vertices} vertices, {len(split.train)} train / "
-          f"{len(split.test)} test samples")
-    n_train_ids = len(set(store.samples.identity[split.train]))
-    if n_train_ids < 3:
-        raise ValueError(f"the demo needs at least 3 training identities, got {n_train_ids}: raise --ids")
-    latent_id = min(20, n_train_ids - 1)
-    docs, names = [], []
-    for method, overrides in (("linear", [f"latent_id={latent_id}", "latent_exp=20"]),
-                              ("bilinear", [f"latent_id={latent_id}", "latent_exp=20"])):
-        run = out / f"run-{method}"
-        print(f"2. train {method} -> {run}")
-        train_run(method, store_path, run, overrides=overrides, overwrite=True, seed=seed)
-        doc = evaluate(load_model(run), store, n_pairs=2000, n_specificity=200, seed=seed)
-        with atomic_path(run / "eval.json") as tmp:
-            tmp.write_text(json.dumps(doc, indent=2) + "\n")
-        docs.append(doc)
-        names.append(method)
-    print("3. evaluation on the test identities (mm):")
-    print(format_eval_table(docs, names))
-    model = load_model(out / "run-linear")
+    model = load_model(zoo.run_dir(models[0]))
     test = split.test[:: max(1, len(split.test) // 4)][:4]
     gt = np.asarray(store.vertices[test], dtype=np.float64)
     with torch.no_grad():
         codes = model.encode(torch.as_tensor(gt, dtype=torch.float32))
         rec = model.decode(codes).double().numpy()
         neutral = model.identity_mesh(codes).double().numpy()
-    from facefactor.data.procedural import ProceduralFace
-
-    skin = ProceduralFace(resolution=resolution, seed=seed).vertex_colors()  # eyeballs, irises
+    skin = None
+    if first.source == "procedural":  # eyeballs and irises of the built-in face
+        skin = ProceduralFace(resolution=first.resolution, seed=first.seed).vertex_colors()
     meshes, colors, titles = [], [], []
     for k, i in enumerate(test):
         err = np.linalg.norm(rec[k] - gt[k], axis=1)
         meshes += [gt[k], rec[k], neutral[k]]
         colors += [skin, err, skin]
-        titles += [f"{store.samples.expression[i]}", "reconstruction (error)", "identity mesh"]
+        titles += [f"{store.samples.expression[i]}", f"{models[0]} (error)", "identity mesh"]
     figure = out / "demo.png"
     grid = render_grid(meshes, store.faces, views=("front",), colors=colors, titles=titles,
                        cell=(192, 192), ncols=6, vmin=0.0, vmax=2.0, cmap="jet")
     save_png(figure, add_colorbar(grid, 0.0, 2.0, cmap="jet", label="error (mm)"))
-    print(f"4. renders -> {figure}")
-    return {"store": str(store_path), "evals": docs, "figure": str(figure)}
+    print(f"3. renders of {len(test)} test faces -> {figure}")
+    print(f"   next: facefactor eval {zoo.run_dir(models[0])}   |   "
+          f"import facefactor as ff; ff.zoo.load({models[0]!r})")
+    return {"store": str(zoo.store_dir(models[0])), "runs": [str(zoo.run_dir(m)) for m in models],
+            "evals": docs, "figure": str(figure)}
 
 
 def _run(args: argparse.Namespace) -> int:
-    run_demo(args.out, ids=args.ids, resolution=args.resolution, seed=args.seed)
+    models = [m for m in args.models.split(",") if m]
+    run_demo(args.out, models=models, rebuild=args.rebuild)
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="generate built-in data, train, evaluate and render (no downloads)")
-    p.add_argument("--out", type=Path, required=True, help="folder for the dataset, runs and renders")
-    p.add_argument("--ids", type=int, default=30, help="identities (default 30)")
-    p.add_argument("--resolution", type=int, default=32, help="procedural face grid resolution")
-    p.add_argument("--seed", type=int, default=0, help="seed of the data and the models (default 0)")
+    p = sub.add_parser("demo", help="build two zoo models on built-in data, evaluate and render (no downloads)",
+                       description="Builds the zoo models linear-fw and bilinear-fw (facefactor zoo build: "
+                                   "built-in procedural data, training, evaluation; about a minute the first "
+                                   "time, reused afterwards), prints their eval tables side by side and "
+                                   "renders test faces with their reconstructions.",
+                       epilog="example: facefactor demo --out ~/.cache/facefactor/demo")
+    p.add_argument("--out", type=Path, required=True, help="folder for the renders (demo.png)")
+    p.add_argument("--models", default=",".join(DEMO_MODELS),
+                   help=f"comma-separated zoo models to show, the first rendered (default {','.join(DEMO_MODELS)})")
+    p.add_argument("--rebuild", action="store_true", help="build the zoo models again even if they are built")
     p.set_defaults(func=_run)
