@@ -667,7 +667,8 @@ def test_lazy_app_opens_before_the_directions_and_ends_with_the_same(runs, app):
 
     lazy = ViewerApp([runs["linear"], runs["pca"]], [runs["store"], runs["other"]], n_directions=3, lazy=True)
     first = lazy.info()
-    assert set(first["loading"]) == {"done", "total", "text"} and first["loading"]["total"] == 2
+    # one step per code: linear's identity and expression, PCA's latent
+    assert set(first["loading"]) == {"done", "total", "text"} and first["loading"]["total"] == 3
     # the view works while (or after) the directions are computed
     out = lazy.compute({"run": 0, "face": {"store": 0, "index": 4}})
     np.testing.assert_allclose(out["meshes"]["reconstruction"],

@@ -271,3 +271,68 @@ def test_viewer_fills_the_canvas_picks_faces_by_name_and_labels_each_scale(serve
             assert errors == []
         finally:
             browser.close()
+
+
+def test_lazy_viewer_opens_at_once_and_shows_progress_while_the_directions_compute(served, monkeypatch):
+    """``facefactor serve`` (lazy): the port opens before the sliders' principal directions exist;
+    with a slow computation (each code held until the test lets it go) the page draws the faces,
+    says how many codes are done and which one is computing, and builds the sliders at the end."""
+    import threading
+    import time
+
+    from playwright.sync_api import sync_playwright
+
+    from facefactor.apps import edit
+    from facefactor.viz.viewer import ViewerApp, make_server
+
+    real, gate, started = edit.run_code_statistics, threading.Semaphore(0), []
+
+    def slow(model, factor, **kw):
+        started.append(factor)
+        assert gate.acquire(timeout=120), "the test never let the computation go"
+        return real(model, factor, **kw)
+
+    monkeypatch.setattr(edit, "run_code_statistics", slow)
+    root = served["root"]
+    t0 = time.perf_counter()
+    app = ViewerApp([root / "run-linear", root / "run-pca"], [served["store"]], n_directions=3, lazy=True)
+    srv = make_server(app, "127.0.0.1", 0)
+    srv.start_background()
+    opened = time.perf_counter() - t0
+    status = "document.getElementById('status').textContent"
+    try:
+        assert opened < 15 and not app.ready and app.info()["loading"]["total"] == 3
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            try:
+                page = browser.new_page(viewport={"width": 1280, "height": 800})
+                errors: list[str] = []
+                page.on("pageerror", lambda e: errors.append(str(e)))
+                page.goto(srv.url)
+                page.wait_for_function("window.facefactorViewer && window.facefactorViewer.ready", timeout=30_000)
+                _wait_computed(page, 1)  # input, reconstruction, ... drawn while nothing is ready
+                assert page.evaluate(_DRAWN_SHARE) > 0.05
+                page.wait_for_function(f"{status}.includes('0/3 codes done')", timeout=30_000)
+                assert "identity code" in page.inner_text("#status") and started == ["identity"]
+                assert page.locator("#sliders input[type=range]").count() == 0
+                gate.release()  # the identity code's directions: the page counts one
+                page.wait_for_function(f"{status}.includes('1/3 codes done') && {status}.includes('expression code')",
+                                       timeout=30_000)
+                assert not app.ready and page.locator("#sliders input[type=range]").count() == 0
+                gate.release(2)  # the rest
+                page.wait_for_function(f"{status} === ''", timeout=60_000)
+                assert app.ready and started == ["identity", "expression", "latent"]
+                page.wait_for_function("document.querySelectorAll('#sliders input[type=range]').length === 6",
+                                       timeout=30_000)  # 3 per code of the linear run
+                n = page.evaluate("window.facefactorViewer.computed")
+                page.focus("#slider-identity-1")
+                page.keyboard.press("End")
+                page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
+                                       timeout=30_000)
+                assert page.input_value("#slider-identity-1") == "3" and errors == []
+            finally:
+                browser.close()
+    finally:
+        gate.release(10)
+        srv.shutdown()
+        srv.server_close()

@@ -188,7 +188,7 @@ class ViewerApp:
                     continue
                 run.stores.append(s.id)
             self.runs.append(run)
-        self.loading["total"] = len(self.runs)
+        self.loading["total"] = sum(len(r.factors) for r in self.runs)  # one step per code of each run
         if lazy:
             self._stats_thread = threading.Thread(target=self._fit_all, args=(say,), daemon=True,
                                                   name="facefactor-viewer-stats")
@@ -198,15 +198,14 @@ class ViewerApp:
 
     def _fit_all(self, say: Any) -> None:
         for run in self.runs:
-            text = f"run {run.name}: {run.model.name}, codes {', '.join(run.factors)}; computing principal directions"
-            self.loading["text"] = text
-            say(text)
+            say(f"run {run.name}: {run.model.name}, codes {', '.join(run.factors)}; computing principal directions")
             try:
                 self._fit_statistics(run)
             except Exception as err:  # noqa: BLE001 - a background thread: keep the reason for the page
                 for f in run.factors:
-                    run.why_no_stats.setdefault(f, f"computing the directions failed: {err}")
-            self.loading["done"] += 1
+                    if f not in run.stats:
+                        run.why_no_stats.setdefault(f, f"computing the directions failed: {err}")
+                self.loading["done"] = sum(len(r.factors) for r in self.runs[: run.id + 1])
         self.loading["text"] = ""
 
     @property
@@ -222,23 +221,29 @@ class ViewerApp:
 
     # -- set-up ----------------------------------------------------------------------------------
     def _fit_statistics(self, run: ViewerRun) -> None:
+        for factor in run.factors:
+            self.loading["text"] = f"run {run.name}: {factor} code"
+            try:
+                self._fit_factor(run, factor)
+            finally:
+                self.loading["done"] += 1
+
+    def _fit_factor(self, run: ViewerRun, factor: str) -> None:
         from facefactor.apps.edit import run_code_statistics
 
-        for factor in run.factors:
-            errors = []
+        errors = []
+        try:
+            run.stats[factor] = run_code_statistics(run.model, factor, run_dir=run.path)
+            return
+        except (ValueError, OSError) as err:
+            errors.append(str(err))
+        for sid in run.stores:
             try:
-                run.stats[factor] = run_code_statistics(run.model, factor, run_dir=run.path)
-                continue
+                run.stats[factor] = run_code_statistics(run.model, factor, source=self.stores[sid].path)
+                return
             except (ValueError, OSError) as err:
                 errors.append(str(err))
-            for sid in run.stores:
-                try:
-                    run.stats[factor] = run_code_statistics(run.model, factor, source=self.stores[sid].path)
-                    break
-                except (ValueError, OSError) as err:
-                    errors.append(str(err))
-            else:
-                run.why_no_stats[factor] = errors[-1] if errors else "no faces to take the directions from"
+        run.why_no_stats[factor] = errors[-1] if errors else "no faces to take the directions from"
 
     # -- what the page asks first ----------------------------------------------------------------
     def info(self) -> dict[str, Any]:

@@ -402,7 +402,7 @@ async function waitForDirections() {
   const info = await api("/api/info");
   const l = info.loading;
   $("status").textContent = info.ready ? "" :
-    `computing principal directions for the sliders: ${l.done}/${l.total} runs done${l.text ? ` (${l.text})` : ""}`;
+    `computing principal directions for the sliders: ${l.done}/${l.total} codes done${l.text ? ` (now ${l.text})` : ""}`;
   if (!info.ready) { setTimeout(() => waitForDirections().catch((e) => showMessage(e.message)), 1000); return; }
   state.info.runs = info.runs;
   state.info.ready = true;
