@@ -350,3 +350,21 @@ def test_epoch_evaluation_logs_every_epoch_and_leaves_training_unchanged(tmp_pat
     with pytest.raises(TypeError, match="expected a callable"):
         with epoch_evaluation(3):  # type: ignore[arg-type]
             pass
+
+
+def test_stages_name_themselves_in_the_progress_lines(tmp_path: Path, capsys) -> None:
+    """run_stages labels each stage's epoch lines ("stage 2/2 joint: epoch 1/1"), so a schedule of
+    phases (DR-VAE, VAE-GAN) never prints anonymous "epoch 1/3" lines."""
+    from facefactor.train import OptimizerConfig, Stage, TrainConfig, run_stages
+
+    model = make_model()
+    opt = (lambda: model.parameters(), OptimizerConfig(name="sgd", lr=0.05))
+    cfg = TrainConfig(epochs=1, batch_size=10, tensorboard=False)
+    run_stages(model, cfg, tmp_path, [Stage("a/pretrain", DictDataset(40), opt, loss_fn=mse_loss),
+                                      Stage("joint", DictDataset(40), opt, loss_fn=mse_loss, config={"epochs": 2})])
+    lines = capsys.readouterr().err.strip().splitlines()
+    done = [line for line in lines if " batches in " in line]
+    assert [line.split(": ")[0] for line in done] == ["stage 1/2 pretrain", "stage 2/2 joint", "stage 2/2 joint"]
+    assert done[0].startswith("stage 1/2 pretrain: epoch 1/1: 4/4 batches in ")
+    assert done[2].startswith("stage 2/2 joint: epoch 2/2: 4/4 batches in ")
+    assert all(line.startswith("stage ") for line in lines)  # every line names its stage

@@ -241,3 +241,32 @@ def test_learning_curves_and_line_chart(tmp_path):
     assert svg.startswith("<svg") and svg.count("<polyline") == 1 and ">test<" in svg
     with pytest.raises(ValueError, match="no finite point"):
         line_chart_svg([("x", [1.0], [float("nan")])], xlabel="e", ylabel="mm")
+
+
+def test_each_heatmap_figure_has_its_own_99th_percentile_scale(runs, tmp_path):
+    """The best / median / worst heatmap of each run is coloured 0 to the 99th percentile of its own
+    per-vertex errors (rounded up to two significant digits), recomputed here from the run's
+    evaluation: not one scale over all runs."""
+    from facefactor.data import Store
+    from facefactor.models import load_model
+    from facefactor.viz.report import load_or_evaluate
+
+    out = tmp_path / "h.html"
+    assert main(["report", str(runs["linear"]), str(runs["pca"]), "--store", str(runs["store"]),
+                 "--out", str(out)]) == 0
+    scales = [float(v) for v in re.findall(r"0 to ([0-9.]+) mm \(the 99th percentile of its per-vertex errors",
+                                           out.read_text())]
+    assert len(scales) == 2
+    store = Store.open(runs["store"])
+    for run, got in zip((runs["linear"], runs["pca"]), scales):
+        model = load_model(run)
+        doc, _ = load_or_evaluate(run, model, store)
+        ps = doc["reconstruction"]["per_sample"]
+        order = np.argsort(np.asarray(ps["e_avd"]), kind="stable")
+        idx = np.asarray(ps["index"])[order[[0, len(order) // 2, -1]]]
+        gt = np.array(store.vertices[idx], dtype=np.float64)
+        with torch.no_grad():
+            rec = model.decode(model.encode(torch.as_tensor(gt, dtype=torch.float32))).double().numpy()
+        p99 = float(np.percentile(np.linalg.norm(rec - gt, axis=-1), 99))
+        assert p99 <= got <= 1.1 * p99, (run, got, p99)  # p99 rounded up to two significant digits
+    assert scales[0] != scales[1]  # the linear model's errors and PCA's are on different scales
