@@ -9,8 +9,10 @@ progress implementation; tqdm draws and formats it.
   when the step ends.
 - When the stream is not a terminal (a log file, a pipe, a test) nothing is redrawn: it writes
   whole lines, each tqdm's text of the bar at that moment, e.g.
-  ``epoch 1/8:  10%|#         | 42/412 [00:02<00:18, 20.00batch/s, loss 0.5749]``, at every tenth
-  of the total (``lines=10``) and/or at most every ``interval`` seconds, if asked for.
+  ``epoch 1/8:  10%|#         | 42/412 [00:02<00:18, 20.00batches/s, loss 0.5749]``, at every
+  tenth of the total where asked for (``lines=10``), and at an update or status change once
+  ``interval`` seconds (30 by default) have passed since the last line, so that a long step is
+  never silent in a log.
 - Either way the step ends with one plain line, ``"eval DIV/SP: 2000/2000 pairs in 12.3 s"``,
   followed by a summary where one is given (an epoch's mean losses).
 - With quiet mode on (``facefactor --quiet``, :func:`set_quiet`, or ``FACEFACTOR_QUIET=1``) it
@@ -66,13 +68,14 @@ class Progress:
         stream: where to write (default ``sys.stderr``).
         tty: force terminal (True) or plain-line (False) mode; default: ``stream.isatty()``.
         lines: off a terminal, write a line at every ``1/lines`` of the total (0: none).
-        interval: off a terminal, write a line at most every ``interval`` seconds (None: never).
+        interval: off a terminal, write a line at an update or :meth:`set` once ``interval``
+            seconds have passed since the last one (None: never).
         min_interval: seconds between redraws of the bar on a terminal.
     """
 
     def __init__(self, total: int | None, desc: str = "", unit: str = "it", *, enabled: bool = True,
                  stream: TextIO | None = None, tty: bool | None = None, lines: int = 0,
-                 interval: float | None = None, min_interval: float = 0.1):
+                 interval: float | None = 30.0, min_interval: float = 0.1):
         self.total = None if total is None else max(int(total), 0)
         self.desc, self.unit = desc, unit
         self.stream = sys.stderr if stream is None else stream
@@ -121,6 +124,10 @@ class Progress:
             while self.count * self.lines >= self._next_tenth * self.total:
                 self._next_tenth += 1
                 due = True
+        self._line(due)
+
+    def _line(self, due: bool) -> None:
+        """Off a terminal: write the bar's line when ``due`` or when ``interval`` has passed."""
         now = time.perf_counter()
         if self.interval is not None and now - self._last_line >= self.interval:
             due = True
@@ -132,8 +139,12 @@ class Progress:
     def set(self, text: str) -> None:
         """Show ``text`` after the bar (and in the next plain line)."""
         self.postfix = text
+        if not self.enabled:
+            return
         if self._bar is not None:
             self._bar.set_postfix_str(text, refresh=False)
+        else:
+            self._line(False)
 
     def close(self, summary: str = "") -> None:
         """End the step: clear the bar, write ``"DESC: COUNT/TOTAL UNIT in S s  SUMMARY"``."""

@@ -71,6 +71,17 @@ def test_progress_quiet_and_interval_lines(monkeypatch) -> None:
     bar.close()
     lines = out.getvalue().splitlines()
     assert lines[0].startswith("import: 2meshes [") and lines[1].startswith("import: 2 meshes in ")
+    # a long step in a log: a line at a status change once the interval has passed
+    out = io.StringIO()
+    bar = Progress(3, desc="linear fit", unit="steps", stream=out, interval=0.0)
+    bar.set("expression basis")
+    bar.update(1)
+    bar.set("identity basis")
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 4 and lines[0].startswith("linear fit:   0%|") and lines[0].endswith("expression basis]")
+    assert "| 1/3 [" in lines[2] and lines[2].endswith("identity basis]")
+    assert lines[3].startswith("linear fit: 1/3 steps in ")
 
 
 def test_format_duration_and_disabled_tensorboard(tmp_path: Path) -> None:
