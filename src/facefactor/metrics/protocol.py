@@ -40,6 +40,7 @@ from facefactor.metrics.recognition import rank1_identification
 from facefactor.metrics.reconstruction import per_vertex_error, spatial_edge_difference
 from facefactor.metrics.regional import regional_mean
 from facefactor.metrics.summary import summarize
+from facefactor.progress import progress
 
 __all__ = ["EVAL_SCHEMA", "evaluate", "format_eval_table", "CURVE_THRESHOLDS"]
 
@@ -107,6 +108,8 @@ def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "t
     id_codes, id_meshes, exp_meshes = [], [], []
     t_enc = t_dec = 0.0
     warm = False
+    # a slow encoder (bilinear's ALS, a fit) takes minutes over a large test set: not silently
+    bar = progress(len(idx), "eval reconstruction", "meshes")
     for b in batches(idx, batch_size):
         gt = np.asarray(store.vertices[b], dtype=np.float64)
         if not np.isfinite(gt).all():  # the store is damaged, not the model's prediction
@@ -134,6 +137,8 @@ def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "t
             id_codes.append(_np(codes.identity))
             id_meshes.append(_np(model.identity_mesh(codes)).astype(np.float32))
             exp_meshes.append(_np(model.expression_mesh(codes)).astype(np.float32))
+        bar.update(len(b))
+    bar.close()
     e_avd_all, e_sed_all = np.concatenate(e_avd), np.concatenate(e_sed)
     n = len(idx)
     doc["reconstruction"] = {
