@@ -44,3 +44,22 @@ def test_unknown_and_unbuilt_names(tiny_zoo, capsys):
     assert "no model 'nope'; the zoo has" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="facefactor zoo build tiny-linear"):
         zoo.load("tiny-linear", build_missing=False)
+
+
+def test_every_recipe_resolves_its_config():
+    """Each recipe's method, configs/ file and overrides make a valid config (what `zoo build`
+    would train), without training: a typo in a recipe fails here, not after a store is built."""
+    from pathlib import Path
+
+    from facefactor.config import resolve_config
+    from facefactor.models import get_model_class
+
+    configs = Path(zoo.__file__).resolve().parents[2] / "configs"
+    assert {"linear-fw", "bilinear-fw", "coma-fw"} <= set(zoo.RECIPES)
+    for name, recipe in zoo.RECIPES.items():
+        yaml = None if recipe.config_yaml is None else configs / recipe.config_yaml
+        assert yaml is None or yaml.is_file(), name
+        config = resolve_config(get_model_class(recipe.method).Config, yaml, list(recipe.overrides))
+        if name == "coma-fw":  # a neural method: the cpu profile, the linear model as its start
+            assert config.epochs == 8 and config.residual == "linear" and config.val_by == "identity"
+            assert config.optimizer.name == "adam" and config.val_fraction == 0.1

@@ -64,6 +64,13 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
            "under 2 min", overrides=("latent_id=20", "latent_exp=20")),
     Recipe("pca-fw", 1, "pca", "PCA 3DMM of all training meshes on the procedural fw preset",
            "not measured", overrides=("latent=40",)),
+    # CoMA's cpu profile of the leaderboard (8 epochs of Adam), residual=linear: the untrained
+    # model is PCA-75 of the training meshes, trained on 25 of the 28 training identities and
+    # early-stopped on the other 3 (val_by=identity), so it is never worse than PCA on them.
+    Recipe("coma-fw", 1, "coma", "CoMA mesh autoencoder, residual=linear, cpu profile (8 epochs), on the "
+           "procedural fw preset", "11 min on 2 cores at load 15 with 1 torch thread", config_yaml="coma.yaml",
+           overrides=("epochs=8", "optimizer.name=adam", "optimizer.lr=1e-3", "optimizer.schedule=constant",
+                      "residual=linear", "val_fraction=0.1", "val_by=identity")),
 )}
 
 

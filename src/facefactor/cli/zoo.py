@@ -15,7 +15,7 @@ def _list(args: argparse.Namespace) -> int:
     print(f"zoo folder: {zoo_dir()}")
     for name, r in RECIPES.items():
         state = "built" if is_built(name) else "not built"
-        print(f"  {name:<14} v{r.version}  {r.method:<9} {state:<9}  {r.about} (builds in {r.stated_time})")
+        print(f"  {name:<14} v{r.version}  {r.method:<9} {state:<9}  {r.about} (build time: {r.stated_time})")
     return 0
 
 
