@@ -63,3 +63,29 @@ def test_every_recipe_resolves_its_config():
         if name == "coma-fw":  # a neural method: the cpu profile, the linear model as its start
             assert config.epochs == 8 and config.residual == "linear" and config.val_by == "identity"
             assert config.optimizer.name == "adam" and config.val_fraction == 0.1
+
+
+def test_zoo_list_and_a_bad_demo_as_subprocesses(tmp_path):
+    """What a new user types: `facefactor zoo list` names every recipe and where they go;
+    `facefactor demo --models` with an unknown name is one error line, exit 1, nothing built."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    src = str(Path(zoo.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": src, "OMP_NUM_THREADS": "1", zoo.ZOO_ENV: str(tmp_path / "z")}
+
+    def ff(*args):
+        return subprocess.run([sys.executable, "-m", "facefactor", *args], capture_output=True, text=True,
+                              env=env, timeout=300)
+
+    listed = ff("zoo", "list")
+    assert listed.returncode == 0 and listed.stdout.startswith(f"zoo folder: {tmp_path / 'z'}\n")
+    for name, recipe in zoo.RECIPES.items():
+        line = next(x for x in listed.stdout.splitlines() if x.split()[:1] == [name])
+        assert f"v{recipe.version}" in line and "not built" in line and recipe.stated_time in line
+    bad = ff("demo", "--out", str(tmp_path / "d"), "--models", "linear-fw,nosuch")
+    assert bad.returncode == 1 and bad.stderr.strip().splitlines() == [
+        f"facefactor: error: zoo: no model 'nosuch'; the zoo has {', '.join(zoo.RECIPES)} (facefactor zoo list)"]
+    assert not (tmp_path / "z").exists() and not (tmp_path / "d").exists()
