@@ -64,7 +64,7 @@ def run_demo(out: Path, models: tuple[str, ...] | list[str] = DEMO_MODELS, rebui
         err = np.linalg.norm(rec[k] - gt[k], axis=1)
         meshes += [gt[k], rec[k], neutral[k]]
         colors += [skin, err, skin]
-        titles += [f"{store.samples.expression[i]}", f"{models[0]} (error)", "identity mesh"]
+        titles += [f"{store.samples.expression[i]}", "reconstruction (error)", "identity mesh"]
     figure = out / "demo.png"
     grid = render_grid(meshes, store.faces, views=("front",), colors=colors, titles=titles,
                        cell=(192, 192), ncols=6, vmin=0.0, vmax=2.0, cmap="jet")
