@@ -177,3 +177,26 @@ def test_faces_by_name(run, store, tmp_path, capsys) -> None:
     code, _, err = _main(capsys, "transfer", str(run), "--identity", f"{store}#id0002",
                          "--expression", f"{store}#0", "--out", str(tmp_path / "u.obj"))
     assert code == 1 and "or STORE#identity/expression" in err
+
+
+def test_train_summary_says_where_the_logs_and_event_files_are(store, tmp_path, capsys, monkeypatch) -> None:
+    """Without the tensorboard extra the summary names log.csv and the extra to install; with it
+    (a stand-in writer making RUN/tensorboard), the event files' folder."""
+    import facefactor.train.trainer as trainer_module
+
+    config = str(Path(SRC).parent / "configs" / "coma-tiny.yaml")
+    code, out, _ = _main(capsys, "train", "coma", str(store), "--out", str(tmp_path / "a"), "--config", config,
+                         "epochs=1", "tensorboard=true")
+    assert code == 0 and f"training log: {tmp_path / 'a' / 'log.csv'} " in out
+    assert "(for TensorBoard event files: pip install facefactor[tensorboard])" in out
+
+    class Board(trainer_module.TensorBoardLog):  # as if the package were installed
+        def __init__(self, directory, enabled=True):
+            super().__init__(directory, enabled=False)
+            Path(directory).mkdir(parents=True)
+
+    monkeypatch.setattr(trainer_module, "TensorBoardLog", Board)
+    code, out, _ = _main(capsys, "train", "coma", str(store), "--out", str(tmp_path / "b"), "--config", config,
+                         "epochs=1", "tensorboard=true")
+    assert code == 0
+    assert f"TensorBoard event files: {tmp_path / 'b' / 'tensorboard'} (tensorboard --logdir {tmp_path / 'b'})" in out
