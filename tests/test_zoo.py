@@ -44,3 +44,48 @@ def test_unknown_and_unbuilt_names(tiny_zoo, capsys):
     assert "no model 'nope'; the zoo has" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="facefactor zoo build tiny-linear"):
         zoo.load("tiny-linear", build_missing=False)
+
+
+def test_every_recipe_resolves_its_config():
+    """Each recipe's method, configs/ file and overrides make a valid config (what `zoo build`
+    would train), without training: a typo in a recipe fails here, not after a store is built."""
+    from pathlib import Path
+
+    from facefactor.config import resolve_config
+    from facefactor.models import get_model_class
+
+    configs = Path(zoo.__file__).resolve().parents[2] / "configs"
+    assert {"linear-fw", "bilinear-fw", "coma-fw"} <= set(zoo.RECIPES)
+    for name, recipe in zoo.RECIPES.items():
+        yaml = None if recipe.config_yaml is None else configs / recipe.config_yaml
+        assert yaml is None or yaml.is_file(), name
+        config = resolve_config(get_model_class(recipe.method).Config, yaml, list(recipe.overrides))
+        if name == "coma-fw":  # a neural method: the cpu profile, the linear model as its start
+            assert config.epochs == 8 and config.residual == "linear" and config.val_by == "identity"
+            assert config.optimizer.name == "adam" and config.val_fraction == 0.1
+
+
+def test_zoo_list_and_a_bad_demo_as_subprocesses(tmp_path):
+    """What a new user types: `facefactor zoo list` names every recipe and where they go;
+    `facefactor demo --models` with an unknown name is one error line, exit 1, nothing built."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    src = str(Path(zoo.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": src, "OMP_NUM_THREADS": "1", zoo.ZOO_ENV: str(tmp_path / "z")}
+
+    def ff(*args):
+        return subprocess.run([sys.executable, "-m", "facefactor", *args], capture_output=True, text=True,
+                              env=env, timeout=300)
+
+    listed = ff("zoo", "list")
+    assert listed.returncode == 0 and listed.stdout.startswith(f"zoo folder: {tmp_path / 'z'}\n")
+    for name, recipe in zoo.RECIPES.items():
+        line = next(x for x in listed.stdout.splitlines() if x.split()[:1] == [name])
+        assert f"v{recipe.version}" in line and "not built" in line and recipe.stated_time in line
+    bad = ff("demo", "--out", str(tmp_path / "d"), "--models", "linear-fw,nosuch")
+    assert bad.returncode == 1 and bad.stderr.strip().splitlines() == [
+        f"facefactor: error: zoo: no model 'nosuch'; the zoo has {', '.join(zoo.RECIPES)} (facefactor zoo list)"]
+    assert not (tmp_path / "z").exists() and not (tmp_path / "d").exists()

@@ -290,8 +290,9 @@ def test_progress_goes_to_stderr_as_plain_lines(tmp_path: Path, capsys) -> None:
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
     assert "\r" not in err  # not a terminal: no redraws
-    assert any(line.startswith("epoch 1/2 [") and "loss" in line for line in lines)
-    assert lines[-1].startswith("epoch 2/2 ") and "samples/s" in lines[-1] and "run ETA 00:00" in lines[-1]
+    assert any(line.startswith("epoch 1/2:  10%|#") and "| 1/10 [" in line and "loss" in line for line in lines)
+    assert lines[-1].startswith("epoch 2/2: 10/10 batches in ") and "samples/s" in lines[-1]
+    assert "run ETA 00:00" in lines[-1]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -381,3 +382,21 @@ def test_epoch_evaluation_logs_every_epoch_and_leaves_training_unchanged(tmp_pat
     with pytest.raises(TypeError, match="expected a callable"):
         with epoch_evaluation(3):  # type: ignore[arg-type]
             pass
+
+
+def test_stages_name_themselves_in_the_progress_lines(tmp_path: Path, capsys) -> None:
+    """run_stages labels each stage's epoch lines ("stage 2/2 joint: epoch 1/1"), so a schedule of
+    phases (DR-VAE, VAE-GAN) never prints anonymous "epoch 1/3" lines."""
+    from facefactor.train import OptimizerConfig, Stage, TrainConfig, run_stages
+
+    model = make_model()
+    opt = (lambda: model.parameters(), OptimizerConfig(name="sgd", lr=0.05))
+    cfg = TrainConfig(epochs=1, batch_size=10, tensorboard=False)
+    run_stages(model, cfg, tmp_path, [Stage("a/pretrain", DictDataset(40), opt, loss_fn=mse_loss),
+                                      Stage("joint", DictDataset(40), opt, loss_fn=mse_loss, config={"epochs": 2})])
+    lines = capsys.readouterr().err.strip().splitlines()
+    done = [line for line in lines if " batches in " in line]
+    assert [line.split(": ")[0] for line in done] == ["stage 1/2 pretrain", "stage 2/2 joint", "stage 2/2 joint"]
+    assert done[0].startswith("stage 1/2 pretrain: epoch 1/1: 4/4 batches in ")
+    assert done[2].startswith("stage 2/2 joint: epoch 2/2: 4/4 batches in ")
+    assert all(line.startswith("stage ") for line in lines)  # every line names its stage
