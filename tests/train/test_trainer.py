@@ -154,6 +154,38 @@ def test_validation_best_checkpoint_and_val_every(tmp_path: Path) -> None:
     assert load_checkpoint(tmp_path / "r" / "checkpoints" / "best").state["epoch"] == result.best_epoch
 
 
+def test_validate_untrained_keeps_epoch_0_when_training_only_worsens(tmp_path: Path) -> None:
+    """With ``validate_untrained`` the model before epoch 1 is a best candidate (epoch 0): a model
+    that starts at the optimum and is pushed off it by a loss other than the validation's ends
+    as it started; without, the best of the trained epochs is kept."""
+    data = DictDataset(32)
+    runs = {}
+    for flag in (False, True):
+        model = nn.Linear(DIM, 1)
+        with torch.no_grad():  # the least-squares fit of the training data: val loss at its minimum
+            x1 = torch.cat([data.x, torch.ones(len(data.x), 1)], 1)
+            sol = torch.linalg.lstsq(x1, data.y).solution
+            model.weight.copy_(sol[:-1].T)
+            model.bias.copy_(sol[-1])
+        start = {k: v.clone() for k, v in model.state_dict().items()}
+
+        def away(m, batch, info):  # fits y + 1: every step moves the model off the optimum
+            loss = (m(batch["x"]) - batch["y"] - 1.0).square().mean()
+            return loss, {}
+
+        cfg = TrainConfig(epochs=3, batch_size=8, progress=False, tensorboard=False)
+        result = Trainer(model, data, cfg, tmp_path / str(flag), loss_fn=away,
+                         optimizers=torch.optim.SGD(model.parameters(), lr=0.05), val_data=data,
+                         val_fn=lambda m, b, i: {"loss": (m(b["x"]) - b["y"]).square().mean()},
+                         validate_untrained=flag).fit()
+        runs[flag] = result
+        best = load_checkpoint(tmp_path / str(flag) / "checkpoints" / "best")
+        assert best.state["epoch"] == result.best_epoch
+        if flag:
+            assert result.best_epoch == 0 and all(torch.equal(best.model_state[k], start[k]) for k in start)
+    assert runs[False].best_epoch == 1 and runs[True].best_value < runs[False].best_value
+
+
 def test_optimizers_step_only_their_parameters(tmp_path: Path) -> None:
     """Two optimizers, the second every other step: each updates only its parameters."""
     a, b = nn.Linear(DIM, 1), nn.Linear(DIM, 1)
@@ -258,8 +290,9 @@ def test_progress_goes_to_stderr_as_plain_lines(tmp_path: Path, capsys) -> None:
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
     assert "\r" not in err  # not a terminal: no redraws
-    assert any(line.startswith("epoch 1/2 [") and "loss" in line for line in lines)
-    assert lines[-1].startswith("epoch 2/2 ") and "samples/s" in lines[-1] and "run ETA 00:00" in lines[-1]
+    assert any(line.startswith("epoch 1/2:  10%|#") and "| 1/10 [" in line and "loss" in line for line in lines)
+    assert lines[-1].startswith("epoch 2/2: 10/10 batches in ") and "samples/s" in lines[-1]
+    assert "run ETA 00:00" in lines[-1]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -349,3 +382,21 @@ def test_epoch_evaluation_logs_every_epoch_and_leaves_training_unchanged(tmp_pat
     with pytest.raises(TypeError, match="expected a callable"):
         with epoch_evaluation(3):  # type: ignore[arg-type]
             pass
+
+
+def test_stages_name_themselves_in_the_progress_lines(tmp_path: Path, capsys) -> None:
+    """run_stages labels each stage's epoch lines ("stage 2/2 joint: epoch 1/1"), so a schedule of
+    phases (DR-VAE, VAE-GAN) never prints anonymous "epoch 1/3" lines."""
+    from facefactor.train import OptimizerConfig, Stage, TrainConfig, run_stages
+
+    model = make_model()
+    opt = (lambda: model.parameters(), OptimizerConfig(name="sgd", lr=0.05))
+    cfg = TrainConfig(epochs=1, batch_size=10, tensorboard=False)
+    run_stages(model, cfg, tmp_path, [Stage("a/pretrain", DictDataset(40), opt, loss_fn=mse_loss),
+                                      Stage("joint", DictDataset(40), opt, loss_fn=mse_loss, config={"epochs": 2})])
+    lines = capsys.readouterr().err.strip().splitlines()
+    done = [line for line in lines if " batches in " in line]
+    assert [line.split(": ")[0] for line in done] == ["stage 1/2 pretrain", "stage 2/2 joint", "stage 2/2 joint"]
+    assert done[0].startswith("stage 1/2 pretrain: epoch 1/1: 4/4 batches in ")
+    assert done[2].startswith("stage 2/2 joint: epoch 2/2: 4/4 batches in ")
+    assert all(line.startswith("stage ") for line in lines)  # every line names its stage

@@ -38,10 +38,11 @@ from facefactor.metrics.decomposition import (
     identity_error,
     neutral_distance,
 )
-from facefactor.metrics.recognition import rank1_identification
+from facefactor.metrics.recognition import gallery_and_probes, rank1_identification
 from facefactor.metrics.reconstruction import per_vertex_error, spatial_edge_difference
 from facefactor.metrics.regional import regional_mean
 from facefactor.metrics.summary import summarize
+from facefactor.progress import progress
 
 __all__ = ["EVAL_SCHEMA", "evaluate", "format_eval_table", "CURVE_THRESHOLDS"]
 
@@ -149,6 +150,8 @@ def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "t
     id_codes, id_meshes, exp_meshes = [], [], []
     t_enc = t_dec = t_ref = 0.0
     warm = False
+    # a slow encoder (bilinear's ALS, a fit) takes minutes over a large test set: not silently
+    bar = progress(len(idx), "eval reconstruction", "meshes")
     for b in batches(idx, batch_size):
         gt = np.asarray(store.vertices[b], dtype=np.float64)
         if not np.isfinite(gt).all():  # the store is damaged, not the model's prediction
@@ -174,6 +177,8 @@ def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "t
             id_codes.append(_np(codes.identity))
             id_meshes.append(_np(model.identity_mesh(codes)).astype(np.float32))
             exp_meshes.append(_np(model.expression_mesh(codes)).astype(np.float32))
+        bar.update(len(b))
+    bar.close()
     n = len(idx)
     doc["reconstruction"] = plain.section(idx)
     if refined is not None:
@@ -201,20 +206,20 @@ def evaluate(model: Any, store: Any, *, split: str | None = None, part: str = "t
                 dec[key] = fn(meshes[expressive], labels[expressive]).summary()
             except ValueError as err:  # e.g. one test identity: no expression seen twice
                 doc["unsupported"][key] = str(err)
-        true_neutral = np.array([store.neutral_index(i) if store.neutral_index(i) is not None else -1
-                                 for i in ident])
+        true_neutral = store.neutral_table().of(ident)  # over the whole store; -1: none
         has = expressive & (true_neutral >= 0)
         if has.any():
-            gt_neu = np.asarray(store.vertices[np.sort(np.unique(true_neutral[has]))], dtype=np.float64)
-            lookup = {j: k for k, j in enumerate(np.sort(np.unique(true_neutral[has])))}
-            d = neutral_distance(meshes_id[has], gt_neu[[lookup[j] for j in true_neutral[has]]])
+            rows, pos = np.unique(true_neutral[has], return_inverse=True)
+            gt_neu = np.asarray(store.vertices[rows], dtype=np.float64)
+            d = neutral_distance(meshes_id[has], gt_neu[pos.ravel()])
             dec["avd_neu"] = summarize(np.atleast_1d(d))
         else:
             doc["unsupported"]["avd_neu"] = "the test samples have no neutral ground truth"
         doc["decomposition"] = dec
-        gallery = [np.flatnonzero(neutral & (ident == i))[0] for i in dict.fromkeys(ident)
-                   if (neutral & (ident == i)).any()]
-        probes = np.flatnonzero(expressive & np.isin(ident, ident[gallery]))
+        try:
+            gallery, probes = gallery_and_probes(ident, neutral)
+        except ValueError:  # no identity with both a neutral and an expressive sample
+            gallery = probes = np.zeros(0, dtype=np.int64)
         if len(gallery) >= 2 and len(probes):
             r = rank1_identification(codes_id[gallery], ident[gallery], codes_id[probes], ident[probes])
             doc["recognition"] = {"rank1": float(r.accuracy), "n_gallery": len(gallery), "n_probes": int(len(probes))}

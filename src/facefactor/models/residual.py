@@ -28,10 +28,54 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["RESIDUALS", "LinearPrior", "zero_last_layer"]
+__all__ = ["RESIDUALS", "LinearPrior", "check_residual_optimizer", "offset_rms", "zero_last_layer"]
 
 #: The values of every method's ``residual`` config key.
 RESIDUALS = ("none", "linear")
+
+
+def check_residual_optimizer(optimizer: Any, what: str) -> None:
+    """Refuse Adam with coupled L2 weight decay for a residual model.
+
+    Every layer upstream of a zero-initialised last layer gets no gradient from the data until
+    that layer has grown; under Adam an L2 term is normalised like any gradient, so each such
+    weight moves by about ``lr`` per step towards zero and the whole branch is gone after a few
+    hundred steps (measured: CoMA ``residual=linear``, Adam 1e-3 with CoMA's weight decay 5e-4,
+    every decoder weight below 1e-24 after 8 epochs, the training loss flat). Decoupled decay
+    (``adamw``) shrinks weights by ``lr * weight_decay`` of themselves per step instead.
+
+    Args:
+        optimizer: an :class:`facefactor.train.trainer.OptimizerConfig`.
+        what: the config's name in the message (e.g. ``"coma"``).
+    """
+    if optimizer.name == "adam" and optimizer.weight_decay > 0:
+        raise ValueError(f"{what} config: residual=linear with optimizer.name=adam and weight_decay="
+                         f"{optimizer.weight_decay} decays the zero-started residual to nothing; use "
+                         f"optimizer.name=adamw (decoupled decay) or optimizer.weight_decay=0")
+
+
+def offset_rms(vertices: Any, indices: Any, mean: Any, chunk: int = 256) -> float:
+    """The root mean square of the offsets of ``vertices[indices]`` from ``mean``, over samples,
+    vertices and coordinates, read in chunks (memmap friendly).
+
+    Args:
+        vertices: (N, V, 3) float array (e.g. a store's memory-mapped vertices).
+        indices: (n,) sample indices, n >= 1 (in the order given; sort them for a memmap).
+        mean: (V, 3) float, e.g. the training mean face.
+        chunk: samples read at once.
+
+    Returns:
+        ``sqrt(mean (x - mean)^2)`` in the unit of ``vertices`` (float64 sums).
+    """
+    from facefactor._batching import batches
+
+    idx = np.asarray(indices, dtype=np.int64)
+    mean = np.asarray(mean, dtype=np.float64)
+    if idx.size == 0:
+        raise ValueError("offset_rms: no samples")
+    sq = sum(float(((np.asarray(vertices[block], dtype=np.float64) - mean) ** 2).sum())
+             for block in batches(idx, chunk))
+    return float(np.sqrt(sq / (idx.size * mean.size)))
 
 
 def zero_last_layer(module: nn.Module) -> None:
