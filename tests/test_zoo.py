@@ -62,7 +62,7 @@ def test_every_recipe_resolves_its_config():
         config = resolve_config(get_model_class(recipe.method).Config, yaml, list(recipe.overrides))
         if name == "coma-fw":  # a neural method: the cpu profile, the linear model as its start
             assert config.epochs == 8 and config.residual == "linear" and config.val_by == "identity"
-            assert config.optimizer.name == "adam" and config.val_fraction == 0.1
+            assert config.optimizer.name == "adamw" and config.val_fraction == 0.1
 
 
 def test_zoo_list_and_a_bad_demo_as_subprocesses(tmp_path):
