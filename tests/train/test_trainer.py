@@ -349,3 +349,41 @@ def test_epoch_evaluation_logs_every_epoch_and_leaves_training_unchanged(tmp_pat
     with pytest.raises(TypeError, match="expected a callable"):
         with epoch_evaluation(3):  # type: ignore[arg-type]
             pass
+
+
+def _diverging_run(run_dir: Path, *, val_start: bool, epochs: int = 3, resume: bool = False):
+    """Training on the toy function while validating on its negation: every epoch makes the
+    validation loss worse than the starting model's."""
+    from facefactor.train import Stage, run_stages
+
+    model = make_model(dropout=0.3)
+    val = DictDataset(16, seed=0)
+    val.y = -val.y
+    cfg = TrainConfig(epochs=epochs, batch_size=8, seed=3, progress=False, tensorboard=False, device="cpu",
+                      val_start=val_start, resume=resume)
+    stage = Stage("", DictDataset(32), (model.parameters, OptimizerConfig(lr=3e-2)), loss_fn=mse_loss,
+                  trainer_kwargs={"val_data": val}, restore_best=True)
+    return model, val, run_stages(model, cfg, run_dir, [stage])[""]
+
+
+def test_val_start_makes_the_starting_model_a_best_candidate(tmp_path: Path) -> None:
+    start = make_model(dropout=0.3).state_dict()
+    model, val, result = _diverging_run(tmp_path / "a", val_start=True)
+    model.eval()
+    with torch.no_grad():
+        start_loss = float((nn.Sequential(*model)(val.x) - val.y).square().mean())
+    assert result.best_epoch == 0 and result.start is not None
+    assert result.start["val/loss"] == pytest.approx(start_loss, rel=1e-6)
+    assert all(r["val/loss"] > result.start["val/loss"] for r in result.history)
+    # Stage(restore_best=True) put the starting weights back, exactly
+    assert all(torch.equal(v, start[k]) for k, v in model.state_dict().items())
+    # the training itself is what it is without val_start (dropout draws included)
+    plain_model, _, plain = _diverging_run(tmp_path / "b", val_start=False)
+    assert [r["train/loss"] for r in plain.history] == [r["train/loss"] for r in result.history]
+    assert plain.best_epoch == 1 and plain.start is None
+    last = load_checkpoint(tmp_path / "a" / "checkpoints" / "last").model_state
+    assert all(torch.equal(last[k], v) for k, v in load_checkpoint(
+        tmp_path / "b" / "checkpoints" / "last").model_state.items())
+    # a resumed run keeps epoch 0 as its best and its start logs
+    _, _, resumed = _diverging_run(tmp_path / "a", val_start=True, epochs=4, resume=True)
+    assert resumed.resumed_from == 3 and resumed.best_epoch == 0 and resumed.start == result.start

@@ -122,6 +122,8 @@ class Stage:
         config: changes to the method config's :class:`TrainConfig` fields for this stage
             (``epochs``, ``batch_size``, ...); a stage of 0 epochs is skipped.
         trainer_kwargs: further :class:`Trainer` arguments (``val_data``, ``val_fn``, ``best_metric``).
+        restore_best: after the stage, load its best checkpoint into the model (:func:`restore_best`;
+            early stopping stage by stage, so the next stage starts from the best model).
     """
 
     name: str
@@ -131,6 +133,7 @@ class Stage:
     step: TrainStep | None = None
     config: Mapping[str, Any] = field(default_factory=dict)
     trainer_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    restore_best: bool = False
 
 
 def run_stages(model: nn.Module, config: Any, run_dir: str | Path, stages: Iterable[Stage]
@@ -165,4 +168,6 @@ def run_stages(model: nn.Module, config: Any, run_dir: str | Path, stages: Itera
                           label=f"stage {k + 1}/{len(stages)} {Path(stage.name).name}" if stage.name else "",
                           **dict(stage.trainer_kwargs))
         results[stage.name] = trainer.fit()
+        if stage.restore_best:
+            restore_best(model, trainer.run_dir, results[stage.name], cfg.keep_best)
     return results

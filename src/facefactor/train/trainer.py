@@ -78,7 +78,8 @@ __all__ = [
 
 Batch = Any
 #: Config keys a resumed run may change without a warning.
-_RESUME_FREE = frozenset({"epochs", "resume", "progress", "tensorboard", "log_every", "num_workers", "device"})
+_RESUME_FREE = frozenset({"epochs", "resume", "progress", "tensorboard", "log_every", "num_workers", "device",
+                          "val_start"})  # val_start only acts on a fresh start
 #: ``loss_fn(model, batch, info) -> (loss, logs)``: ``loss`` a scalar tensor, the mean over the
 #: batch's samples; ``logs`` a dict of scalars (floats or 0-d tensors) to log.
 LossFn = Callable[[nn.Module, Batch, "StepInfo"], "tuple[Tensor, Mapping[str, Any]]"]
@@ -112,6 +113,11 @@ class TrainConfig:
         resume: continue from ``RUN/checkpoints/last`` if it exists.
         device: ``"auto"`` (CUDA if available), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``.
         keep_best: keep ``checkpoints/best`` for the best value of the trainer's best metric.
+        val_start: with validation data, also validate the model before the first epoch ("epoch
+            0"), so that the starting model is a candidate for ``checkpoints/best`` (a model that
+            starts as a closed-form fit, e.g. ``residual="linear"``, is then never returned worse
+            than it started on the validation data). The random generators are restored after
+            it, so the training itself is unchanged; ignored on resume.
     """
 
     epochs: int = 10
@@ -129,6 +135,7 @@ class TrainConfig:
     resume: bool = False
     device: str = "auto"
     keep_best: bool = True
+    val_start: bool = False
 
     def validate(self) -> None:
         for name in ("epochs", "batch_size"):
@@ -313,9 +320,10 @@ class TrainResult:
         history: one dict per epoch, as the rows of ``log.csv``.
         best_metric: the metric that chose ``checkpoints/best``.
         best_value: its best value (None if never measured).
-        best_epoch: the epoch (1-based) of the best value.
+        best_epoch: the epoch (1-based) of the best value; 0 for the starting model (``val_start``).
         resumed_from: the epoch a resumed run started after, else None.
         wall_time_s: seconds this call took.
+        start: the validation logs (``val/*``) of the starting model with ``val_start``, else None.
     """
 
     epochs: int
@@ -326,6 +334,7 @@ class TrainResult:
     best_epoch: int | None
     resumed_from: int | None
     wall_time_s: float
+    start: dict[str, float] | None = None
 
 
 def _scalar(value: Any, key: str) -> float:
@@ -467,6 +476,7 @@ class Trainer:
         self.epoch = 0
         self.best_value: float | None = None
         self.best_epoch: int | None = None
+        self.start: dict[str, float] | None = None
         self._epoch_seconds: list[float] = []
 
     # -- data ----------------------------------------------------------------------------------
@@ -493,6 +503,7 @@ class Trainer:
             "rng": rng_state(),
             "best": {"metric": self.best_metric, "value": self.best_value, "epoch": self.best_epoch},
             "history": self.history,
+            "start": self.start,
             "world_size": self.dist.world_size,
             "config": dataclasses.asdict(self.config),
         }
@@ -542,6 +553,19 @@ class Trainer:
         self.history = list(state["history"])
         best = state["best"]
         self.best_value, self.best_epoch = best["value"], best["epoch"]
+        start = state.get("start")
+        self.start = {str(k): float(v) for k, v in start.items()} if isinstance(start, dict) else None
+
+    def _validate_start(self) -> None:
+        """``val_start``: validate the starting model as epoch 0, a candidate for ``best``."""
+        saved = rng_state()  # the loaders draw seeds: keep the training's random stream as it was
+        self.start = {f"val/{k}": v for k, v in self.validate().items()}
+        set_rng_state(saved)
+        value = self.start.get(self.best_metric)
+        if value is not None and math.isfinite(value):
+            self.best_value, self.best_epoch = float(value), 0
+            if self.dist.is_main and self.config.keep_best:
+                save_checkpoint(self.checkpoint_dir / "best", self.model, self._state())
 
     # -- the loop ------------------------------------------------------------------------------
     def fit(self) -> TrainResult:
@@ -577,6 +601,8 @@ class Trainer:
             seed_everything(cfg.seed + 1_000_003 * self.dist.rank)
         self.model.to(self.device)
         dist_utils.broadcast_module(self.model)
+        if resumed_from is None and cfg.val_start and self.val_data is not None:
+            self._validate_start()
 
         epochs_log = CsvLog(self.run_dir / "log.csv", leading=("epoch", "step")) if main else None
         steps_log = CsvLog(self.run_dir / "steps.csv", leading=("epoch", "step")) if main and cfg.log_every else None
@@ -610,7 +636,8 @@ class Trainer:
             board.close()
         return TrainResult(epochs=self.epoch, steps=self.step, history=list(self.history),
                            best_metric=self.best_metric, best_value=self.best_value, best_epoch=self.best_epoch,
-                           resumed_from=resumed_from, wall_time_s=time.perf_counter() - start_time)
+                           resumed_from=resumed_from, wall_time_s=time.perf_counter() - start_time,
+                           start=self.start)
 
     def _train_epoch(self, sampler: dist_utils.ShardedBatchSampler, loader: Any,
                      steps_log: CsvLog | None) -> tuple[dict[str, Any], bool]:
