@@ -377,6 +377,38 @@ class PartSwapAugment:
         self._draws[i] = k + 1
         return np.random.default_rng([self.seed, i, k])
 
+    def donors(self, b: int, indices: Any = None, expressions: Any = None, identities: Any = None
+               ) -> np.ndarray:
+        """The draws of a batch of ``b`` faces: (b,) int64 the pool row of each face's donor, -1
+        for a face left as it is. Advances the draws as a call does (a method that builds its
+        own composites from the donors, e.g. of the faces' neutrals too, calls this instead)."""
+        idx, exp, ide = (None if a is None else np.asarray(a.cpu().numpy() if hasattr(a, "cpu") else a
+                                                            ).reshape(-1)
+                         for a in (indices, expressions, identities))
+        for name, arr in (("indices", idx), ("expressions", exp), ("identities", ide)):
+            if arr is not None and arr.shape != (b,):
+                raise ValueError(f"PartSwapAugment: expected {b} {name}, got shape {arr.shape}")
+        out = np.full(b, -1, dtype=np.int64)
+        if idx is None:  # one stream, in call order
+            hit = self.rng.random(b) < self.prob
+            drawn = self.rng.integers(0, self.pool.shape[0], size=b)
+            out[hit] = drawn[hit]
+            return out
+        for r in range(b):
+            g = self._generator(idx[r])
+            if not g.random() < self.prob:
+                continue
+            ok = np.ones(self.pool.shape[0], dtype=bool)
+            if exp is not None and self.pool_expressions is not None:
+                ok &= self.pool_expressions == exp[r]
+            if ide is not None and self.pool_identities is not None:
+                other = ok & (self.pool_identities != ide[r])
+                ok = other if other.any() else ok
+            choices = np.flatnonzero(ok)
+            out[r] = (int(choices[g.integers(choices.size)]) if choices.size
+                      else int(g.integers(self.pool.shape[0])))
+        return out
+
     def __call__(self, verts: Any, indices: Any = None, expressions: Any = None,
                  identities: Any = None) -> Any:
         is_torch = hasattr(verts, "detach")
@@ -384,36 +416,10 @@ class PartSwapAugment:
         if x.ndim != 3 or x.shape[1:] != (self.swapper.num_vertices, 3):
             raise ValueError(f"PartSwapAugment: expected (B, {self.swapper.num_vertices}, 3) "
                              f"vertices, got {tuple(x.shape)}")
-        b = x.shape[0]
-        idx, exp, ide = (None if a is None else np.asarray(a.cpu().numpy() if hasattr(a, "cpu") else a
-                                                            ).reshape(-1)
-                         for a in (indices, expressions, identities))
-        for name, arr in (("indices", idx), ("expressions", exp), ("identities", ide)):
-            if arr is not None and arr.shape != (b,):
-                raise ValueError(f"PartSwapAugment: expected {b} {name}, got shape {arr.shape}")
+        donors = self.donors(x.shape[0], indices, expressions, identities)
         out = np.array(x, dtype=np.float64)
-        if idx is None:  # one stream, in call order
-            hit = self.rng.random(b) < self.prob
-            donors = self.rng.integers(0, self.pool.shape[0], size=b)
-        for r in range(b):
-            if idx is not None:
-                g = self._generator(idx[r])
-                if not g.random() < self.prob:
-                    continue
-                ok = np.ones(self.pool.shape[0], dtype=bool)
-                if exp is not None and self.pool_expressions is not None:
-                    ok &= self.pool_expressions == exp[r]
-                if ide is not None and self.pool_identities is not None:
-                    other = ok & (self.pool_identities != ide[r])
-                    ok = other if other.any() else ok
-                choices = np.flatnonzero(ok)
-                d = (int(choices[g.integers(choices.size)]) if choices.size
-                     else int(g.integers(self.pool.shape[0])))
-            else:
-                if not hit[r]:
-                    continue
-                d = int(donors[r])
-            donor = self.pool[d]
+        for r in np.flatnonzero(donors >= 0):
+            donor = self.pool[donors[r]]
             out[r] = (self.swapper.swap(out[r], donor, self.parts) if self.onto_pool
                       else self.swapper.swap(donor, out[r], self.parts))
         if is_torch:

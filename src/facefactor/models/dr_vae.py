@@ -67,6 +67,25 @@ branch on the training samples and the DR-augmented neutrals (:mod:`facefactor.m
 
     L_total = L_rec + L_dis + L_id + L_exp + 1e-5 KL_id + 1e-5 KL_exp.
 
+Not in the paper, switches of the training recipe (``"none"`` / 0 keep the published model):
+
+- ``residual="linear"`` builds the model on the linear identity + expression model in the same
+  feature space (:class:`facefactor.models.residual.LinearPrior` fitted on the raw DR features
+  of the training samples: identity PCA of the neutrals' features, expression PCA of each
+  sample's offset from its own neutral's; ``G_lin = mean + B_id (sd_id z_id) + B_exp (sd_exp z_exp)``).
+  In normalised units, the identity branch is ``mu_id = c_id(x) + fc_mu(h)`` with ``c_id`` the
+  prior's standardised least-squares code, and ``D_id(z) = N(mean + B_id (sd_id z)) + net(z)``;
+  the expression branch likewise with ``D_exp(z) = N(G_bar + B_exp (sd_exp z)) + net(z)`` (the
+  expression on the mean face); the fusion network's output is already a residual on
+  ``G_id + G_exp - G_bar``, whose linear parts add up to ``N(G_lin)`` (the normalisation ``N`` is
+  affine and the weights sum to one). Every network's last layer starts at zero (the
+  log-variance heads at log 1e-4), so the untrained model reconstructs a face exactly as the
+  linear model fitted on DR features does, DR inverse and centroid map included; with
+  ``val_fraction`` every phase validates its starting model too and keeps its best
+  (``val_start``, per-phase early stopping; ``val_by="identity"`` holds out whole identities).
+- ``part_swap``: part-swapped composites as new identities (Gu 2024 §4.1.4), drawn batch by batch
+  on vertices before the DR features are computed (:mod:`facefactor.models.dr_vae_train`).
+
 Checkpoint: weights and buffers (the DR reference ``ref_verts``, faces, normalisation, the
 centroid maps, every ChebConv's Laplacian) in safetensors, the architecture in ``model.json``; the
 :class:`~facefactor.geometry.dr.DRSolver` (its sparse factorisation) is rebuilt from ``ref_verts``
@@ -87,6 +106,7 @@ from facefactor._batching import batches
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models.dr_vae_losses import PHASES, LossWeights
 from facefactor.models._checks import check_code, check_vertex_batch, standard_normal
+from facefactor.models.residual import RESIDUALS, LinearPrior, zero_last_layer
 from facefactor.nn import BACKBONES, MeshConvFactory
 from facefactor.train.trainer import OptimizerConfig, TrainConfig
 
@@ -106,6 +126,11 @@ _NORMALIZATIONS = ("minmax", "standard")
 _EXP_TARGETS = ("auto", "mean", "residual")
 _CENTROIDS = ("regress", "reference")
 _PRIORS = ("standard", "fitted")
+_VAL_BY = ("sample", "identity")
+#: ``residual="linear"``: the variational heads' starting log-variance, a posterior spread of 0.01
+#: prior standard deviations (N(0, I)'s spread would add a whole random identity to every
+#: training face of the untrained model)
+_RESIDUAL_LOGVAR = -9.21
 
 
 def _paper_optimizer() -> OptimizerConfig:
@@ -152,6 +177,20 @@ class DRVAEConfig(TrainConfig):
         dr_gao_weight: for ``"consistent"``, the weight of Gao's edge term that regularises the
             inverse of predicted (not mesh-derived) features; 0 makes the round trip exact, the
             geometry's default 1.0 costs ~0.007 mm on the full ICT face but ~0.3 mm at 400 vertices.
+        residual: ``"none"`` (the paper's model) or ``"linear"``: the branches and the fusion
+            network built on the linear identity + expression model of the training samples'
+            features (DR, or coordinates with ``representation="euclidean"``), each network a
+            zero-initialised residual, so the untrained model is that linear model; every phase
+            then validates its starting model too (``val_start``). See the module docstring.
+        val_fraction: share of the training samples held out for validation (chosen by
+            ``seed``); with validation every phase returns its best model on it (``keep_best``).
+        val_by: what ``val_fraction`` holds out: ``"sample"`` (random faces) or ``"identity"``
+            (whole identities, so that early stopping measures generalisation to new faces).
+        part_swap: probability that a real training face is replaced, batch by batch, by a
+            composite with the nose, eyes and mouth of another training identity's face of the
+            same expression (:class:`facefactor.data.PartSwapAugment`, Gu 2024 §4.1.4); its
+            identity target is the same composite of the two identities' neutrals. 0 (default):
+            none; needs part labels.
         optimizer: optimizer and schedule, fresh for every phase.
     """
 
@@ -193,12 +232,17 @@ class DRVAEConfig(TrainConfig):
     dr_weights: str = "cotangent_clamped"
     dr_inverse: str = "consistent"
     dr_gao_weight: float = 1.0
+    residual: str = "none"
+    val_fraction: float = 0.0
+    val_by: str = "sample"
+    part_swap: float = 0.0
     optimizer: OptimizerConfig = field(default_factory=_paper_optimizer)
 
     def validate(self) -> None:
         super().validate()
         choices = (("representation", _REPRESENTATIONS), ("fusion", _FUSIONS), ("normalize", _NORMALIZATIONS),
-                   ("exp_target", _EXP_TARGETS), ("centroid", _CENTROIDS), ("prior", _PRIORS))
+                   ("exp_target", _EXP_TARGETS), ("centroid", _CENTROIDS), ("prior", _PRIORS),
+                   ("residual", RESIDUALS), ("val_by", _VAL_BY))
         if self.backbone not in BACKBONES:
             raise ValueError(f"config backbone: expected one of {', '.join(BACKBONES)}, got {self.backbone!r}")
         if self.spiral_length < 1:
@@ -232,6 +276,10 @@ class DRVAEConfig(TrainConfig):
                      "dr_gao_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"config val_fraction: expected a fraction in [0, 1), got {self.val_fraction}")
+        if not 0.0 <= self.part_swap <= 1.0:
+            raise ValueError(f"config part_swap: expected a probability in [0, 1], got {self.part_swap}")
         if self.dr_inverse not in ("consistent", "gao"):
             raise ValueError(f"config dr_inverse: expected consistent or gao, got {self.dr_inverse!r}")
         self.optimizer.validate()
@@ -278,6 +326,11 @@ class BranchVAE(nn.Module):
         conv: a factory ``conv(c_in, c_out)`` of the mesh convolutions (e.g. a
             :class:`facefactor.nn.MeshConvFactory` for SpiralConv); None for ChebConv with
             ``laplacian``, ``nnz`` and ``K``.
+
+    ``residual="linear"`` (:meth:`set_linear`): the branch adds the networks to a linear code and
+    decoder, ``mu = codes(x) + fc_mu(h)`` and ``decode(z) = features(z) + net(z)`` (tanh on the
+    network's part only); :meth:`set_linear` zeroes ``fc_mu`` and the decoder's last layer and
+    starts the log-variance head at a small constant, so the untrained branch is the linear one.
     """
 
     def __init__(self, num_vertices: int, in_channels: int, latent: int, laplacian: Any = None, *,
@@ -296,6 +349,18 @@ class BranchVAE(nn.Module):
         self.dec_fc1 = nn.Linear(latent, hidden)
         self.dec_fc2 = nn.Linear(hidden, num_vertices * in_channels)
         self.tanh_output = tanh_output
+        self.linear: tuple[Callable[[Tensor], Tensor], Callable[[Tensor], Tensor]] | None = None
+
+    def set_linear(self, codes: Callable[[Tensor], Tensor], features: Callable[[Tensor], Tensor],
+                   logvar: float = _RESIDUAL_LOGVAR) -> None:
+        """Make the networks residuals of a linear branch: ``codes(x (B, V, C)) -> (B, L)`` and
+        ``features(z (B, L)) -> (B, V, C)``, both in normalised units (functions of the owner's
+        buffers; not part of the state dict)."""
+        self.linear = (codes, features)
+        for layer in (self.fc_mu, self.dec_fc2):
+            zero_last_layer(layer)
+        nn.init.zeros_(self.fc_logvar.weight)
+        nn.init.constant_(self.fc_logvar.bias, logvar)
 
     def encode(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``(mu, logvar)``, each (B, L), of features x (B, V, C)."""
@@ -303,12 +368,16 @@ class BranchVAE(nn.Module):
         for conv in self.convs:
             h = self.act(conv(h))
         h = self.act(self.enc_fc(h.reshape(h.shape[0], -1)))
-        return self.fc_mu(h), self.fc_logvar(h)
+        mu = self.fc_mu(h)
+        if self.linear is not None:
+            mu = mu + self.linear[0](x)
+        return mu, self.fc_logvar(h)
 
     def decode(self, z: Tensor) -> Tensor:
         """Features (B, V, C) of codes z (B, L)."""
         out = self.dec_fc2(self.act(self.dec_fc1(z))).view(z.shape[0], self.num_vertices, self.in_channels)
-        return torch.tanh(out) if self.tanh_output else out
+        out = torch.tanh(out) if self.tanh_output else out
+        return out if self.linear is None else out + self.linear[1](z)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         mu, logvar = self.encode(x)
@@ -334,6 +403,9 @@ class FusionNet(nn.Module):
         tail: widths after the blocks (then one ChebConv to C, no activation).
         negative_slope: LeakyReLU slope.
         conv: a factory ``conv(c_in, c_out)`` of the mesh convolutions; None for ChebConv.
+
+    Its output is already a residual on the additive composition; with ``out`` zeroed
+    (``residual="linear"``) the untrained network is that composition exactly.
     """
 
     def __init__(self, num_vertices: int, channels_per_vertex: int, laplacian: Any = None, *,
@@ -413,7 +485,10 @@ class DRVAE(FaceModel):
     Config keys (``model.json``): num_vertices, num_faces, representation, fusion, latent_id,
     latent_exp, K, channels, id_conv_out, exp_conv_out, hidden, fusion_channels, fusion_blocks,
     fusion_tail, negative_slope, normalize, bound, exp_target (as resolved on the data),
-    centroid, prior, dr_weights, dr_inverse, dr_gao_weight, laplacian_nnz.
+    centroid, prior, dr_weights, dr_inverse, dr_gao_weight, laplacian_nnz, backbone, spiral_length,
+    residual ("none" when absent). With ``residual="linear"`` also the buffers of ``linear_prior``
+    (:class:`facefactor.models.residual.LinearPrior` on the V C raw features: ``mean``,
+    ``basis_id``, ``basis_exp``, ``pinv``, ``sd_id``, ``sd_exp``).
     """
 
     capabilities = frozenset({"reconstruct", "disentangle", "sample"})
@@ -458,6 +533,49 @@ class DRVAE(FaceModel):
         self.register_buffer("exp_prior_mean", torch.zeros(le))
         self.register_buffer("exp_prior_factor", torch.eye(le))
         self._solver_cache: tuple[tuple, Any] | None = None
+        self.residual = cfg.get("residual", "none")  # absent in checkpoints from before the switch
+        if self.residual not in RESIDUALS:
+            raise ValueError(f"dr-vae config: residual expected one of {list(RESIDUALS)}, got {self.residual!r}")
+        self.linear_prior: LinearPrior | None = None
+        if self.residual == "linear":
+            self.linear_prior = LinearPrior(v * c, li, le)
+            self.id_branch.set_linear(self._linear_id_codes, self._linear_id_features)
+            self.exp_branch.set_linear(self._linear_exp_codes, self._linear_exp_features)
+            if self.fusion_net is not None:
+                zero_last_layer(self.fusion_net.out)
+
+    # -- residual="linear": the linear model in normalised feature units -----------------------
+    def set_linear_prior(self, prior: LinearPrior) -> None:
+        """The linear model of ``residual="linear"``, fitted on raw (not normalised) features."""
+        if self.linear_prior is None:
+            raise ValueError("dr-vae: set_linear_prior needs residual='linear'")
+        want = (self.linear_prior.dim, self.latent_id, self.latent_exp)
+        if (prior.dim, prior.latent_id, prior.latent_exp) != want:
+            raise ValueError(f"dr-vae: expected a prior of (dim, latent_id, latent_exp) = {want}, got "
+                             f"({prior.dim}, {prior.latent_id}, {prior.latent_exp})")
+        self.linear_prior.load_state_dict(prior.state_dict())
+
+    def _linear_codes(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        raw = x * self.feat_scale.to(x.dtype) + self.feat_center.to(x.dtype)
+        return self.linear_prior.codes(raw.reshape(x.shape[0], -1))
+
+    def _linear_id_codes(self, x: Tensor) -> Tensor:
+        return self._linear_codes(x)[0]
+
+    def _linear_exp_codes(self, x: Tensor) -> Tensor:
+        return self._linear_codes(x)[1]
+
+    def _linear_id_features(self, z: Tensor) -> Tensor:
+        """The identity mesh of the linear model, ``mean + B_id (sd_id z)``, normalised."""
+        raw = self.linear_prior.identity(z).view(z.shape[0], self.num_vertices, self.channels_per_vertex)
+        return (raw - self.feat_center.to(z.dtype)) / self.feat_scale.to(z.dtype)
+
+    def _linear_exp_features(self, z: Tensor) -> Tensor:
+        """The expression mesh of the linear model, ``G_bar + B_exp (sd_exp z)`` (the expression
+        on the mean face), normalised; so the additive fusion of the two linear meshes,
+        ``G_id + G_exp - G_bar``, is the linear model's face."""
+        off = self.linear_prior.expression(z).view(z.shape[0], self.num_vertices, self.channels_per_vertex)
+        return self.mean_feature.to(z.dtype) + off / self.feat_scale.to(z.dtype)
 
     # -- construction --------------------------------------------------------------------------
     @classmethod
@@ -505,6 +623,7 @@ class DRVAE(FaceModel):
             "dr_inverse": config.dr_inverse,
             "dr_gao_weight": float(config.dr_gao_weight), "laplacian_nnz": int(lap.nnz) if lap is not None else 0,
             "backbone": config.backbone, "spiral_length": int(config.spiral_length),
+            "residual": config.residual,
         }
         model = cls(model_config, laplacian=lap, spirals=spirals)
         c = model.channels_per_vertex

@@ -8,7 +8,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -23,29 +23,56 @@ from facefactor.train import Stage, run_stages
 if TYPE_CHECKING:
     from facefactor.models.dr_vae import DRVAE, DRVAEConfig
 
-__all__ = ["TrainingData", "feature_normalization", "prepare_training_data", "train_dr_vae"]
+__all__ = ["PartSwapFeatures", "TrainingData", "feature_normalization", "fit_linear_prior", "prepare_training_data",
+           "train_dr_vae"]
 
 _CHUNK = 256  # meshes per batched DR computation
+#: DR-VAE's random stream of the validation hold-out (facefactor.train.holdout).
+_HOLDOUT_STREAM = 0xD7AE
 _NORMALIZATIONS = ("minmax", "standard")  # the choices of DRVAEConfig.normalize
 
 
 def train_dr_vae(cls: Any, store: Any, train_indices: Any, config: DRVAEConfig, run_dir: Path) -> "DRVAE":
     """The training of :meth:`facefactor.models.dr_vae.DRVAE.train_model` (``cls`` the model class)."""
+    from facefactor.train import holdout
+
     config.validate()
     run_dir = Path(run_dir)
     t0 = time.perf_counter()
-    data = prepare_training_data(store, train_indices, config)
+    idx = as_index_array(train_indices, len(store), "train_indices")
+    if idx.size == 0:
+        raise ValueError("dr-vae: no training samples")
+    groups = np.asarray(store.samples.identity)[idx] if config.val_by == "identity" else None
+    fit_idx, val_idx = holdout(idx, config.val_fraction, config.seed, _HOLDOUT_STREAM, "dr-vae", groups=groups)
+    if config.part_swap > 0 and store.regions is None:
+        raise ValueError(f"dr-vae: part_swap={config.part_swap} needs part labels (regions.npy) in the store")
+    data = prepare_training_data(store, fit_idx, config, val_indices=val_idx)
     prep_s = time.perf_counter() - t0
     model = cls.build(data.ref_verts, store.faces, config, center=data.center, scale=data.scale,
                       exp_target=data.exp_target)
+    if config.residual == "linear":
+        model.set_linear_prior(fit_linear_prior(store, data, config))
     weights = config.loss_weights()
     phase_rows = {"id": np.arange(data.num_real + data.num_augmented), "exp": np.arange(data.num_real),
                   "fusion": np.arange(data.num_real), "joint": np.arange(data.num_real)}
     phase_params = {"id": lambda: model.id_branch.parameters(), "exp": lambda: model.exp_branch.parameters(),
                     "fusion": lambda: model.fusion_net.parameters(), "joint": lambda: model.parameters()}
+    has_val = data.num_val > 0
+    kwargs: dict[str, Any] = {}
+    if has_val:
+        kwargs["val_data"] = data.val_dataset()
+        if config.residual == "linear":  # keep what the model is for: its faces, in mm
+            kwargs["best_metric"] = "val/e_avd"
+    swap_s: list[float] = []
+    if config.part_swap > 0:
+        kwargs["collate_fn"] = PartSwapFeatures(store, data, model.solver, config, seconds=swap_s)
+    # residual="linear": the starting model of every phase (the linear one, at first) is a candidate
+    stage_cfg = {"val_start": True} if config.residual == "linear" else {}
     stages = [Stage(f"phases/{k + 1}-{phase}", data.dataset(phase_rows[phase]),
                     (phase_params[phase], config.optimizer), loss_fn=phase_loss(phase, weights),
-                    config={"epochs": epochs})
+                    config={"epochs": epochs, **stage_cfg}, restore_best=has_val,
+                    trainer_kwargs={**kwargs, **({"val_fn": _validation(phase_loss(phase, weights))}
+                                                 if has_val else {})})
               for k, (phase, epochs) in enumerate(config.phase_epochs().items())]
     results = run_stages(model, config, run_dir, stages)
     timings = {s.name.split("-", 1)[1]: results[s.name].wall_time_s for s in stages if s.name in results}
@@ -58,28 +85,147 @@ def train_dr_vae(cls: Any, store: Any, train_indices: Any, config: DRVAEConfig, 
         if regress:
             model.fit_centroids(data, rows, zi, ze)
     doc = {"prepare_s": round(prep_s, 3), "phase_wall_s": {k: round(v, 3) for k, v in timings.items()},
-           **data.summary()}
+           "best_epoch": {s.name.split("-", 1)[1]: results[s.name].best_epoch for s in stages
+                          if s.name in results and has_val},
+           **({"part_swap_s": round(sum(swap_s), 3)} if config.part_swap > 0 else {}), **data.summary()}
     with atomic_path(run_dir / "dr_vae_data.json") as tmp:
         tmp.write_text(json.dumps(doc, indent=2) + "\n")
     return model
 
 
-class _FeatureDataset(torch.utils.data.Dataset):
-    """Items ``{"x", "id", "exp"}`` (each (V, C) float32) of the prepared training rows."""
+def _validation(loss_fn: Any) -> Any:
+    """A phase's validation: its loss terms and ``e_avd``, the mean vertex distance (mm) of the
+    whole model's reconstructions of the validation faces (DR inverse with each face's own
+    centroid: the centroid map is fitted after training)."""
 
-    def __init__(self, data: "TrainingData", rows: np.ndarray):
+    def val_fn(model: Any, batch: dict[str, Any], info: Any) -> dict[str, Any]:
+        loss, logs = loss_fn(model, batch, info)
+        x, verts = batch["x"], batch["verts"]
+        g_id = model.id_branch.decode(model.id_branch.encode(x)[0])
+        g_exp = model.exp_branch.decode(model.exp_branch.encode(x)[0])
+        rec = model.vertices_from_features(model.fuse(g_id, g_exp), verts.mean(dim=1))
+        return {"loss": loss, **logs, "e_avd": (rec.to(verts.dtype) - verts).norm(dim=-1).mean()}
+
+    return val_fn
+
+
+def fit_linear_prior(store: Any, data: "TrainingData", config: DRVAEConfig) -> Any:
+    """The linear model of ``residual="linear"`` on the real training rows' raw features.
+
+    :class:`facefactor.models.residual.LinearPrior` of the features ``x * scale + center``
+    (the DR features, or coordinates for ``representation="euclidean"``) with the store's
+    identity and neutral labels and the model's code sizes.
+    """
+    from facefactor.models.residual import LinearPrior
+
+    n = data.num_real
+    raw = data.features[:n].astype(np.float64) * data.scale + data.center  # (N, V, C)
+    samples = store.samples
+    return LinearPrior.fit(raw.reshape(n, -1), np.asarray(samples.identity)[data.sample_index],
+                           np.asarray(samples.is_neutral)[data.sample_index], np.arange(n),
+                           config.latent_id, config.latent_exp, seed=config.seed)
+
+
+class _FeatureDataset(torch.utils.data.Dataset):
+    """Items ``{"x", "id", "exp", "row"}`` (features (V, C) float32; ``row`` the row of
+    :attr:`TrainingData.features`) of the prepared rows."""
+
+    def __init__(self, data: "TrainingData", rows: np.ndarray, verts: np.ndarray | None = None):
         self.rows = np.asarray(rows, dtype=np.int64)
         self.feats = torch.from_numpy(data.features)
         self.exp_feats = torch.from_numpy(data.exp_features)
         self.id_row, self.exp_row = data.id_row, data.exp_row
+        self.verts = None if verts is None else torch.from_numpy(np.asarray(verts, dtype=np.float32))
 
     def __len__(self) -> int:
         return len(self.rows)
 
     def __getitem__(self, item: int) -> dict[str, Tensor]:
         r = int(self.rows[item])
-        return {"x": self.feats[r], "id": self.feats[int(self.id_row[r])],
-                "exp": self.exp_feats[int(self.exp_row[r])]}
+        out = {"x": self.feats[r], "id": self.feats[int(self.id_row[r])],
+               "exp": self.exp_feats[int(self.exp_row[r])], "row": r}
+        if self.verts is not None:
+            out["verts"] = self.verts[item]
+        return out
+
+
+class PartSwapFeatures:
+    """``part_swap``: a DataLoader collate of the prepared rows that replaces real training faces
+    by part-swapped composites (Gu 2024 §4.1.4), as new identities.
+
+    For each real training row (``row < num_real``) drawn by
+    :meth:`facefactor.data.PartSwapAugment.donors` (probability ``config.part_swap``; a donor of
+    the same expression and another identity among the training faces; seeded per sample), on
+    vertices: the composite ``c`` = the donor's nose, eyes and mouth on the face, Laplacian-
+    blended; its identity mesh = the same composite of the donor's and the face's neutrals; its
+    expression mesh: for ``exp_target="mean"`` the face's own (same expression label), for
+    ``"residual"`` ``c``'s DR relative to the composite neutral. The rows' features ``x``, ``id``
+    (and ``exp``) are then computed as in :func:`prepare_training_data` and normalised. Augmented
+    and validation rows pass unchanged.
+
+    Args:
+        store: the training store (vertices, part labels).
+        data: the prepared rows.
+        solver: the :class:`~facefactor.geometry.dr.DRSolver` of the DR reference.
+        config: ``part_swap``, ``seed``, ``representation``, ``exp_target`` and the DR settings.
+        seconds: optional list each call appends its wall time to.
+    """
+
+    def __init__(self, store: Any, data: "TrainingData", solver: Any, config: DRVAEConfig,
+                 seconds: list[float] | None = None):
+        from facefactor.data.swap import PartSwapAugment
+
+        self.store, self.data, self.solver, self.config = store, data, solver, config
+        self.dr = config.representation == "dr"
+        self.augment = PartSwapAugment.from_store(store, data.sample_index, prob=config.part_swap,
+                                                  seed=config.seed)
+        self.expression_ids = np.asarray(store.expression_ids)
+        self.identity_ids = np.asarray(store.identity_ids)
+        self.seconds = seconds
+        self.center = torch.from_numpy(data.center)
+        self.scale = torch.from_numpy(data.scale)
+
+    def _features(self, verts: np.ndarray) -> Tensor:
+        raw = torch.from_numpy(self.solver.features(verts) if self.dr else verts)
+        return ((raw - self.center) / self.scale).float()
+
+    def __call__(self, items: Sequence[dict[str, Any]]) -> dict[str, Any]:
+        from torch.utils.data import default_collate
+
+        t0 = time.perf_counter()
+        batch = default_collate(list(items))
+        rows = batch["row"].numpy()
+        real = np.flatnonzero(rows < self.data.num_real)
+        sample = self.data.sample_index[rows[real]]
+        donors = self.augment.donors(real.size, indices=sample, expressions=self.expression_ids[sample],
+                                     identities=self.identity_ids[sample])
+        hit = donors >= 0
+        if hit.any():
+            k, d, s = real[hit], donors[hit], sample[hit]
+            swap, parts = self.augment.swapper.swap, self.augment.parts
+            faces = np.asarray(self.store.vertices[np.sort(s)], dtype=np.float64)[np.argsort(np.argsort(s))]
+            own_neutral = self.data.sample_index[self.data.id_row[rows[k]]]
+            donor_neutral = self.data.sample_index[self.data.id_row[d]]
+            comp = np.stack([swap(self.augment.pool[j], f, parts) for j, f in zip(d, faces)])
+            neutral = np.stack([swap(np.asarray(self.store.vertices[a], dtype=np.float64),
+                                     np.asarray(self.store.vertices[b], dtype=np.float64), parts)
+                                for a, b in zip(donor_neutral, own_neutral)])
+            batch["x"][k] = self._features(comp)
+            batch["id"][k] = self._features(neutral)
+            if self.data.exp_target == "residual":
+                if self.dr:
+                    from facefactor.geometry.dr import DRSolver
+
+                    raw = np.stack([DRSolver(nf, np.asarray(self.store.faces, dtype=np.int64),
+                                             weights=self.config.dr_weights,
+                                             inverse=self.config.dr_inverse).features(c[None])[0]
+                                    for c, nf in zip(comp, neutral)])
+                else:
+                    raw = self.data.ref_verts + comp - neutral
+                batch["exp"][k] = ((torch.from_numpy(raw) - self.center) / self.scale).float()
+        if self.seconds is not None:
+            self.seconds.append(time.perf_counter() - t0)
+        return batch
 
 
 @dataclass
@@ -103,6 +249,9 @@ class TrainingData:
             of its identity mesh and of its expression mesh (targets of the centroid maps).
         exp_target: "mean" or "residual" as used.
         sample_index: (N,) int64 the store indices of the real rows.
+        num_val: W, the validation rows after the augmented ones (:attr:`val_rows`).
+        val_index: (W,) int64 the store indices of the validation rows.
+        val_verts: (W, V, 3) float32 their faces, mm.
     """
 
     ref_verts: np.ndarray
@@ -117,14 +266,28 @@ class TrainingData:
     centroids: dict[str, np.ndarray]
     exp_target: str
     sample_index: np.ndarray
+    num_val: int = 0
+    val_index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    val_verts: np.ndarray | None = None
     info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def val_rows(self) -> np.ndarray:
+        """(W,) the rows of :attr:`features` of the validation samples."""
+        start = self.num_real + self.num_augmented
+        return np.arange(start, start + self.num_val)
 
     def dataset(self, rows: np.ndarray) -> _FeatureDataset:
         """A map-style dataset over ``rows`` of :attr:`features`."""
         return _FeatureDataset(self, rows)
 
+    def val_dataset(self) -> _FeatureDataset:
+        """The validation rows, each item also with its face's ``"verts"`` (V, 3) float32 mm."""
+        return _FeatureDataset(self, self.val_rows, self.val_verts)
+
     def summary(self) -> dict[str, Any]:
-        return {"num_real": self.num_real, "num_augmented": self.num_augmented, "exp_target": self.exp_target,
+        return {"num_real": self.num_real, "num_augmented": self.num_augmented, "num_val": self.num_val,
+                "exp_target": self.exp_target,
                 "num_expression_targets": int(len(self.exp_features) - 1),
                 "channels_per_vertex": int(self.features.shape[2]), **self.info}
 
@@ -136,19 +299,24 @@ def _resolve_exp_target(mode: str, identity: np.ndarray, expression: np.ndarray)
     return "mean" if len(pairs) == len(identity) else "residual"
 
 
-def prepare_training_data(store: Any, train_indices: Any, config: DRVAEConfig) -> TrainingData:
+def prepare_training_data(store: Any, train_indices: Any, config: DRVAEConfig,
+                          val_indices: Any = None) -> TrainingData:
     """Features of the training triplets (§3.1, §4.1) and the DR augmentation (§3.4).
 
     Args:
         store: a :class:`facefactor.data.Store` (vertices, faces, samples).
         train_indices: (N,) training sample indices.
         config: the representation, augmentation, targets and normalisation settings.
+        val_indices: optional (W,) validation samples: their triplets are appended after the
+            augmented rows (:attr:`TrainingData.val_rows`), with the training reference,
+            normalisation and expression targets (nothing about them enters those).
 
     Returns:
         :class:`TrainingData`.
 
     Raises:
-        ValueError: for no samples or a training identity without a neutral sample.
+        ValueError: for no samples, a training (or validation) identity without a neutral
+            sample, or (``exp_target="mean"``) a validation expression no training sample has.
     """
     from facefactor.geometry.dr import IDENTITY_FEATURE, DRSolver
     from facefactor.models.dr_augment import augment_identities
@@ -161,7 +329,7 @@ def prepare_training_data(store: Any, train_indices: Any, config: DRVAEConfig) -
     samples = store.samples
     identity = np.asarray(samples.identity)[idx]
     expression = np.asarray(samples.expression)[idx]
-    _, neutral_index, row_identity = reference_neutrals(np.asarray(samples.identity), samples.is_neutral, idx)
+    train_ids, neutral_index, row_identity = reference_neutrals(np.asarray(samples.identity), samples.is_neutral, idx)
     faces = np.asarray(store.faces, dtype=np.int64)
     nv = int(store.vertices.shape[1])
     verts = np.empty((idx.size, nv, 3), dtype=np.float64)
@@ -187,6 +355,7 @@ def prepare_training_data(store: Any, train_indices: Any, config: DRVAEConfig) -
     mean_raw = np.broadcast_to(IDENTITY_FEATURE, (nv, 9)) if dr else ref
     centroid = verts.mean(axis=1)
     exp_target = _resolve_exp_target(config.exp_target, identity, expression)
+    labels = None
     if exp_target == "mean":
         labels, exp_row = np.unique(expression.astype(str), return_inverse=True)
         sums = np.zeros((len(labels), nv, 3))
@@ -199,18 +368,15 @@ def prepare_training_data(store: Any, train_indices: Any, config: DRVAEConfig) -
     else:
         exp_row = np.arange(n)
         if dr:
-            exp_raw = np.empty((n, nv, 9), dtype=np.float32)
-            for i, pos in enumerate(neutral_pos):
-                rows = np.flatnonzero(row_identity == i)
-                own = DRSolver(verts[pos], faces, weights=config.dr_weights, inverse=config.dr_inverse)
-                for block in batches(rows, _CHUNK):
-                    exp_raw[block] = own.features(verts[block])
+            exp_raw = _own_neutral_features(verts, row_identity, verts[neutral_pos], faces, config)
         else:
             exp_raw = (ref + verts - verts[id_row]).astype(np.float32)
         exp_centroid = ref.mean(axis=0) + centroid - centroid[id_row]
     exp_raw = np.concatenate([exp_raw, mean_raw[None].astype(np.float32)])
     mean_row = len(exp_raw) - 1
 
+    val = _validation_rows(store, val_indices, train_ids, neutral_pos, verts, feats_of, exp_target, labels,
+                           faces, ref, config)
     aug = np.zeros((0, nv, c), dtype=np.float32)
     if config.augment > 0:
         neutral_dr = real[neutral_pos].astype(np.float64) if dr else solver.features(verts[neutral_pos])
@@ -218,19 +384,104 @@ def prepare_training_data(store: Any, train_indices: Any, config: DRVAEConfig) -
                                   r_range=config.augment_r, seed=config.seed)
         aug = feats_of(made.vertices)
     a = len(aug)
-    features = np.concatenate([real, aug]) if a else real
+    w = len(val.index)
+    features = np.concatenate([real, aug, val.features]) if a or w else real
     del real, aug
-    center, scale = feature_normalization([features, exp_raw], config.normalize, config.bound)
+    center, scale = feature_normalization([features[:n + a], exp_raw], config.normalize, config.bound)
     for sl in batch_slices(len(features), _CHUNK):
         features[sl] = (features[sl] - center) / scale
+    exp_raw = np.concatenate([exp_raw, val.exp_raw]) if len(val.exp_raw) else exp_raw
     exp_features = ((exp_raw - center) / scale).astype(np.float32)
+    # validation rows: after the augmented ones; their identity meshes are training rows (an
+    # identity of both parts) or their own rows; their expression meshes follow the mean face's row
+    val_id_row = np.where(val.id_row < 0, n + a + val.own_row, neutral_pos[np.maximum(val.id_row, 0)])
+    val_exp_row = np.where(val.exp_row < 0, mean_row + np.cumsum(val.exp_row < 0), val.exp_row)
     return TrainingData(
-        ref_verts=ref, features=features, id_row=np.concatenate([id_row, n + np.arange(a)]).astype(np.int64),
-        exp_features=exp_features, exp_row=np.concatenate([exp_row, np.full(a, mean_row)]).astype(np.int64),
+        ref_verts=ref, features=features,
+        id_row=np.concatenate([id_row, n + np.arange(a), val_id_row]).astype(np.int64),
+        exp_features=exp_features,
+        exp_row=np.concatenate([exp_row, np.full(a, mean_row), val_exp_row]).astype(np.int64),
         num_real=n, num_augmented=a, center=center, scale=scale,
         centroids={"full": centroid, "id": centroid[id_row], "exp": exp_centroid},
-        exp_target=exp_target, sample_index=idx,
+        exp_target=exp_target, sample_index=idx, num_val=w, val_index=val.index, val_verts=val.verts,
         info={"num_identities": int(len(neutral_pos)), "features_s": round(time.perf_counter() - t0, 3)})
+
+
+def _own_neutral_features(verts: np.ndarray, group: np.ndarray, neutrals: np.ndarray, faces: np.ndarray,
+                          config: DRVAEConfig) -> np.ndarray:
+    """DR features (m, V, 9) float32 of ``verts`` (m, V, 3), each relative to its own neutral
+    ``neutrals[group]`` (the expression targets of ``exp_target="residual"``)."""
+    from facefactor.geometry.dr import DRSolver
+
+    out = np.empty(verts.shape[:2] + (9,), dtype=np.float32)
+    for g in np.unique(group):
+        rows = np.flatnonzero(group == g)
+        own = DRSolver(neutrals[g], faces, weights=config.dr_weights, inverse=config.dr_inverse)
+        for block in batches(rows, _CHUNK):
+            out[block] = own.features(verts[block])
+    return out
+
+
+@dataclass
+class _ValidationRows:
+    """Raw features of the validation samples and where their targets are (see
+    :func:`prepare_training_data`): ``id_row`` the training identity (-1: none, then ``own_row``
+    is the validation row of its own neutral); ``exp_row`` the training expression target (-1:
+    its own, in ``exp_raw``, in order)."""
+
+    index: np.ndarray
+    verts: np.ndarray
+    features: np.ndarray
+    id_row: np.ndarray
+    own_row: np.ndarray
+    exp_row: np.ndarray
+    exp_raw: np.ndarray
+
+
+def _validation_rows(store: Any, val_indices: Any, train_ids: np.ndarray, neutral_pos: np.ndarray,
+                     verts: np.ndarray, feats_of: Callable[[np.ndarray], np.ndarray], exp_target: str,
+                     labels: np.ndarray | None, faces: np.ndarray, ref: np.ndarray,
+                     config: DRVAEConfig) -> _ValidationRows:
+    from facefactor.models.linear import reference_neutrals
+
+    nv, c = int(store.vertices.shape[1]), 9 if config.representation == "dr" else 3
+    empty = np.zeros((0, nv, c), dtype=np.float32)
+    none = np.zeros(0, dtype=np.int64)
+    if val_indices is None or len(val_indices) == 0:
+        return _ValidationRows(none, np.zeros((0, nv, 3), dtype=np.float32), empty, none, none, none, empty)
+    vidx = np.sort(as_index_array(val_indices, len(store), "val_indices"))
+    samples = store.samples
+    identity = np.asarray(samples.identity)
+    vverts = np.empty((vidx.size, nv, 3), dtype=np.float64)
+    for sl in batch_slices(vidx.size, _CHUNK):
+        vverts[sl] = store.vertices[vidx[sl]]
+    known = {str(name): k for k, name in enumerate(train_ids)}
+    id_row = np.array([known.get(str(i), -1) for i in identity[vidx]], dtype=np.int64)
+    own_row = np.zeros(vidx.size, dtype=np.int64)
+    neutral = np.empty_like(vverts)  # each validation sample's neutral (targets of "residual")
+    neutral[id_row >= 0] = verts[neutral_pos[id_row[id_row >= 0]]]
+    new = np.flatnonzero(id_row < 0)
+    if new.size:
+        _, new_neutral, new_group = reference_neutrals(identity, samples.is_neutral, vidx[new])
+        own_row[new] = np.searchsorted(vidx, new_neutral)[new_group]
+        neutral[new] = vverts[own_row[new]]
+    if exp_target == "mean":
+        names = np.asarray(samples.expression)[vidx].astype(str)
+        pos = np.searchsorted(labels, names).clip(0, len(labels) - 1)
+        unknown = labels[pos] != names
+        if unknown.any():
+            raise ValueError(f"dr-vae: validation sample {int(vidx[unknown][0])} has expression "
+                             f"{names[unknown][0]!r}, which no training sample has (exp_target=mean needs "
+                             f"its training mean); hold out whole identities (val_by=identity) or use "
+                             f"exp_target=residual")
+        exp_row, exp_raw = pos.astype(np.int64), empty
+    else:
+        exp_row = np.full(vidx.size, -1, dtype=np.int64)
+        if config.representation == "dr":
+            exp_raw = _own_neutral_features(vverts, np.arange(vidx.size), neutral, faces, config)
+        else:
+            exp_raw = (ref + vverts - neutral).astype(np.float32)
+    return _ValidationRows(vidx, vverts.astype(np.float32), feats_of(vverts), id_row, own_row, exp_row, exp_raw)
 
 
 def feature_normalization(blocks: Sequence[np.ndarray], kind: str = "minmax", bound: float = 0.95,
