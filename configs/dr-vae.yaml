@@ -22,6 +22,19 @@ fusion_tail: [64]
 normalize: minmax          # [-0.95, 0.95] per feature from the training min/max
 kl_id: 1.0e-5
 kl_exp: 1.0e-5
+# Not in the paper (the defaults keep the published model):
+# residual: none, or linear (the linear identity + expression model in DR space under both
+# branches and the fusion network, each network a zero-initialised residual: the untrained model
+# is that linear model; every phase then validates its starting model too)
+residual: none
+# val_fraction: share of the training samples held out for validation; every phase keeps its
+# best model on it (with residual=linear: by the validation faces' E_avd in mm)
+val_fraction: 0.0
+# val_by: what val_fraction holds out, sample or identity (early stopping on new identities)
+val_by: sample
+# part_swap: probability of a part-swapped composite per real training face, made on vertices
+# before its DR features (needs part labels)
+part_swap: 0.0
 optimizer:
   name: adam
   lr: 1.0e-4

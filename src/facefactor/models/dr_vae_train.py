@@ -34,7 +34,7 @@ _NORMALIZATIONS = ("minmax", "standard")  # the choices of DRVAEConfig.normalize
 
 def train_dr_vae(cls: Any, store: Any, train_indices: Any, config: DRVAEConfig, run_dir: Path) -> "DRVAE":
     """The training of :meth:`facefactor.models.dr_vae.DRVAE.train_model` (``cls`` the model class)."""
-    from facefactor.train import holdout
+    from facefactor.train import holdout, seed_everything
 
     config.validate()
     run_dir = Path(run_dir)
@@ -48,6 +48,7 @@ def train_dr_vae(cls: Any, store: Any, train_indices: Any, config: DRVAEConfig, 
         raise ValueError(f"dr-vae: part_swap={config.part_swap} needs part labels (regions.npy) in the store")
     data = prepare_training_data(store, fit_idx, config, val_indices=val_idx)
     prep_s = time.perf_counter() - t0
+    seed_everything(config.seed)  # the initial weights are a function of the seed alone
     model = cls.build(data.ref_verts, store.faces, config, center=data.center, scale=data.scale,
                       exp_target=data.exp_target)
     if config.residual == "linear":
