@@ -4,6 +4,7 @@ targets) and the phases, run as stages of :func:`facefactor.train.run_stages`.""
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from dataclasses import dataclass, field
@@ -162,7 +163,8 @@ class PartSwapFeatures:
     expression mesh: for ``exp_target="mean"`` the face's own (same expression label), for
     ``"residual"`` ``c``'s DR relative to the composite neutral. The rows' features ``x``, ``id``
     (and ``exp``) are then computed as in :func:`prepare_training_data` and normalised. Augmented
-    and validation rows pass unchanged.
+    and validation rows pass unchanged. A composite neutral depends only on the two identities, so
+    it is kept (its features, and for ``"residual"`` its DR solver) in a cache of about 256 MiB.
 
     Args:
         store: the training store (vertices, part labels).
@@ -185,6 +187,25 @@ class PartSwapFeatures:
         self.seconds = seconds
         self.center = torch.from_numpy(data.center)
         self.scale = torch.from_numpy(data.scale)
+        nv, c = data.features.shape[1:]
+        self._neutral = functools.lru_cache(maxsize=int(np.clip((256 << 20) // (nv * (24 + 4 * c)), 16, 65536)))(
+            self._neutral_composite)
+
+    def _neutral_composite(self, donor_row: int, own_row: int) -> tuple[Tensor, Any]:
+        """Features of the composite of two identities' neutral rows (and its DR solver when the
+        expression targets are relative to it)."""
+        vert = lambda row: np.asarray(self.store.vertices[self.data.sample_index[row]], dtype=np.float64)  # noqa: E731
+        mesh = self.augment.swapper.swap(vert(donor_row), vert(own_row), self.augment.parts)
+        own = None
+        if self.data.exp_target == "residual":
+            if self.dr:
+                from facefactor.geometry.dr import DRSolver
+
+                own = DRSolver(mesh, np.asarray(self.store.faces, dtype=np.int64), weights=self.config.dr_weights,
+                               inverse=self.config.dr_inverse)
+            else:
+                own = mesh
+        return self._features(mesh[None])[0], own
 
     def _features(self, verts: np.ndarray) -> Tensor:
         raw = torch.from_numpy(self.solver.features(verts) if self.dr else verts)
@@ -205,24 +226,14 @@ class PartSwapFeatures:
             k, d, s = real[hit], donors[hit], sample[hit]
             swap, parts = self.augment.swapper.swap, self.augment.parts
             faces = np.asarray(self.store.vertices[np.sort(s)], dtype=np.float64)[np.argsort(np.argsort(s))]
-            own_neutral = self.data.sample_index[self.data.id_row[rows[k]]]
-            donor_neutral = self.data.sample_index[self.data.id_row[d]]
             comp = np.stack([swap(self.augment.pool[j], f, parts) for j, f in zip(d, faces)])
-            neutral = np.stack([swap(np.asarray(self.store.vertices[a], dtype=np.float64),
-                                     np.asarray(self.store.vertices[b], dtype=np.float64), parts)
-                                for a, b in zip(donor_neutral, own_neutral)])
+            neutral = [self._neutral(int(a), int(b)) for a, b in
+                       zip(self.data.id_row[d], self.data.id_row[rows[k]])]
             batch["x"][k] = self._features(comp)
-            batch["id"][k] = self._features(neutral)
+            batch["id"][k] = torch.stack([f for f, _ in neutral])
             if self.data.exp_target == "residual":
-                if self.dr:
-                    from facefactor.geometry.dr import DRSolver
-
-                    raw = np.stack([DRSolver(nf, np.asarray(self.store.faces, dtype=np.int64),
-                                             weights=self.config.dr_weights,
-                                             inverse=self.config.dr_inverse).features(c[None])[0]
-                                    for c, nf in zip(comp, neutral)])
-                else:
-                    raw = self.data.ref_verts + comp - neutral
+                raw = np.stack([own.features(c[None])[0] if self.dr else self.data.ref_verts + c - own
+                                for c, (_, own) in zip(comp, neutral)])
                 batch["exp"][k] = ((torch.from_numpy(raw) - self.center) / self.scale).float()
         if self.seconds is not None:
             self.seconds.append(time.perf_counter() - t0)
