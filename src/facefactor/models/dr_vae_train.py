@@ -121,7 +121,9 @@ def fit_linear_prior(store: Any, data: "TrainingData", config: DRVAEConfig) -> A
     from facefactor.models.residual import LinearPrior
 
     n = data.num_real
-    raw = data.features[:n].astype(np.float64) * data.scale + data.center  # (N, V, C)
+    raw = np.empty((n,) + data.features.shape[1:], dtype=np.float32)  # (N, V, C)
+    for sl in batch_slices(n, _CHUNK):
+        raw[sl] = data.features[sl] * data.scale + data.center
     samples = store.samples
     return LinearPrior.fit(raw.reshape(n, -1), np.asarray(samples.identity)[data.sample_index],
                            np.asarray(samples.is_neutral)[data.sample_index], np.arange(n),
