@@ -491,8 +491,9 @@ def _validation_rows(store: Any, val_indices: Any, train_ids: np.ndarray, neutra
         exp_row, exp_raw = pos.astype(np.int64), empty
     else:
         exp_row = np.full(vidx.size, -1, dtype=np.int64)
-        if config.representation == "dr":
-            exp_raw = _own_neutral_features(vverts, np.arange(vidx.size), neutral, faces, config)
+        if config.representation == "dr":  # one DR solver per identity's neutral
+            _, first, group = np.unique(identity[vidx], return_index=True, return_inverse=True)
+            exp_raw = _own_neutral_features(vverts, group, neutral[first], faces, config)
         else:
             exp_raw = (ref + vverts - neutral).astype(np.float32)
     return _ValidationRows(vidx, vverts.astype(np.float32), feats_of(vverts), id_row, own_row, exp_row, exp_raw)
