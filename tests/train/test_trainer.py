@@ -154,8 +154,8 @@ def test_validation_best_checkpoint_and_val_every(tmp_path: Path) -> None:
     assert load_checkpoint(tmp_path / "r" / "checkpoints" / "best").state["epoch"] == result.best_epoch
 
 
-def test_validate_untrained_keeps_epoch_0_when_training_only_worsens(tmp_path: Path) -> None:
-    """With ``validate_untrained`` the model before epoch 1 is a best candidate (epoch 0): a model
+def test_val_start_keeps_epoch_0_when_training_only_worsens(tmp_path: Path) -> None:
+    """With ``val_start`` the model before epoch 1 is a best candidate (epoch 0): a model
     that starts at the optimum and is pushed off it by a loss other than the validation's ends
     as it started; without, the best of the trained epochs is kept."""
     data = DictDataset(32)
@@ -173,11 +173,10 @@ def test_validate_untrained_keeps_epoch_0_when_training_only_worsens(tmp_path: P
             loss = (m(batch["x"]) - batch["y"] - 1.0).square().mean()
             return loss, {}
 
-        cfg = TrainConfig(epochs=3, batch_size=8, progress=False, tensorboard=False)
+        cfg = TrainConfig(epochs=3, batch_size=8, progress=False, tensorboard=False, val_start=flag)
         result = Trainer(model, data, cfg, tmp_path / str(flag), loss_fn=away,
                          optimizers=torch.optim.SGD(model.parameters(), lr=0.05), val_data=data,
-                         val_fn=lambda m, b, i: {"loss": (m(b["x"]) - b["y"]).square().mean()},
-                         validate_untrained=flag).fit()
+                         val_fn=lambda m, b, i: {"loss": (m(b["x"]) - b["y"]).square().mean()}).fit()
         runs[flag] = result
         best = load_checkpoint(tmp_path / str(flag) / "checkpoints" / "best")
         assert best.state["epoch"] == result.best_epoch
@@ -400,3 +399,39 @@ def test_stages_name_themselves_in_the_progress_lines(tmp_path: Path, capsys) ->
     assert done[0].startswith("stage 1/2 pretrain: epoch 1/1: 4/4 batches in ")
     assert done[2].startswith("stage 2/2 joint: epoch 2/2: 4/4 batches in ")
     assert all(line.startswith("stage ") for line in lines)  # every line names its stage
+def _diverging_run(run_dir: Path, *, val_start: bool, epochs: int = 3, resume: bool = False):
+    """Training on the toy function while validating on its negation: every epoch makes the
+    validation loss worse than the starting model's."""
+    from facefactor.train import Stage, run_stages
+
+    model = make_model(dropout=0.3)
+    val = DictDataset(16, seed=0)
+    val.y = -val.y
+    cfg = TrainConfig(epochs=epochs, batch_size=8, seed=3, progress=False, tensorboard=False, device="cpu",
+                      val_start=val_start, resume=resume)
+    stage = Stage("", DictDataset(32), (model.parameters, OptimizerConfig(lr=3e-2)), loss_fn=mse_loss,
+                  trainer_kwargs={"val_data": val}, restore_best=True)
+    return model, val, run_stages(model, cfg, run_dir, [stage])[""]
+
+
+def test_val_start_makes_the_starting_model_a_best_candidate(tmp_path: Path) -> None:
+    start = make_model(dropout=0.3).state_dict()
+    model, val, result = _diverging_run(tmp_path / "a", val_start=True)
+    model.eval()
+    with torch.no_grad():
+        start_loss = float((nn.Sequential(*model)(val.x) - val.y).square().mean())
+    assert result.best_epoch == 0 and result.start is not None
+    assert result.start["val/loss"] == pytest.approx(start_loss, rel=1e-6)
+    assert all(r["val/loss"] > result.start["val/loss"] for r in result.history)
+    # Stage(restore_best=True) put the starting weights back, exactly
+    assert all(torch.equal(v, start[k]) for k, v in model.state_dict().items())
+    # the training itself is what it is without val_start (dropout draws included)
+    plain_model, _, plain = _diverging_run(tmp_path / "b", val_start=False)
+    assert [r["train/loss"] for r in plain.history] == [r["train/loss"] for r in result.history]
+    assert plain.best_epoch == 1 and plain.start is None
+    last = load_checkpoint(tmp_path / "a" / "checkpoints" / "last").model_state
+    assert all(torch.equal(last[k], v) for k, v in load_checkpoint(
+        tmp_path / "b" / "checkpoints" / "last").model_state.items())
+    # a resumed run keeps epoch 0 as its best and its start logs
+    _, _, resumed = _diverging_run(tmp_path / "a", val_start=True, epochs=4, resume=True)
+    assert resumed.resumed_from == 3 and resumed.best_epoch == 0 and resumed.start == result.start

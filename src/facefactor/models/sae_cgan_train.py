@@ -108,8 +108,7 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
     sae_kwargs: dict[str, Any] = {}
     if has_val:
         # the untrained residual SAE is the linear model: a candidate of the early stopping
-        sae_kwargs.update(val_data=store.torch_dataset(val_idx), val_fn=sae_validate, best_metric="val/v2v_mm",
-                          validate_untrained=config.residual == "linear")
+        sae_kwargs.update(val_data=store.torch_dataset(val_idx), val_fn=sae_validate, best_metric="val/v2v_mm")
     if config.part_swap > 0:
         from facefactor.data.swap import PartSwapAugment
 
@@ -119,7 +118,8 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
                                                               seed=config.seed).collate
     # the SAE, restored to its best epoch on the held-out faces, before the cGAN learns its codes
     sae = run_stages(model, config, run_dir, [
-        Stage("sae", data, (model.sae_parameters, config.optimizer), loss_fn=sae_step, trainer_kwargs=sae_kwargs)])
+        Stage("sae", data, (model.sae_parameters, config.optimizer), loss_fn=sae_step, trainer_kwargs=sae_kwargs,
+              config={"val_start": has_val and config.residual == "linear"})])
     if "sae" in sae:
         restore_best(model, run_dir / "sae", sae["sae"], has_val and config.keep_best)
     run_stages(model, config, run_dir, [
