@@ -47,6 +47,66 @@ def test_bump_on_point_cloud_and_hole_unmatched() -> None:
     assert np.median(err) < 0.15, np.median(err)
 
 
+def test_template_beyond_a_point_clouds_edge_is_not_dragged_onto_it() -> None:
+    """A cloud covering half the template, which starts at the truth: the other half finds its
+    closest points on the cloud's edge, offset tangentially; those are border correspondences and
+    rejected, so the registration stays at its start (point-to-point matching to the edge pulled
+    the uncovered half onto it: 17 mm mean error)."""
+    v, f = _grid(21)
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([rng.uniform(-40, 0, 4000), rng.uniform(-40, 40, 4000), np.zeros(4000)])
+    res = nonrigid_icp(v, f, pts, None, max_distance=10.0)
+    np.testing.assert_allclose(res.vertices, v, atol=1e-3)
+    inside = (v[:, 0] < -4.0) & (v[:, 0] > -36.0) & (np.abs(v[:, 1]) < 36.0)
+    assert not res.matched[v[:, 0] > 4.0].any() and res.matched[inside].all()
+
+
+def test_noisy_cloud_is_matched_on_its_local_planes() -> None:
+    """0.5 mm noise per coordinate on a plane: targets on the planes fitted to the closest points'
+    neighbours keep the registered sheet near the plane (point-to-point: 0.60 mm mean error)."""
+    v, f = _grid(21)
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([rng.uniform(-40, 40, size=(8000, 2)), np.zeros(8000)])
+    pts += rng.normal(scale=0.5, size=pts.shape)
+    res = nonrigid_icp(v, f, pts, None, max_distance=10.0)
+    assert np.linalg.norm(res.vertices - v, axis=1).mean() < 0.35
+    assert np.abs(res.vertices[:, 2]).mean() < 0.1
+
+
+def test_layers_behind_the_scanned_surface_are_not_matched() -> None:
+    """A template of three sheets (2 mm edges), only the front one scanned: a sheet 5 mm behind it
+    facing the same way (a cavity wall behind the lips) and one 8 mm behind facing away (the lips'
+    inside) are rejected (reciprocal test, oriented normals) and stay where they are."""
+    g, gf = _grid(21, 20.0)
+    n = len(g)
+    front, mid, back = g, g - [0.0, 0.0, 5.0], g - [0.0, 0.0, 8.0]
+    v = np.concatenate([front, mid, back])
+    f = np.concatenate([gf, gf + n, gf[:, ::-1] + 2 * n])
+    from facefactor.geometry import vertex_normals
+
+    vn = vertex_normals(v, f)
+    assert np.sign(vn[0, 2]) == np.sign(vn[n, 2]) == -np.sign(vn[2 * n, 2])
+    rng = np.random.default_rng(4)
+    pts = np.column_stack([rng.uniform(-20, 20, size=(6000, 2)), np.zeros(6000)])
+    res = nonrigid_icp(v, f, pts, None, max_distance=10.0)
+    np.testing.assert_allclose(res.vertices, v, atol=1e-3)
+    assert res.matched[:n].mean() > 0.9 and not res.matched[n:].any()
+
+
+def test_hold_unmatched_keeps_unmatched_vertices_at_their_start() -> None:
+    """A cloud over half a sheet 2 mm above it: with ``hold_unmatched`` the uncovered half stays
+    near its start instead of following the covered half up by the stiffness term alone."""
+    v, f = _grid(21)
+    rng = np.random.default_rng(5)
+    pts = np.column_stack([rng.uniform(-40, 0, 4000), rng.uniform(-40, 40, 4000), np.full(4000, 2.0)])
+    free = nonrigid_icp(v, f, pts, None, max_distance=10.0)
+    held = nonrigid_icp(v, f, pts, None, max_distance=10.0, hold_unmatched=1.0)
+    far = v[:, 0] > 20.0
+    assert np.abs(held.vertices[far, 2]).mean() < 0.5 < np.abs(free.vertices[far, 2]).mean()
+    covered = (v[:, 0] < -20.0) & (v[:, 0] > -36.0) & (np.abs(v[:, 1]) < 36.0)
+    assert np.abs(held.vertices[covered, 2] - 2.0).max() < 0.2
+
+
 def test_landmarks_pull_their_vertices() -> None:
     v, f = _grid()
     target = v.copy()
@@ -77,5 +137,9 @@ def test_bad_input() -> None:
         nonrigid_icp(v, f, v, f, stiffness=(1.0, 2.0))
     with pytest.raises(ValueError, match="give both or neither"):
         nonrigid_icp(v, f, v, f, landmarks=[0])
+    with pytest.raises(ValueError, match="border_ratio"):
+        nonrigid_icp(v, f, v, f, border_ratio=0.0)
+    with pytest.raises(ValueError, match="hold_unmatched"):
+        nonrigid_icp(v, f, v, f, hold_unmatched=-1.0)
     with pytest.raises(ValueError, match="no correspondence accepted"):
         nonrigid_icp(v, f, v + 100.0, f, max_distance=1.0)

@@ -12,7 +12,7 @@ the registration used to build the BFM and LSFM):
 
 Template vertices without an accepted correspondence at the end (holes, parts the scan does not
 show) are reported in ``RegistrationResult.matched``; their positions come from the stiffness term
-(the fitted model or the template), not from the scan.
+and, after a model fit, from the fit (``hold_unmatched``), not from the scan.
 """
 
 from __future__ import annotations
@@ -106,6 +106,9 @@ def register_scan(scan: Any, template: Any, faces: Any, *, model: FaceModel | No
     if landmarks is not None:
         lm_targets = np.asarray(landmarks, dtype=np.float64)
         lm_idx = np.asarray(landmark_indices, dtype=np.int64)
+    # A model fit is the best guess where the scan says nothing: vertices without a match are held
+    # at it (weight 1, as a matched vertex) instead of being dragged by the stiffness term alone.
+    nicp_options.setdefault("hold_unmatched", 1.0 if fitted is not None else 0.0)
     res = nonrigid_icp(start, f, sc.points, sc.faces, stiffness=stiffness, landmarks=lm_idx,
                        landmark_targets=lm_targets, max_distance=max_distance / scale,
                        max_iters=max_iters, **nicp_options)

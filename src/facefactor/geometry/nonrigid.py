@@ -16,8 +16,10 @@ warm-started from the previous solve) until the vertices
 stop moving; stiff stages first fit the face's pose and shape globally, soft stages the detail.
 
 Holes and outliers (Amberg et al. §3.3): a correspondence gets weight 0 when the closest scan point
-is farther than ``max_distance``, when the normals disagree by more than ``max_angle``, or, for a
-scan mesh, when the closest point lies on the scan's border; those vertices then follow the
+is farther than ``max_distance``, when the normals disagree by more than ``max_angle``, when the
+closest point lies much nearer to another part of the template (``reciprocal``), or, for a
+scan mesh, when the closest point lies on the scan's border (for a point cloud: when the offset to
+the closest point is mostly tangential, see ``_Target``); those vertices then follow the
 stiffness term alone and are reported as unmatched (:attr:`NonrigidResult.matched`) instead of being
 passed off as measured.
 
@@ -98,14 +100,21 @@ def point_normals(points: Any, k: int = 12) -> np.ndarray:
     Returns:
         (P, 3) float64 unit normals (the direction of least spread; the sign is arbitrary).
     """
-    p = _check_points(points, "points")
+    return _normals_and_spacing(_check_points(points, "points"), k)[0]
+
+
+def _normals_and_spacing(p: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(P, 3) PCA normals, (P,) local spacing (mean distance to the ``k - 1`` nearest others) and
+    (P, 3) the neighbourhoods' centroids."""
     kk = int(min(max(k, 3), p.shape[0]))
-    _, nbr = cKDTree(p).query(p, k=kk)
+    dist, nbr = cKDTree(p).query(p, k=kk)
     q = p[np.asarray(nbr).reshape(p.shape[0], kk)]  # (P, k, 3)
-    q = q - q.mean(axis=1, keepdims=True)
+    centroid = q.mean(axis=1)
+    q = q - centroid[:, None]
     cov = np.einsum("pki,pkj->pij", q, q)
     _, vec = np.linalg.eigh(cov)
-    return vec[:, :, 0]
+    spacing = np.asarray(dist).reshape(p.shape[0], kk)[:, 1:].mean(axis=1) if kk > 1 else np.zeros(p.shape[0])
+    return vec[:, :, 0], spacing, centroid
 
 
 def _incidence(faces: np.ndarray, n: int) -> sp.csr_matrix:
@@ -128,26 +137,62 @@ def _homogeneous(v: np.ndarray, rows: np.ndarray | None = None) -> sp.csr_matrix
 
 
 class _Target:
-    """Closest points and their normals on the scan (a mesh or a point cloud)."""
+    """Closest points, their normals and border flags on the scan (a mesh or a point cloud).
 
-    def __init__(self, points: np.ndarray, faces: np.ndarray | None, normal_k: int):
+    A point cloud has no border edges; its border is found from the correspondence itself. The
+    closest point ``u`` of a vertex ``x`` inside the sampled surface lies along the normal from
+    ``x`` (the tangential part of ``x - u`` is at most about one point spacing, the radius of
+    ``u``'s Voronoi cell on the surface); a vertex beyond the scan's edge (a cut-off side, a hole)
+    finds a point on the edge, offset mostly tangentially. So a correspondence whose tangential
+    offset exceeds ``border_ratio`` times the local spacing at ``u`` counts as on the border: the
+    point-cloud form of Amberg et al.'s (2007, §3.3) border rejection. Without it the unseen parts
+    of the template are dragged onto the scan's edge.
+
+    Normals: a point cloud's PCA normals have no sign, and a raw scan mesh need not be consistently
+    oriented. :meth:`orient` gives each scan normal the side of the nearest vertex normal of the
+    aligned template, once before the first stage, so the normal test can be signed: a surface of
+    the template that faces away (the inside of the lips, the mouth cavity) is not matched to the
+    scan's front surface beside it.
+    """
+
+    def __init__(self, points: np.ndarray, faces: np.ndarray | None, normal_k: int,
+                 border_ratio: float = 1.0, plane: bool = True):
         self.points = points
         self.faces = faces
         if faces is not None:
             self.projector = MeshProjector(points, faces)
+            self.face_normals = self.projector.face_normals.copy()
             be = boundary_edges(faces).T  # (E, 2)
             self._border = {tuple(sorted(map(int, e))) for e in be}
         else:
             self.tree = cKDTree(points)
-            self.normals = point_normals(points, normal_k)
+            self.normals, self.spacing, self.centroids = _normals_and_spacing(points, normal_k)
+            self.plane = bool(plane)
+            self.border_ratio = float(border_ratio)
+
+    def orient(self, verts: np.ndarray, normals: np.ndarray) -> None:
+        """Flip each scan normal to the side of the nearest of ``verts``' ``normals``."""
+        if self.faces is None:
+            at, own = self.points, self.normals
+        else:
+            at, own = self.points[self.faces].mean(axis=1), self.face_normals
+        _, j = cKDTree(verts).query(at)
+        flip = np.einsum("ij,ij->i", own, normals[j]) < 0
+        own[flip] *= -1.0
 
     def closest(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(closest points (V, 3), unit normals there (V, 3), on-border flags (V,))."""
         if self.faces is None:
             _, j = self.tree.query(x)
-            return self.points[j], self.normals[j], np.zeros(x.shape[0], dtype=bool)
+            u, un = self.points[j], self.normals[j]
+            off = x - u
+            tangential = off - np.einsum("ij,ij->i", off, un)[:, None] * un
+            border = np.linalg.norm(tangential, axis=1) > self.border_ratio * self.spacing[j]
+            if self.plane:  # the foot of x on the plane fitted to u's neighbours
+                u = x - np.einsum("ij,ij->i", x - self.centroids[j], un)[:, None] * un
+            return u, un, border
         m = self.projector.project(x, exact=False)
-        n = self.projector.face_normals[m.face_index]
+        n = self.face_normals[m.face_index]
         border = np.zeros(x.shape[0], dtype=bool)
         if self._border:
             tri = self.faces[m.face_index]  # (V, 3)
@@ -196,7 +241,10 @@ def nonrigid_icp(verts: Any, faces: Any, target: Any, target_faces: Any = None, 
                  landmarks: Any = None, landmark_targets: Any = None, landmark_weight: float = 1.0,
                  max_distance: float | None = 10.0, max_angle: float = 60.0,
                  max_iters: int = 8, tol: float = 1e-3, reject_border: bool = True,
-                 normal_k: int = 12, cg_iters: int = 300) -> NonrigidResult:
+                 border_ratio: float = 1.0, reciprocal: bool = True, hold_unmatched: float = 0.0,
+                 point_to_plane: bool = True,
+                 normal_k: int = 12,
+                 cg_iters: int = 300) -> NonrigidResult:
     """Deform a template onto a scan by non-rigid ICP (Amberg et al. 2007); see the module docstring.
 
     The template should already be roughly aligned with the scan (similarity alignment from
@@ -214,11 +262,27 @@ def nonrigid_icp(verts: Any, faces: Any, target: Any, target_faces: Any = None, 
         landmark_weight: beta at the first stage; it falls with alpha (beta_k = weight * alpha_k /
             alpha_0), so landmarks guide the stiff stages and let the data decide the soft ones.
         max_distance: reject correspondences farther than this (input units); None: no limit.
-        max_angle: reject correspondences whose normals differ by more than this (degrees;
-            the sign of the scan normal is ignored, so scans of either orientation work).
+        max_angle: reject correspondences whose normals differ by more than this (degrees; the
+            scan's normals are first oriented from the aligned template, so scans of either
+            orientation work, and point clouds too).
         max_iters: correspondence updates per stage at most.
         tol: a stage ends when the vertices move less than ``tol`` (normalised units, RMS).
-        reject_border: for a scan mesh, reject closest points on its border.
+        reject_border: reject closest points on the scan's border: a scan mesh's border edges, or
+            for a point cloud a closest point offset tangentially by more than ``border_ratio``
+            times the cloud's local spacing there (see ``_Target``).
+        border_ratio: the point-cloud border test's threshold (spacing: the mean distance of a
+            scan point to its ``normal_k - 1`` nearest others).
+        reciprocal: reject a correspondence ``x -> u`` when ``u`` lies nearer to another vertex of
+            the current template than to ``x`` by more than the template's mean edge length (the
+            reciprocal test of ICP correspondences): ``x`` is then a part of the template hidden
+            behind the surface that explains ``u``, such as the mouth cavity behind the lips.
+        hold_unmatched: weight of a term holding each vertex without an accepted correspondence at
+            its start position (0: Amberg et al.'s formulation, such vertices follow the stiffness
+            term alone; 1: as strongly as a matched vertex is pulled to the scan). For a start
+            fitted by a model, the model's guess where the scan says nothing.
+        point_to_plane: for a point cloud, the target of a vertex is its foot on the plane fitted
+            to its closest point's ``normal_k`` neighbours (their centroid and PCA normal) instead
+            of the closest point itself, whose noise the soft stages would otherwise follow.
         normal_k: neighbours for point-cloud normals.
         cg_iters: conjugate-gradient iterations per solve at most.
 
@@ -238,6 +302,10 @@ def nonrigid_icp(verts: Any, faces: Any, target: Any, target_faces: Any = None, 
         raise ValueError(f"stiffness: expected a non-empty schedule of positive numbers, got {alphas}")
     if any(b > a for a, b in zip(alphas, alphas[1:])):
         raise ValueError(f"stiffness: expected a non-increasing schedule, got {alphas}")
+    if not (np.isfinite(border_ratio) and border_ratio > 0):
+        raise ValueError(f"border_ratio: expected a positive number, got {border_ratio!r}")
+    if not (np.isfinite(hold_unmatched) and hold_unmatched >= 0):
+        raise ValueError(f"hold_unmatched: expected a number >= 0, got {hold_unmatched!r}")
     if max_iters < 1:
         raise ValueError(f"max_iters: expected >= 1, got {max_iters}")
     if max_distance is not None and not (np.isfinite(max_distance) and max_distance > 0):
@@ -261,11 +329,28 @@ def nonrigid_icp(verts: Any, faces: Any, target: Any, target_faces: Any = None, 
     centre = v0.mean(axis=0)
     scale = float(np.sqrt(((v0 - centre) ** 2).sum(1).mean())) or 1.0
     v = (v0 - centre) / scale
-    tgt = _Target((tp - centre) / scale, tf, normal_k)
+    tgt = _Target((tp - centre) / scale, tf, normal_k, border_ratio, point_to_plane)
     if lm_pos is not None:
         lm_pos = (lm_pos - centre) / scale
     dmax = np.inf if max_distance is None else float(max_distance) / scale
     cos_max = float(np.cos(np.deg2rad(max_angle)))
+    tgt.orient(v, vertex_normals(v, f))
+    slack = float(np.linalg.norm(v[edges(f)[0]] - v[edges(f)[1]], axis=1).mean()) if f.size else 0.0
+
+    def accept(cur: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Closest points, distances and the accepted-correspondence mask of the vertices ``cur``."""
+        u, un, border = tgt.closest(cur)
+        dist = np.linalg.norm(u - cur, axis=1)
+        ok = dist <= dmax
+        ok &= np.einsum("ij,ij->i", vertex_normals(cur, f), un) >= cos_max
+        if reject_border:
+            ok &= ~border
+        if reciprocal:
+            # u lies much nearer to another part of the template than to this vertex: the vertex
+            # is hidden behind that part (the mouth cavity behind the lips), not its match.
+            near, _ = cKDTree(cur).query(u)
+            ok &= near >= dist - slack
+        return u, dist, ok
 
     n = v.shape[0]
     mg = sp.kron(_incidence(f, n), sp.diags([1.0, 1.0, 1.0, float(gamma)])).tocsr()
@@ -281,14 +366,11 @@ def nonrigid_icp(verts: Any, faces: Any, target: Any, target_faces: Any = None, 
         beta = landmark_weight * alpha / alphas[0]
         for _ in range(max_iters):
             total += 1
-            u, un, border = tgt.closest(cur)
-            dist = np.linalg.norm(u - cur, axis=1)
-            vn = vertex_normals(cur, f)
-            ok = dist <= dmax
-            ok &= np.abs(np.einsum("ij,ij->i", vn, un)) >= cos_max
-            if reject_border:
-                ok &= ~border
+            u, dist, ok = accept(cur)
             w = ok.astype(np.float64)
+            if hold_unmatched > 0:  # vertices without a match are held at their start positions
+                w = np.where(ok, 1.0, float(hold_unmatched))
+                u = np.where(ok[:, None], u, v)
             if not ok.any() and lm_idx is None:
                 raise ValueError(
                     f"nonrigid_icp: no correspondence accepted at stage {k + 1} (every template vertex is "
@@ -307,11 +389,6 @@ def nonrigid_icp(verts: Any, faces: Any, target: Any, target_faces: Any = None, 
             x, cur = x_new, new
             if move < tol:
                 break
-    u, un, border = tgt.closest(cur)
-    dist = np.linalg.norm(u - cur, axis=1)
-    vn = vertex_normals(cur, f)
-    matched = (dist <= dmax) & (np.abs(np.einsum("ij,ij->i", vn, un)) >= cos_max)
-    if reject_border:
-        matched &= ~border
+    _, dist, matched = accept(cur)
     return NonrigidResult(cur * scale + centre, matched, dist * scale, x.reshape(n, 4, 3), total,
                           len(alphas))
