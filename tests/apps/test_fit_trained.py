@@ -80,3 +80,34 @@ def test_fit_of_a_trained_nonlinear_model_beats_the_mean_face(method, runs, stor
     assert set(doc["codes"]) == set(res.codes.tensors())
     assert read_mesh(tmp_path / "fit" / "fitted.obj").vertices.shape == truth.shape
     assert torch.is_tensor(res.codes.tensors()["identity"])
+
+
+def test_fit_cli_with_an_implicit_model(store_path, tmp_path_factory, tmp_path, capsys) -> None:
+    """parts-sdf (tiny): ``facefactor fit RUN SCAN`` fits its codes to the scan's points and writes
+    the extracted surface (its own topology), closer to the scan than the prior-mean surface."""
+    from facefactor.workflow import train_run
+
+    run = train_run("parts-sdf", store_path, tmp_path_factory.mktemp("fit_sdf") / "run",
+                    config_yaml=CONFIGS / "parts-sdf-tiny.yaml", overrides=["train.epochs=3"], seed=0)
+    store = Store.open(store_path)
+    truth, sc = _scan(store)
+    np.savetxt(tmp_path / "scan.xyz", sc.points)
+    code = main(["fit", str(run), str(tmp_path / "scan.xyz"), "--iterations", "20", "--out", str(tmp_path / "fit")])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    assert "20 iterations" in out.out and "\n" not in out.out.strip()
+    mesh = read_mesh(tmp_path / "fit" / "fitted.obj")
+    assert mesh.faces.shape[1] == 3 and mesh.vertices.shape[0] != truth.shape[0]
+    model = load_model(run).eval()
+    doc = json.loads((tmp_path / "fit" / "codes.json").read_text())
+    assert {k: len(v) for k, v in doc["codes"].items()} == {k: int(v.shape[-1]) for k, v in
+                                                            model.dict_to_codes({k: model.get_buffer(
+                                                                f"code_mean_{k}")[None] for k in
+                                                                model.code_sizes}).tensors().items()}
+    d_fit = _scan_distance(mesh.vertices, mesh.faces, sc.points)
+    assert np.load(tmp_path / "fit" / "residuals.npy").mean() == pytest.approx(d_fit, rel=0.05)
+    mv, mf = model.extract_mesh(model.dict_to_codes({k: model.get_buffer(f"code_mean_{k}")[None]
+                                                     for k in model.code_sizes}), resolution=96)
+    assert d_fit < _scan_distance(sc.to_scan(mv), mf, sc.points)  # the prior-mean surface, true pose
+    with pytest.raises(ValueError, match="implicit"):
+        fit(model, sc, landmarks=sc.landmarks, landmark_indices=store.landmarks)

@@ -34,6 +34,11 @@ pose and units. :func:`fit` runs, for any model that decodes codes to vertices a
    al. fix translation and scale after the first iteration); the rotation and, by default, the
    translation stay free.
 
+An implicit model (parts-sdf: a signed distance field of its codes, no template topology) is
+fitted by :func:`fit_implicit`: the same alignment against its prior-mean surface, then its codes
+auto-decoded from the aligned scan points as SDF samples, and the fitted surface extracted by
+marching cubes (a mesh of its own topology, ``FitResult.faces``).
+
 Tangential sliding of the surface is invisible to a surface distance, so the per-vertex error to
 a true registration can stay above the surface residual; landmarks reduce it.
 
@@ -59,7 +64,8 @@ from facefactor.geometry import barycentric_interpolate, vertex_normals
 from facefactor.io.scan import Scan
 from facefactor.models.base import CapabilityError, Codes, FaceModel
 
-__all__ = ["FitConfig", "FitResult", "CodePrior", "align_scan", "as_scan", "code_prior", "fit"]
+__all__ = ["FitConfig", "FitResult", "CodePrior", "align_scan", "as_scan", "code_prior", "fit", "fit_implicit",
+           "is_implicit"]
 
 
 @dataclass
@@ -271,6 +277,8 @@ class FitResult:
         seconds: wall time of the whole fit.
         alignment: how the start was found ("landmarks" or "coarse").
         loss: the loss at every iteration.
+        faces: (F, 3) the fitted surface's triangles when it is not in the model's template
+            topology (an implicit model's extracted mesh, :func:`fit_implicit`), else None.
     """
 
     vertices: np.ndarray
@@ -286,6 +294,7 @@ class FitResult:
     alignment: str
     loss: list[float]
     config: FitConfig
+    faces: np.ndarray | None = None
 
     def summary(self) -> dict[str, Any]:
         r = self.residuals
@@ -430,6 +439,10 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
         init_codes: codes to start from (batch of one) instead of the prior's mean.
         config: a FitConfig; ``overrides`` replace its fields (``fit(m, s, iterations=50)``).
 
+    An implicit model (:func:`is_implicit`, parts-sdf) is fitted by :func:`fit_implicit` instead
+    (``config`` is then the model's code-fitting config, and ``overrides`` go to it: ``loss``,
+    ``resolution``, ``seed``, ...).
+
     Returns:
         FitResult.
 
@@ -437,6 +450,11 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
         CapabilityError: the model cannot decode or sample.
         ValueError: bad scan, landmarks without indices, fewer than 3 usable landmarks.
     """
+    if is_implicit(model):
+        if landmarks is not None:
+            raise ValueError(f"fit: model {model.name!r} is implicit (an SDF) and has no landmark vertices; "
+                             "fit it without landmarks")
+        return fit_implicit(model, scan, units=units, init=init, config=config, **overrides)
     t_start = time.perf_counter()
     cfg = FitConfig(**{**asdict(config or FitConfig()), **overrides})
     cfg.validate()
@@ -739,3 +757,94 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
                      scale=s_ms, rotation=r_ms, translation=t_ms, residuals=residuals,
                      inliers=residuals <= reject, iterations=cfg.iterations,
                      seconds=time.perf_counter() - t_start, alignment=alignment, loss=losses, config=cfg)
+
+
+def is_implicit(model: FaceModel) -> bool:
+    """True for a model whose surface is a signed distance field of its codes (no template
+    topology), such as parts-sdf: it is fitted by :func:`fit_implicit`."""
+    return model_faces(model) is None and callable(getattr(model, "sdf", None)) and \
+        callable(getattr(model, "extract_mesh", None))
+
+
+def fit_implicit(model: FaceModel, scan: Any, *, units: float | None = None, init: Any = None,
+                 config: Any = None, loss: Any = None, resolution: int = 96, near: float = 1.0,
+                 max_points: int = 20000, seed: int = 0) -> FitResult:
+    """Fit an implicit model (parts-sdf) to a raw scan: its codes, then a mesh of their surface.
+
+    1. The prior-mean face is extracted (marching cubes at ``resolution``) and the scan aligned to
+       it as in :func:`fit` (:func:`align_scan`, coarse start and ICP; landmarks need template
+       vertices, which an implicit model does not have).
+    2. The aligned scan points become SDF samples, the way DeepSDF-style auto-decoders use an
+       oriented point cloud: each point at distance 0 with its PCA normal (oriented by the mean
+       face's nearest outward normal), and the points moved ``+-near`` mm along it at SDF
+       ``+-near``; :func:`facefactor.models.parts_sdf_train.fit_codes` optimises the codes on them
+       with the network frozen (Adam, the run's ``fit`` settings).
+    3. The fitted codes' surface is extracted (``resolution``) and moved into the scan's frame.
+
+    Args:
+        model: an implicit model (:func:`is_implicit`).
+        scan: a Scan, a Mesh or (P, 3) points in the scan's frame.
+        units: mm per scan unit when known (fixes the scale).
+        init: a known similarity ``(s, R, t)`` taking the scan into the model's frame.
+        config: the model's code-fitting config (parts-sdf ``FitConfig``: steps, lr, points, reg);
+            None: its defaults.
+        loss: the model's loss weights (parts-sdf ``LossConfig``), or None.
+        resolution: marching-cubes cells per axis for both meshes.
+        near: offset of the off-surface samples, mm.
+        max_points: scan points used for the codes at most.
+        seed: sampling seed.
+
+    Returns:
+        FitResult whose ``faces`` is the extracted mesh's triangles (its own topology, not a
+        template's); ``iterations`` the Adam steps.
+
+    Raises:
+        CapabilityError: the model is not implicit.
+        ValueError: bad scan or init, or no surface found in the model's volume.
+    """
+    from facefactor.geometry.nonrigid import point_normals
+    from facefactor.models.parts_sdf_train import fit_codes
+
+    t_start = time.perf_counter()
+    if not is_implicit(model):
+        raise CapabilityError(f"model {model.name!r} is not an implicit (SDF) model; use fit()")
+    if not (np.isfinite(near) and near > 0):
+        raise ValueError(f"near: expected a positive offset in mm, got {near!r}")
+    sc = as_scan(scan)
+    rng = np.random.default_rng(seed)
+    mean_codes = model.dict_to_codes({k: model.get_buffer(f"code_mean_{k}")[None].clone()
+                                      for k in model.code_sizes})
+    mean_v, mean_f = model.extract_mesh(mean_codes, resolution=resolution)
+    if sc.is_mesh:
+        fi, bary = sample_surface(sc.points, sc.faces, max_points, seed=rng)
+        pts = barycentric_interpolate(sc.points, sc.faces, fi, bary)
+    else:
+        sub = rng.choice(sc.points.shape[0], size=min(max_points, sc.points.shape[0]), replace=False)
+        pts = sc.points[np.sort(sub)]
+    if init is not None:
+        s_a, r_a, t_a = float(init[0]), np.asarray(init[1], dtype=np.float64), np.asarray(init[2], dtype=np.float64)
+        if r_a.shape != (3, 3) or t_a.shape != (3,) or not s_a > 0:
+            raise ValueError("fit_implicit: init must be (s > 0, R (3, 3), t (3,))")
+        alignment = "given"
+    else:
+        icp_pts = pts[rng.permutation(pts.shape[0])[:1500]]
+        s_a, r_a, t_a, alignment, _ = align_scan(icp_pts, mean_v, mean_f, units=units)
+    p = s_a * pts @ r_a.T + t_a  # model frame, mm
+    n = point_normals(p)
+    _, j = cKDTree(mean_v).query(p)
+    n *= np.where(np.einsum("ij,ij->i", n, vertex_normals(mean_v, mean_f)[j]) < 0, -1.0, 1.0)[:, None]
+    samples = np.concatenate([p, p + near * n, p - near * n])
+    sdf = np.concatenate([np.zeros(len(p)), np.full(len(p), near), np.full(len(p), -near)])
+    surface = np.concatenate([np.ones(len(p), dtype=bool), np.zeros(2 * len(p), dtype=bool)])
+    codes, history = fit_codes(model, samples, sdf, np.concatenate([n, n, n]), surface, config, loss=loss,
+                               seed=seed)
+    verts, faces = model.extract_mesh(codes, resolution=resolution)
+    all_pts = s_a * sc.points @ r_a.T + t_a
+    residuals = MeshProjector(verts, faces).project(all_pts, k=4, exact=False).distance
+    r_ms, s_ms = r_a.T, 1.0 / s_a
+    t_ms = -s_ms * (r_ms @ t_a)
+    return FitResult(vertices=s_ms * verts @ r_ms.T + t_ms, model_vertices=verts, codes=codes.detach(),
+                     scale=s_ms, rotation=r_ms, translation=t_ms, residuals=residuals,
+                     inliers=residuals <= 3.0 * float(np.median(residuals)) + 1e-9, iterations=len(history),
+                     seconds=time.perf_counter() - t_start, alignment=alignment, loss=history,
+                     config=FitConfig(), faces=faces)

@@ -77,14 +77,25 @@ def _write_outputs(out: Path, result: Any, model: Any, overwrite: bool) -> None:
                           "translation": result.translation.tolist()}}
     summary = result.summary()
     with atomic_dir(out, overwrite=overwrite) as tmp:
-        write_mesh(tmp / "fitted.obj", result.vertices, model.faces.cpu().numpy())
+        faces = result.faces if result.faces is not None else model.faces.cpu().numpy()
+        write_mesh(tmp / "fitted.obj", result.vertices, faces)
         (tmp / "codes.json").write_text(json.dumps(doc, indent=2) + "\n")
         np.save(tmp / "residuals.npy", result.residuals.astype(np.float64))
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
+def _implicit_settings(run: Path) -> dict[str, Any]:
+    """The code-fitting and loss settings of an implicit model's run (its config.json)."""
+    from facefactor.config import config_from_dict
+    from facefactor.models import get_model_class
+
+    doc = json.loads((run / "config.json").read_text())
+    cfg = config_from_dict(get_model_class(doc["method"]).Config, doc["config"])
+    return {"config": cfg.fit, "loss": cfg.loss}
+
+
 def _run_fit(args: argparse.Namespace) -> int:
-    from facefactor.apps.fit import fit
+    from facefactor.apps.fit import fit, is_implicit
     from facefactor.models import load_model
 
     if args.out.exists() and not args.overwrite:
@@ -98,6 +109,10 @@ def _run_fit(args: argparse.Namespace) -> int:
         overrides["iterations"] = args.iterations
     if args.optimizer is not None:
         overrides["optimizer"] = args.optimizer
+    if is_implicit(model):  # parts-sdf: codes from the scan's points, a marching-cubes mesh
+        overrides = {"seed": args.seed, **_implicit_settings(args.run)}
+        if args.iterations is not None:
+            overrides["config"].steps = args.iterations
     res = fit(model, sc, landmarks=lm, landmark_indices=indices if lm is not None else None,
               units=args.units, **overrides)
     _write_outputs(args.out, res, model, args.overwrite)
