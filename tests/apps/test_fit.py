@@ -76,6 +76,18 @@ def test_noiseless_resampled_face_comes_back(model: LinearModel) -> None:
                                res.vertices, atol=1e-9)
 
 
+def test_affine_decoder_jacobian_once_gives_the_same_fit(model: LinearModel, monkeypatch) -> None:
+    """A linear model's Jacobian, computed at the first Gauss-Newton step only (``affine_decode``),
+    gives the fit of the Jacobian recomputed at every step."""
+    assert LinearModel.affine_decode
+    truth = _face(model, 4)
+    scan = make_raw_scan(truth, surface_faces(), n_points=3000, noise=0.2, max_rotation=10, seed=3)
+    once = fit(model, scan.points, iterations=6)
+    monkeypatch.setattr(LinearModel, "affine_decode", False)
+    every = fit(model, scan.points, iterations=6)
+    np.testing.assert_allclose(once.vertices, every.vertices, atol=1e-6)
+
+
 def test_fit_partial_noisy_scan_without_landmarks(model: LinearModel) -> None:
     truth = _face(model, 5)
     scan = make_raw_scan(truth, surface_faces(), resample="mesh", n_points=5000, front_only=True, holes=2,

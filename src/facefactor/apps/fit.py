@@ -625,11 +625,14 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
             free[n_code + 6] = False
         return free
 
+    jac_cache: list[Tensor] = []
+
     def gauss_newton_step(th: Tensor, free: Tensor, prior_weight: float) -> tuple[Tensor, float]:
         """One Gauss-Newton step of the Huber energy (iteratively reweighted least squares).
 
         The decoder's Jacobian d verts / d z (3V, L) comes from central differences of step
-        ``jacobian_step`` (whitened units) in one batched decode, exact for linear decoders; the pose enters as an increment ``q' = e^ds exp([dw]x) (q - c - t)
+        ``jacobian_step`` (whitened units) in one batched decode, exact for linear decoders (for a
+        model with ``affine_decode`` it is computed at the first step only); the pose enters as an increment ``q' = e^ds exp([dw]x) (q - c - t)
         + c + t + dt`` with analytic derivatives, composed into the pose after the solve. The
         normal equations (with the prior and a tiny Levenberg damping) are solved in float64.
         Returns the new parameters and the energy before the step.
@@ -640,13 +643,18 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
             return model.decode(prior.codes(dict(zip(names, torch.split(z, sizes)))))[0].reshape(-1)
 
         with torch.no_grad():
-            # central differences in one batched decode (exact for linear decoders)
-            hstep = cfg.jacobian_step
-            eye = torch.eye(n_code, dtype=dtype, device=device) * hstep
-            zz = torch.cat([zf + eye, zf - eye])
-            codes_b = prior.codes_batch(dict(zip(names, torch.split(zz, sizes, dim=1))))
-            dv = model.decode(codes_b).to(torch.float64).reshape(2, n_code, -1)
-            jv = ((dv[0] - dv[1]) / (2 * hstep)).T.reshape(-1, 3, n_code)  # (V, 3, L)
+            if jac_cache:  # an affine decoder: the Jacobian of the first step holds everywhere
+                jv = jac_cache[0]
+            else:
+                # central differences in one batched decode (exact for linear decoders)
+                hstep = cfg.jacobian_step
+                eye = torch.eye(n_code, dtype=dtype, device=device) * hstep
+                zz = torch.cat([zf + eye, zf - eye])
+                codes_b = prior.codes_batch(dict(zip(names, torch.split(zz, sizes, dim=1))))
+                dv = model.decode(codes_b).to(torch.float64).reshape(2, n_code, -1)
+                jv = ((dv[0] - dv[1]) / (2 * hstep)).T.reshape(-1, 3, n_code)  # (V, 3, L)
+                if getattr(model, "affine_decode", False):
+                    jac_cache.append(jv)
             verts = dec(zf).to(torch.float64).reshape(-1, 3)
             q, rot = transform(th)
             q, rot = q.to(torch.float64), rot.to(torch.float64)
@@ -657,7 +665,7 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
         n = n.to(torch.float64)
         u = q[keep] - c
         r = ((q[keep] - verts[j]) * n).sum(1)
-        jac = torch.cat([-(n[:, :, None] * jv[j]).sum(1), torch.cross(u, n, dim=1), n, (n * u).sum(1, keepdim=True)], 1)
+        jac = torch.cat([-torch.bmm(n[:, None, :], jv[j])[:, 0], torch.cross(u, n, dim=1), n, (n * u).sum(1, keepdim=True)], 1)
         groups.append((r, jac, 1.0, True))
         if corr["m"] is not None:
             vk, jm, nv = corr["m"]
@@ -665,7 +673,7 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
             pm = torch.exp(ls.to(torch.float64)) * (dense_t[jm].to(torch.float64) @ rot.T) + c
             um = pm - c
             r = ((verts[vk] - pm) * nv).sum(1)
-            jac = torch.cat([(nv[:, :, None] * jv[vk]).sum(1), -torch.cross(um, nv, dim=1), -nv,
+            jac = torch.cat([torch.bmm(nv[:, None, :], jv[vk])[:, 0], -torch.cross(um, nv, dim=1), -nv,
                              -(nv * um).sum(1, keepdim=True)], 1)
             groups.append((r, jac, 1.0, True))
         if lm_t is not None:
@@ -762,8 +770,7 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
 def is_implicit(model: FaceModel) -> bool:
     """True for a model whose surface is a signed distance field of its codes (no template
     topology), such as parts-sdf: it is fitted by :func:`fit_implicit`."""
-    return model_faces(model) is None and callable(getattr(model, "sdf", None)) and \
-        callable(getattr(model, "extract_mesh", None))
+    return "implicit" in getattr(model, "capabilities", ()) and callable(getattr(model, "extract_mesh", None))
 
 
 def fit_implicit(model: FaceModel, scan: Any, *, units: float | None = None, init: Any = None,

@@ -181,6 +181,9 @@ class FaceModel(nn.Module):
     #: Names of the (center, scale) buffers of a model that works on normalised inputs
     #: (``normalize`` / ``denormalize``); None for one that does not.
     normalization: ClassVar[tuple[str, str] | None] = None
+    #: True when ``decode`` is affine in the codes (linear models): its Jacobian is then the same
+    #: at every code, and fitting (facefactor.apps.fit) computes it once.
+    affine_decode: ClassVar[bool] = False
 
     def __init__(self, config: dict[str, Any]):
         super().__init__()

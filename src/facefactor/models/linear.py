@@ -120,6 +120,7 @@ class LinearModel(FaceModel):
     """
 
     capabilities = frozenset({"reconstruct", "disentangle", "sample"})
+    affine_decode = True
     Config = LinearConfig
 
     def __init__(self, config: dict[str, Any]):

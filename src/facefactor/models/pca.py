@@ -341,6 +341,7 @@ class PCAModel(FaceModel):
     """
 
     capabilities = frozenset({"reconstruct", "sample"})
+    affine_decode = True
     Config = PCAConfig
 
     def __init__(self, config: dict[str, Any]):
