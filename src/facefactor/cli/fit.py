@@ -3,7 +3,9 @@
 ``fit`` fits the model of a run to a raw scan (mesh in any topology, or a .xyz/.txt/.npy/.ply point
 cloud) and writes, into a folder built beside DIR and renamed into place: ``fitted.obj`` (the fitted
 face in the template topology, in the scan's frame and units), ``codes.json`` (the codes and the
-similarity), ``residuals.npy`` (per scan point, mm), ``summary.json``; it prints one line.
+similarity), ``residuals.npy`` (per scan point, mm), ``summary.json``; it prints one line. For an
+implicit model (parts-sdf) the codes are fitted to the scan's points with the run's ``fit`` settings
+and ``fitted.obj`` is the extracted surface (a mesh of its own topology).
 
 ``register`` deforms a template (the store's mean face, or a model fit with ``--model RUN``) onto the
 scan by non-rigid ICP and writes the mesh, plus ``MESH.json`` beside it listing the template vertices
@@ -151,8 +153,10 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser("fit", help="fit a model to a raw scan or point cloud",
                               description="Fit RUN's model to a raw scan (mesh of any topology, or a point "
                                           "cloud .xyz/.txt/.npy/.ply) and write fitted.obj, codes.json, "
-                                          "residuals.npy and summary.json into DIR.")
-    p.add_argument("run", type=Path, metavar="RUN", help="run directory of a model that decodes codes to vertices")
+                                          "residuals.npy and summary.json into DIR. An implicit model "
+                                          "(parts-sdf) fits its codes to the scan's points; fitted.obj is "
+                                          "then its extracted surface (--iterations: its Adam steps).")
+    p.add_argument("run", type=Path, metavar="RUN", help="run directory of a model that decodes codes to vertices, or of parts-sdf")
     p.add_argument("scan", type=Path, metavar="SCAN", help="mesh (.obj .ply .off .wrl) or point cloud (.xyz .txt .pts .npy, .ply without faces)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (fitted.obj, codes.json, residuals.npy, summary.json)")
     p.add_argument("--landmarks", type=Path, default=None, metavar="L.txt",
