@@ -66,7 +66,9 @@ def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool) -> list[t
         ("coma", "spiral", cfg("coma"), epochs["coma"] + ["backbone=spiral"]),
         ("coma", "residual=linear", cfg("coma"),
          # adamw: Adam's coupled L2 decays the zero-started residual to nothing (models/residual.py)
-         epochs["coma"] + ["residual=linear", "val_fraction=0.1", "val_by=identity", "optimizer.name=adamw"]),
+         # its own budget where the profile gives one: the residual learns slowly (docs/benchmarks.md)
+         epochs.get("coma-residual", epochs["coma"])
+         + ["residual=linear", "val_fraction=0.1", "val_by=identity", "optimizer.name=adamw"]),
         ("dr-vae", "full", dr_cfg, epochs["dr-vae"]),
         ("dr-vae", "w/o DR", dr_cfg, epochs["dr-vae"] + ["representation=euclidean"]),
         ("dr-vae", "residual=linear", dr_cfg,
@@ -100,7 +102,8 @@ PROFILES: dict[str, dict[str, Any]] = {
     # a measurement: the data-size curve (``sizes``) runs beside it only for the linear models and
     # CoMA (``sizes_methods``).
     "cpu": {"store": {"ids": 150, "decimate": 600}, "tiny": False, "train_sample": 500,
-            "epochs": {"coma": ["epochs=8"] + _ADAM, "dr-vae": ["epochs=1", "augment=0"],
+            "epochs": {"coma": ["epochs=8"] + _ADAM, "coma-residual": ["epochs=24"] + _ADAM,
+                       "dr-vae": ["epochs=1", "augment=0"],
                        "vae-gan": ["epochs=6", "dis_pretrain_epochs=2"], "sae-cgan": ["epochs=20", "gan_epochs=40"]},
             "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600, "decimate": 600},
             "sizes_methods": ["linear", "bilinear", "coma"]},

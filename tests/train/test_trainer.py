@@ -435,3 +435,25 @@ def test_val_start_makes_the_starting_model_a_best_candidate(tmp_path: Path) -> 
     # a resumed run keeps epoch 0 as its best and its start logs
     _, _, resumed = _diverging_run(tmp_path / "a", val_start=True, epochs=4, resume=True)
     assert resumed.resumed_from == 3 and resumed.best_epoch == 0 and resumed.start == result.start
+
+
+def test_a_training_collate_does_not_touch_the_validation_batches(tmp_path: Path) -> None:
+    """An augmentation given as ``collate_fn`` (e.g. part swapping) changes the training batches
+    only: early stopping is measured on the validation faces as they are."""
+    from torch.utils.data import default_collate
+
+    def shifted(items):  # an "augmentation" that moves every target far away
+        batch = default_collate(items)
+        batch["y"] = batch["y"] + 100.0
+        return batch
+
+    val = DictDataset(16, seed=1)
+    losses = {}
+    for name, collate in (("plain", None), ("augmented", shifted)):
+        model = make_model()
+        trainer = Trainer(model, DictDataset(32), TrainConfig(epochs=1, batch_size=8, progress=False,
+                                                              tensorboard=False),
+                          tmp_path / name, loss_fn=mse_loss, optimizers=torch.optim.SGD(model.parameters(), lr=0.0),
+                          val_data=val, collate_fn=collate)
+        losses[name] = trainer.validate()["loss"]
+    assert losses["augmented"] == pytest.approx(losses["plain"], rel=1e-12)

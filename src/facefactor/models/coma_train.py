@@ -59,8 +59,9 @@ def train_coma(cls: Any, store: Any, train_indices: Any, config: ComaConfig, run
             raise ValueError(f"coma: part_swap={config.part_swap} needs part labels (regions.npy) in the store")
         kwargs["collate_fn"] = PartSwapAugment.from_store(store, fit_idx, prob=config.part_swap,
                                                           seed=config.seed).collate
+    # residual="linear": the untrained model is PCA-L, a candidate of the early stopping (epoch 0)
     stage = Stage("", store.torch_dataset(fit_idx), (model.parameters, config.optimizer), loss_fn=loss_fn,
-                  trainer_kwargs=kwargs)
+                  trainer_kwargs=kwargs, config={"val_start": has_val and config.residual == "linear"})
     result = run_stages(model, config, run_dir, [stage])[""]
     restore_best(model, run_dir, result, has_val and config.keep_best)
     return model.cpu().eval()

@@ -417,7 +417,8 @@ class Trainer:
             default the first phase's ``loss_fn``, logged as ``val/loss`` and ``val/<log>``.
         best_metric: the epoch log to minimise for ``checkpoints/best``; default ``"val/loss"``
             with validation data, else ``"train/loss"``.
-        collate_fn: DataLoader collate function (default torch's ``default_collate``).
+        collate_fn: DataLoader collate function of the training batches (default torch's
+            ``default_collate``); validation batches always use the default.
         on_epoch_end: optional ``fn(trainer, row)`` after each epoch's log row (every process).
 
     Raises:
@@ -480,7 +481,8 @@ class Trainer:
         self._epoch_seconds: list[float] = []
 
     # -- data ----------------------------------------------------------------------------------
-    def _loader(self, dataset: Any, sampler: dist_utils.ShardedBatchSampler) -> torch.utils.data.DataLoader:
+    def _loader(self, dataset: Any, sampler: dist_utils.ShardedBatchSampler,
+                collate_fn: Callable | None = None) -> torch.utils.data.DataLoader:
         kwargs: dict[str, Any] = {}
         if self.config.num_workers > 0:
             seed = self.config.seed
@@ -490,7 +492,7 @@ class Trainer:
 
             kwargs.update(worker_init_fn=init_worker)
         return torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=self.config.num_workers,
-                                           collate_fn=self.collate_fn, pin_memory=self.device.type == "cuda",
+                                           collate_fn=collate_fn, pin_memory=self.device.type == "cuda",
                                            **kwargs)
 
     # -- checkpoints ---------------------------------------------------------------------------
@@ -620,7 +622,7 @@ class Trainer:
         if len(sampler) == 0:
             raise ValueError(f"no training batch: {len(self.train_data)} samples, batch_size {cfg.batch_size}, "
                              f"drop_last {cfg.drop_last}")
-        loader = self._loader(self.train_data, sampler)
+        loader = self._loader(self.train_data, sampler, self.collate_fn)
         try:
             while self.epoch < cfg.epochs:
                 row, improved = self._train_epoch(sampler, loader, steps_log)
@@ -708,6 +710,8 @@ class Trainer:
         meter = _Meter()
         was_training = self.model.training
         self.model.eval()
+        # torch's default collate: a training collate_fn (an augmentation such as part swapping)
+        # must not change the faces early stopping is measured on
         for index, batch in enumerate(self._loader(self.val_data, sampler)):
             batch = _to_device(batch, self.device)
             n_local = len(sampler.shard(np.arange(sizes[index])))
