@@ -3,7 +3,9 @@
 ``fit`` fits the model of a run to a raw scan (mesh in any topology, or a .xyz/.txt/.npy/.ply point
 cloud) and writes, into a folder built beside DIR and renamed into place: ``fitted.obj`` (the fitted
 face in the template topology, in the scan's frame and units), ``codes.json`` (the codes and the
-similarity), ``residuals.npy`` (per scan point, mm), ``summary.json``; it prints one line.
+similarity), ``residuals.npy`` (per scan point, mm), ``summary.json``; it prints one line. For an
+implicit model (parts-sdf) the codes are fitted to the scan's points with the run's ``fit`` settings
+and ``fitted.obj`` is the extracted surface (a mesh of its own topology).
 
 ``register`` deforms a template (the store's mean face, or a model fit with ``--model RUN``) onto the
 scan by non-rigid ICP and writes the mesh, plus ``MESH.json`` beside it listing the template vertices
@@ -78,16 +80,29 @@ def _write_outputs(out: Path, result: Any, model: Any, overwrite: bool) -> None:
                           "translation": result.translation.tolist()}}
     summary = result.summary()
     with atomic_dir(out, overwrite=overwrite) as tmp:
-        write_mesh(tmp / "fitted.obj", result.vertices, model.faces.cpu().numpy())
+        faces = result.faces if result.faces is not None else model.faces.cpu().numpy()
+        write_mesh(tmp / "fitted.obj", result.vertices, faces)
         (tmp / "codes.json").write_text(json.dumps(doc, indent=2) + "\n")
         np.save(tmp / "residuals.npy", result.residuals.astype(np.float64))
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
+def _implicit_settings(run: Path) -> dict[str, Any]:
+    """The code-fitting and loss settings of an implicit model's run (its config.json)."""
+    from facefactor.config import config_from_dict
+    from facefactor.models import get_model_class
+
+    doc = json.loads((run / "config.json").read_text())
+    cfg = config_from_dict(get_model_class(doc["method"]).Config, doc["config"])
+    return {"config": cfg.fit, "loss": cfg.loss}
+
+
 def _run_fit(args: argparse.Namespace) -> int:
     """Fit RUN's model to a raw scan (mesh of any topology, or a point cloud .xyz/.txt/.npy/.ply)
-    and write fitted.obj, codes.json, residuals.npy and summary.json into DIR."""
-    from facefactor.apps.fit import fit
+    and write fitted.obj, codes.json, residuals.npy and summary.json into DIR. An implicit model
+    (parts-sdf) fits its codes to the scan's points; fitted.obj is then its extracted surface
+    (--iterations: its Adam steps)."""
+    from facefactor.apps.fit import fit, is_implicit
     from facefactor.models import load_model
 
     if args.out.exists() and not args.overwrite:
@@ -101,6 +116,10 @@ def _run_fit(args: argparse.Namespace) -> int:
         overrides["iterations"] = args.iterations
     if args.optimizer is not None:
         overrides["optimizer"] = args.optimizer
+    if is_implicit(model):  # parts-sdf: codes from the scan's points, a marching-cubes mesh
+        overrides = {"seed": args.seed, **_implicit_settings(args.run)}
+        if args.iterations is not None:
+            overrides["config"].steps = args.iterations
     res = fit(model, sc, landmarks=lm, landmark_indices=indices if lm is not None else None,
               units=args.units, **overrides)
     _write_outputs(args.out, res, model, args.overwrite)
@@ -139,7 +158,8 @@ def _run_register(args: argparse.Namespace) -> int:
 def register(subparsers: Any) -> None:
     """Add ``fit`` and ``register`` to the CLI."""
     p = add_command(subparsers, "fit", _run_fit, "fit a model to a raw scan or point cloud")
-    p.add_argument("run", type=Path, metavar="RUN", help="run directory of a model that decodes codes to vertices")
+    p.add_argument("run", type=Path, metavar="RUN",
+                   help="run directory of a model that decodes codes to vertices, or of parts-sdf")
     p.add_argument("scan", type=Path, metavar="SCAN", help="mesh (.obj .ply .off .wrl) or point cloud (.xyz .txt .pts .npy, .ply without faces)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (fitted.obj, codes.json, residuals.npy, summary.json)")
     p.add_argument("--landmarks", type=Path, default=None, metavar="L.txt",

@@ -82,9 +82,9 @@ def train_vae_gan(cls: Any, store: Any, train_indices: Any, config: VaeGanConfig
                         trainer_kwargs={"val_data": dataset(val_idx, val_targets, False, False) if n_val else None,
                                         "val_fn": step.validate if n_val else None,
                                         "best_metric": "val/v2v_mm" if n_val else "train/gen/v2v_mm",
-                                        # the untrained residual model is the linear one: a candidate
-                                        "validate_untrained": config.residual == "linear",
-                                        **joint_kwargs}))
+                                        **joint_kwargs},
+                        # the untrained residual model is the linear one: a candidate of the best
+                        config={"val_start": bool(n_val) and config.residual == "linear"}))
     result = run_stages(model, config, run_dir, stages)[""]
     restore_best(model, run_dir, result, bool(n_val) and config.keep_best)
     return model.cpu().eval()
