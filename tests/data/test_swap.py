@@ -248,3 +248,21 @@ def test_augment_as_a_dataloader_collate(store):
         rest = ~(aug.swapper.masks["nose"] | aug.swapper.masks["eyes"] | aug.swapper.masks["mouth"])
         assert torch.equal(b["vertices"][:, rest], plain[:, rest])  # b's rest is kept
         assert not torch.equal(b["vertices"], plain)  # the parts came from other identities
+
+
+def test_random_pairs_keep_to_the_training_identities(store, tmp_path):
+    """`data swap`'s random pairs come from the default split's training identities unless told
+    otherwise: composites made for training never carry a test identity's parts."""
+    from facefactor.data.swap import random_pairs
+
+    _, train = store.resolve(None, "train")
+    train_ids = set(np.asarray(store.samples.identity)[train])
+    all_ids = set(np.asarray(store.samples.identity))
+    assert train_ids < all_ids  # the fixture has test identities
+    pairs = random_pairs(store, 40, seed=1, indices=train)
+    assert set(np.asarray(store.samples.identity)[pairs.ravel()]) <= train_ids
+    assert set(np.asarray(store.samples.identity)[random_pairs(store, 40, seed=1).ravel()]) == all_ids
+    out = tmp_path / "train-only"
+    assert main(["data", "swap", str(store.path), str(out), "--pairs", "3"]) == 0
+    used = Store.open(out).meta["provenance"]["swap"]["pairs"]
+    assert set(np.asarray(store.samples.identity)[np.ravel(used)]) <= train_ids

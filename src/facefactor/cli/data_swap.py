@@ -54,8 +54,12 @@ def _swap(args: argparse.Namespace) -> int:
         write_mesh(out, mesh, store.faces)
         print(f"wrote {out}: parts {args.parts} of sample {args.a} on sample {args.b} ({args.blend})")
         return 0
-    pairs = (np.array([[args.a, args.b]]) if args.a is not None
-             else random_pairs(store, args.pairs, seed=args.seed))
+    if args.a is not None:
+        pairs = np.array([[args.a, args.b]])
+    else:  # by default the training identities only: composites for training never carry test parts
+        use = store.splits or args.part == "all" or args.split is not None
+        indices = store.resolve(args.split, args.part)[1] if use else None
+        pairs = random_pairs(store, args.pairs, seed=args.seed, indices=indices)
     write_swap_store(store, out, pairs, parts=args.parts, blend=args.blend, fit=args.fit,
                      sequential=args.sequential, overwrite=args.overwrite)
     new = Store.open(out)
@@ -98,6 +102,10 @@ def register_data(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--b", type=_nonneg_int, default=None, help="sample giving the rest")
     p.add_argument("--pairs", type=_positive_int, default=16,
                    help="random (a, b) pairs of neutrals of different identities (default 16)")
+    p.add_argument("--split", default=None, help="split the random pairs are drawn from (default: the store's default split)")
+    p.add_argument("--part", choices=("train", "test", "val", "all"), default="train",
+                   help="part of --split whose identities the random pairs use (default train, so test "
+                        "identities never enter a composite; all: every identity)")
     p.add_argument("--parts", default="nose,eyes,mouth", help="comma-separated parts (default all)")
     p.add_argument("--blend", choices=BLENDS, default="laplacian", help="laplacian (seamless, default) or affine (the fitted part alone, Table 4.7's ablation)")
     p.add_argument("--fit", choices=FITS, default="affine", help="transform of the part's ring onto the graft site: affine (default) or similarity")

@@ -463,13 +463,20 @@ class PartSwapAugment:
         return batch
 
 
-def random_pairs(store: Any, n: int, *, seed: int = 0) -> np.ndarray:
+def random_pairs(store: Any, n: int, *, seed: int = 0, indices: Any = None) -> np.ndarray:
     """``n`` (a, b) pairs of neutral samples of different identities: (n, 2) int64.
 
+    Args:
+        store: the store.
+        n: number of pairs.
+        seed: seeds the draws.
+        indices: the samples to draw from (e.g. a split's training part, so that composites made
+            for training never carry a test identity's parts); all samples if None.
+
     Raises:
-        ValueError: fewer than two identities with a neutral face.
+        ValueError: fewer than two identities with a neutral face among ``indices``.
     """
-    pool = store.neutral_table().gallery()  # one neutral per identity
+    pool = store.neutral_table(indices).gallery()  # one neutral per identity
     if pool.size < 2:
         raise ValueError(f"{store.path}: part swapping needs neutral faces of at least two "
                          f"identities, found {pool.size}")
