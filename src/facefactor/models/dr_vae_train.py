@@ -371,14 +371,12 @@ def prepare_training_data(store: Any, train_indices: Any, config: DRVAEConfig,
     exp_target = _resolve_exp_target(config.exp_target, identity, expression)
     labels = None
     if exp_target == "mean":
-        labels, exp_row = np.unique(expression.astype(str), return_inverse=True)
-        sums = np.zeros((len(labels), nv, 3))
-        np.add.at(sums, exp_row, verts)
-        counts = np.bincount(exp_row, minlength=len(labels)).astype(np.float64)
-        exp_meshes = sums / counts[:, None, None]
+        from facefactor.data.tables import group_means
+
+        by_exp = group_means(verts, expression.astype(str))  # the mean face of each expression
+        labels, exp_row, exp_meshes = by_exp.labels, by_exp.group, by_exp.means
         exp_raw = feats_of(exp_meshes)
-        exp_centroid = (np.stack([np.bincount(exp_row, weights=centroid[:, k]) for k in range(3)], 1)
-                        / counts[:, None])[exp_row]
+        exp_centroid = group_means(centroid, expression.astype(str)).means[exp_row]
     else:
         exp_row = np.arange(n)
         if dr:

@@ -61,9 +61,11 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
         model.set_prior(LinearPrior.fit(store.vertices, samples.identity, samples.is_neutral, idx, config.latent_id,
                                         config.latent_exp, seed=config.seed))
     if au_columns:
+        from facefactor.data.tables import group_means
+
         table = np.zeros((len(exp_names), len(au_columns)), dtype=np.float64)
-        np.add.at(table, exp_class, au)
-        table /= np.bincount(exp_class, minlength=len(exp_names))[:, None]
+        by_class = group_means(au, exp_class)  # the mean AU vector of each expression class
+        table[by_class.labels] = by_class.means
         model.au_class_mean.copy_(torch.from_numpy(table))
         au64 = au.astype(np.float64)
         sd = au64.std(0)

@@ -208,22 +208,12 @@ def mean_face_expression_targets(vertices: Any, indices: Any, keys: Any, chunk: 
     Returns:
         ``(table, group)``: (G, V, 3) float32 target per group, (n,) int64 group of each sample.
     """
+    from facefactor.data.tables import group_means
+
     idx = np.asarray(indices, dtype=np.int64)
     keys = np.asarray(keys)
     if idx.ndim != 1 or keys.shape != idx.shape or idx.size == 0:
         raise ValueError(f"mean_face_expression_targets: expected matching non-empty (n,) indices and keys, "
                          f"got {idx.shape} and {keys.shape}")
-    _, group = np.unique(keys, return_inverse=True)
-    group = group.astype(np.int64).ravel()
-    n_groups = int(group.max()) + 1
-    sums = np.zeros((n_groups, *vertices.shape[1:]), dtype=np.float64)
-    order = np.argsort(idx, kind="stable")  # read the memory map in increasing order
-    for start in range(0, idx.size, chunk):
-        sel = order[start:start + chunk]
-        block = np.asarray(vertices[idx[sel]], dtype=np.float64).reshape(sel.size, -1)
-        onehot = sp.csr_matrix((np.ones(sel.size), (group[sel], np.arange(sel.size))), shape=(n_groups, sel.size))
-        sums += np.asarray(onehot @ block).reshape(sums.shape)
-    counts = np.bincount(group, minlength=n_groups).astype(np.float64)
-    means = sums / counts[:, None, None]
-    global_mean = sums.sum(axis=0) / idx.size
-    return (means - global_mean).astype(np.float32), group
+    g = group_means(vertices, keys, idx, chunk=chunk)
+    return (g.means - g.overall).astype(np.float32), g.group
