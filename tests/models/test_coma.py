@@ -222,7 +222,7 @@ def test_linear_residual_refuses_adam_with_coupled_weight_decay(store: Path) -> 
     from facefactor.models.coma_train import normalization_stats
     from facefactor.models.pca import RowSource, principal_components
 
-    with pytest.raises(ValueError, match="coma config: residual=linear with optimizer.name=adam and weight_decay"):
+    with pytest.raises(ValueError, match="config optimizer: residual=linear with optimizer.name=adam and weight_decay"):
         _tiny(residual="linear", **{"optimizer.name": "adam", "optimizer.weight_decay": 5e-4})
     _tiny(residual="linear", **{"optimizer.name": "adamw", "optimizer.weight_decay": 5e-4}).validate()
     st = Store.open(store)

@@ -83,7 +83,7 @@ def test_untrained_linear_residual_is_the_linear_model_in_dr_space(store, tmp_pa
     assert loaded.config["residual"] == "linear" and loaded.linear_prior is not None
     with torch.no_grad():
         assert torch.equal(loaded.reconstruct(x.float()), model.reconstruct(x.float()))
-    with pytest.raises(ValueError, match="config residual: expected one of none, linear"):
+    with pytest.raises(ValueError, match="config residual: expected one of \\['none', 'linear'\\]"):
         _tiny(residual="pca")
 
 
@@ -148,9 +148,9 @@ def test_validation_rows_use_the_training_normalisation_and_targets(store) -> No
     own = DRSolver(verts[store.samples.is_neutral[val]][0], store.faces)
     got = res.exp_features[res.exp_row[res.val_rows]] * res.scale + res.center
     np.testing.assert_allclose(got, own.features(verts), atol=1e-4)
-    with pytest.raises(ValueError, match="config val_by: expected one of sample, identity"):
+    with pytest.raises(ValueError, match="config val_by: expected 'sample' or 'identity'"):
         _tiny(val_by="face")
-    with pytest.raises(ValueError, match="config val_fraction: expected a fraction in"):
+    with pytest.raises(ValueError, match="config val_fraction: expected a value in"):
         _tiny(val_fraction=1.0)
 
 

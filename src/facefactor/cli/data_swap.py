@@ -8,21 +8,12 @@ from pathlib import Path
 
 from facefactor.cli._command import add_command, add_overwrite, add_quiet, add_seed
 from facefactor.cli._types import positive_float as _positive_float
+from facefactor.cli._types import nonneg_int as _nonneg_int
 from facefactor.cli._types import positive_int as _positive_int
 
 __all__ = ["register_data"]
 
 _MESH_SUFFIXES = (".obj", ".ply")
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
-    return value
 
 
 def _swap(args: argparse.Namespace) -> int:

@@ -54,15 +54,14 @@ from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models._checks import check_vertex_batch
-from facefactor.models.residual import check_residual_optimizer
+from facefactor.models.residual import RESIDUALS, RecipeConfig
 from facefactor.nn import BACKBONES, FixedSparseMatrix, MeshConvFactory
-from facefactor.train.trainer import OptimizerConfig, TrainConfig
+from facefactor.train.trainer import OptimizerConfig
 
 __all__ = ["ComaConfig", "Coma"]
 
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU}
 _LOSSES = ("l1", "l2")
-_RESIDUALS = ("none", "linear")
 
 
 def _coma_optimizer() -> OptimizerConfig:
@@ -71,8 +70,10 @@ def _coma_optimizer() -> OptimizerConfig:
 
 
 @dataclass
-class ComaConfig(TrainConfig):
-    """Training config of CoMA: the shared loop's settings (:class:`TrainConfig`) plus these.
+class ComaConfig(RecipeConfig):
+    """Training config of CoMA: the shared loop's settings and the recipe switches
+    (:class:`facefactor.models.residual.RecipeConfig`: residual, val_fraction, val_by, part_swap)
+    plus these.
 
     Attributes:
         latent: size of the code (8 in the CoMA paper; 75 as Jiang et al.'s MeshAE row).
@@ -86,15 +87,7 @@ class ComaConfig(TrainConfig):
         spiral_dilation: dilation of the spirals (1 = none; SpiralNet++ uses 1 on CoMA data).
         residual: ``"none"`` (the paper's autoencoder) or ``"linear"`` (PCA-L plus the networks'
             residual; see the module docstring).
-        val_by: what ``val_fraction`` holds out: ``"sample"`` (random faces) or ``"identity"``
-            (whole identities, so that early stopping measures generalisation to new faces).
-        part_swap: probability that a training face is replaced, batch by batch, by a composite
-            with the nose, eyes and mouth of another training identity's face of the same
-            expression, Laplacian-blended (:class:`facefactor.data.PartSwapAugment`, Gu 2024
-            §4.1.4; new identities by part mixing). 0 (default) for none; needs part labels.
         loss: ``"l1"`` (paper) or ``"l2"`` (mean squared error), on normalised coordinates.
-        val_fraction: share of the training samples held out for validation (chosen by
-            ``seed``); with validation the returned model is the best one on it.
         optimizer: optimizer and learning-rate schedule.
     """
 
@@ -108,11 +101,7 @@ class ComaConfig(TrainConfig):
     backbone: str = "cheb"
     spiral_length: int = 9
     spiral_dilation: int = 1
-    residual: str = "none"
-    val_by: str = "sample"
-    part_swap: float = 0.0
     loss: str = "l1"
-    val_fraction: float = 0.0
     optimizer: OptimizerConfig = field(default_factory=_coma_optimizer)
 
     def validate(self) -> None:
@@ -133,18 +122,8 @@ class ComaConfig(TrainConfig):
         if self.spiral_length < 1 or self.spiral_dilation < 1:
             raise ValueError(f"config spiral_length / spiral_dilation: expected >= 1, got "
                              f"{self.spiral_length} / {self.spiral_dilation}")
-        if self.residual not in _RESIDUALS:
-            raise ValueError(f"config residual: expected one of {list(_RESIDUALS)}, got {self.residual!r}")
-        if self.residual == "linear":
-            check_residual_optimizer(self.optimizer, "coma")
-        if not 0.0 <= self.part_swap <= 1.0:
-            raise ValueError(f"config part_swap: expected a probability in [0, 1], got {self.part_swap}")
-        if self.val_by not in ("sample", "identity"):
-            raise ValueError(f"config val_by: expected 'sample' or 'identity', got {self.val_by!r}")
         if self.loss not in _LOSSES:
             raise ValueError(f"config loss: expected one of {list(_LOSSES)}, got {self.loss!r}")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"config val_fraction: expected a value in [0, 1), got {self.val_fraction}")
         self.optimizer.validate()
 
 
@@ -208,8 +187,8 @@ class Coma(FaceModel):
             conv(channels[min(k + 1, n - 1)], channels[k], k) for k in reversed(range(n))])
         self.out_conv = conv(channels[0], 3, 0)
         self.residual = cfg.get("residual", "none")
-        if self.residual not in _RESIDUALS:
-            raise ValueError(f"coma config: residual expected one of {list(_RESIDUALS)}, got {self.residual!r}")
+        if self.residual not in RESIDUALS:
+            raise ValueError(f"coma config: residual expected one of {list(RESIDUALS)}, got {self.residual!r}")
         if self.residual == "linear":
             self.register_buffer("lin_basis", torch.zeros(3 * sizes[0], latent))
             self.register_buffer("lin_sd", torch.ones(latent))

@@ -106,9 +106,9 @@ from facefactor._batching import batches
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models.dr_vae_losses import PHASES, LossWeights
 from facefactor.models._checks import check_code, check_vertex_batch, standard_normal
-from facefactor.models.residual import RESIDUALS, LinearPrior, zero_last_layer
+from facefactor.models.residual import RESIDUALS, LinearPrior, RecipeConfig, zero_last_layer
 from facefactor.nn import BACKBONES, MeshConvFactory
-from facefactor.train.trainer import OptimizerConfig, TrainConfig
+from facefactor.train.trainer import OptimizerConfig
 
 if TYPE_CHECKING:
     from facefactor.models.dr_vae_train import TrainingData
@@ -126,7 +126,6 @@ _NORMALIZATIONS = ("minmax", "standard")
 _EXP_TARGETS = ("auto", "mean", "residual")
 _CENTROIDS = ("regress", "reference")
 _PRIORS = ("standard", "fitted")
-_VAL_BY = ("sample", "identity")
 #: ``residual="linear"``: the variational heads' starting log-variance, a posterior spread of 0.01
 #: prior standard deviations (N(0, I)'s spread would add a whole random identity to every
 #: training face of the untrained model)
@@ -139,8 +138,9 @@ def _paper_optimizer() -> OptimizerConfig:
 
 
 @dataclass
-class DRVAEConfig(TrainConfig):
-    """Training config of DR-VAE: the shared loop's settings (:class:`TrainConfig`) plus these.
+class DRVAEConfig(RecipeConfig):
+    """Training config of DR-VAE: the shared loop's settings and the recipe switches
+    (:class:`facefactor.models.residual.RecipeConfig`) plus these.
 
     ``epochs`` is the length of every phase (§4.1: "50 epochs per step"); ``epochs_<phase>``
     overrides it for one phase (-1: ``epochs``; 0: skip the phase).
@@ -232,17 +232,12 @@ class DRVAEConfig(TrainConfig):
     dr_weights: str = "cotangent_clamped"
     dr_inverse: str = "consistent"
     dr_gao_weight: float = 1.0
-    residual: str = "none"
-    val_fraction: float = 0.0
-    val_by: str = "sample"
-    part_swap: float = 0.0
     optimizer: OptimizerConfig = field(default_factory=_paper_optimizer)
 
     def validate(self) -> None:
         super().validate()
         choices = (("representation", _REPRESENTATIONS), ("fusion", _FUSIONS), ("normalize", _NORMALIZATIONS),
-                   ("exp_target", _EXP_TARGETS), ("centroid", _CENTROIDS), ("prior", _PRIORS),
-                   ("residual", RESIDUALS), ("val_by", _VAL_BY))
+                   ("exp_target", _EXP_TARGETS), ("centroid", _CENTROIDS), ("prior", _PRIORS))
         if self.backbone not in BACKBONES:
             raise ValueError(f"config backbone: expected one of {', '.join(BACKBONES)}, got {self.backbone!r}")
         if self.spiral_length < 1:
@@ -276,10 +271,6 @@ class DRVAEConfig(TrainConfig):
                      "dr_gao_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"config val_fraction: expected a fraction in [0, 1), got {self.val_fraction}")
-        if not 0.0 <= self.part_swap <= 1.0:
-            raise ValueError(f"config part_swap: expected a probability in [0, 1], got {self.part_swap}")
         if self.dr_inverse not in ("consistent", "gao"):
             raise ValueError(f"config dr_inverse: expected consistent or gao, got {self.dr_inverse!r}")
         self.optimizer.validate()

@@ -22,19 +22,62 @@ it is smaller, the prior keeps its leading components.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["RESIDUALS", "LinearPrior", "check_residual_optimizer", "offset_rms", "zero_last_layer"]
+from facefactor.train.trainer import TrainConfig
+
+__all__ = ["RESIDUALS", "VAL_BY", "LinearPrior", "RecipeConfig", "check_residual_optimizer", "offset_rms",
+           "zero_last_layer"]
 
 #: The values of every method's ``residual`` config key.
 RESIDUALS = ("none", "linear")
+#: What ``val_fraction`` holds out.
+VAL_BY = ("sample", "identity")
 
 
-def check_residual_optimizer(optimizer: Any, what: str) -> None:
+@dataclass
+class RecipeConfig(TrainConfig):
+    """The shared loop's settings (:class:`TrainConfig`) plus the switches of the training recipe
+    that every neural method has (CoMA, DR-VAE, VAE-GAN, SAE-cGAN), validated once here.
+
+    Attributes:
+        residual: ``"none"`` (the paper's model) or ``"linear"`` (built on the closed-form linear
+            model of the training split; see the module docstring and each method's).
+        val_fraction: share of the training samples held out for validation (chosen by
+            ``seed``); with validation the returned model is the best one on it.
+        val_by: what ``val_fraction`` holds out: ``"sample"`` (random faces) or ``"identity"``
+            (whole identities, so that early stopping measures generalisation to new faces).
+        part_swap: probability that a training face is replaced, batch by batch, by a composite
+            with the nose, eyes and mouth of another training identity's face of the same
+            expression, Laplacian-blended (:class:`facefactor.data.PartSwapAugment`, Gu 2024
+            §4.1.4); 0 for none; needs part labels.
+    """
+
+    residual: str = "none"
+    val_fraction: float = 0.0
+    val_by: str = "sample"
+    part_swap: float = 0.0
+
+    def validate(self) -> None:
+        super().validate()
+        if self.residual not in RESIDUALS:
+            raise ValueError(f"config residual: expected one of {list(RESIDUALS)}, got {self.residual!r}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"config val_fraction: expected a value in [0, 1), got {self.val_fraction}")
+        if self.val_by not in VAL_BY:
+            raise ValueError(f"config val_by: expected 'sample' or 'identity', got {self.val_by!r}")
+        if not 0.0 <= self.part_swap <= 1.0:
+            raise ValueError(f"config part_swap: expected a probability in [0, 1], got {self.part_swap}")
+        if self.residual == "linear":
+            check_residual_optimizer(self.optimizer)
+
+
+def check_residual_optimizer(optimizer: Any) -> None:
     """Refuse Adam with coupled L2 weight decay for a residual model.
 
     Every layer upstream of a zero-initialised last layer gets no gradient from the data until
@@ -45,11 +88,11 @@ def check_residual_optimizer(optimizer: Any, what: str) -> None:
     (``adamw``) shrinks weights by ``lr * weight_decay`` of themselves per step instead.
 
     Args:
-        optimizer: an :class:`facefactor.train.trainer.OptimizerConfig`.
-        what: the config's name in the message (e.g. ``"coma"``).
+        optimizer: an :class:`facefactor.train.trainer.OptimizerConfig` (the one of the
+            networks the residual is; a GAN's discriminator optimizer is not checked).
     """
     if optimizer.name == "adam" and optimizer.weight_decay > 0:
-        raise ValueError(f"{what} config: residual=linear with optimizer.name=adam and weight_decay="
+        raise ValueError(f"config optimizer: residual=linear with optimizer.name=adam and weight_decay="
                          f"{optimizer.weight_decay} decays the zero-started residual to nothing; use "
                          f"optimizer.name=adamw (decoupled decay) or optimizer.weight_decay=0")
 

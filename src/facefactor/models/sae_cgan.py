@@ -79,9 +79,9 @@ from torch import Tensor, nn
 
 from facefactor.models._checks import check_template
 from facefactor.models.base import Codes, FaceModel, register_model
-from facefactor.models.residual import RESIDUALS, LinearPrior, check_residual_optimizer, zero_last_layer
+from facefactor.models.residual import RESIDUALS, LinearPrior, RecipeConfig, zero_last_layer
 from facefactor.nn import MLP
-from facefactor.train.trainer import OptimizerConfig, TrainConfig
+from facefactor.train.trainer import OptimizerConfig
 
 __all__ = [
     "SaeCganConfig",
@@ -101,8 +101,9 @@ def _gan_optimizer() -> OptimizerConfig:
 
 
 @dataclass
-class SaeCganConfig(TrainConfig):
-    """Training config of ``sae-cgan``: the shared loop's settings (for the SAE stage) plus these.
+class SaeCganConfig(RecipeConfig):
+    """Training config of ``sae-cgan``: the shared loop's settings (for the SAE stage) and the
+    recipe switches (:class:`facefactor.models.residual.RecipeConfig`) plus these.
 
     Attributes:
         latent_id: size of mu_id (paper: 100).
@@ -165,10 +166,6 @@ class SaeCganConfig(TrainConfig):
     gan_batch_size: int = 64
     gan_class_weight: float = 1.0
     au_weight: float = 1.0
-    residual: str = "none"
-    val_fraction: float = 0.0
-    val_by: str = "sample"
-    part_swap: float = 0.0
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
     gen_optimizer: OptimizerConfig = field(default_factory=_gan_optimizer)
     dis_optimizer: OptimizerConfig = field(default_factory=_gan_optimizer)
@@ -190,16 +187,6 @@ class SaeCganConfig(TrainConfig):
         for name in ("recon_weight", "id_weight", "exp_weight", "gan_class_weight", "au_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
-        if self.residual not in RESIDUALS:
-            raise ValueError(f"config residual: expected one of {list(RESIDUALS)}, got {self.residual!r}")
-        if self.residual == "linear":
-            check_residual_optimizer(self.optimizer, "sae-cgan")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"config val_fraction: expected a value in [0, 1), got {self.val_fraction}")
-        if self.val_by not in ("sample", "identity"):
-            raise ValueError(f"config val_by: expected 'sample' or 'identity', got {self.val_by!r}")
-        if not 0.0 <= self.part_swap <= 1.0:
-            raise ValueError(f"config part_swap: expected a probability in [0, 1], got {self.part_swap}")
         for opt in (self.optimizer, self.gen_optimizer, self.dis_optimizer):
             opt.validate()
 

@@ -73,11 +73,11 @@ from torch import Tensor, nn
 from facefactor._batching import batches
 from facefactor.models._checks import check_template
 from facefactor.models.base import Codes, FaceModel, register_model
-from facefactor.models.residual import RESIDUALS, LinearPrior, check_residual_optimizer
+from facefactor.models.residual import RESIDUALS, LinearPrior, RecipeConfig
 from facefactor.models.vae_gan_losses import LOGVAR_RANGE, LossWeights
 from facefactor.nn import MLP
 from facefactor.nn.pointnet import ACTIVATIONS, NORMS, PointNet
-from facefactor.train.trainer import OptimizerConfig, TrainConfig
+from facefactor.train.trainer import OptimizerConfig
 
 __all__ = [
     "VaeGanConfig",
@@ -102,8 +102,9 @@ def _gu_optimizer() -> OptimizerConfig:
 
 
 @dataclass
-class VaeGanConfig(TrainConfig):
-    """Training config of the VAE-GAN: the shared loop's settings (:class:`TrainConfig`) plus these.
+class VaeGanConfig(RecipeConfig):
+    """Training config of the VAE-GAN: the shared loop's settings and the recipe switches
+    (:class:`facefactor.models.residual.RecipeConfig`) plus these.
 
     Defaults are Gu's FaceScape settings (§3.2.2); ``configs/vae-gan-{coma,bu,scape}.yaml`` hold
     the three datasets' presets.
@@ -178,10 +179,6 @@ class VaeGanConfig(TrainConfig):
     lap_only_without_neutral_gt: bool = True
     dis_pretrain_epochs: int = 100
     dis_pretrain_batch_size: int = 32
-    residual: str = "none"
-    val_fraction: float = 0.0
-    val_by: str = "sample"
-    part_swap: float = 0.0
     optimizer: OptimizerConfig = field(default_factory=_gu_optimizer)
     dis_optimizer: OptimizerConfig = field(default_factory=_gu_optimizer)
 
@@ -217,16 +214,6 @@ class VaeGanConfig(TrainConfig):
                 raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
         if self.dis_pretrain_epochs < 0:
             raise ValueError(f"config dis_pretrain_epochs: expected >= 0, got {self.dis_pretrain_epochs}")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"config val_fraction: expected a value in [0, 1), got {self.val_fraction}")
-        if self.residual not in RESIDUALS:
-            raise ValueError(f"config residual: expected one of {list(RESIDUALS)}, got {self.residual!r}")
-        if self.residual == "linear":
-            check_residual_optimizer(self.optimizer, "vae-gan")
-        if self.val_by not in ("sample", "identity"):
-            raise ValueError(f"config val_by: expected 'sample' or 'identity', got {self.val_by!r}")
-        if not 0.0 <= self.part_swap <= 1.0:
-            raise ValueError(f"config part_swap: expected a probability in [0, 1], got {self.part_swap}")
         self.optimizer.validate()
         self.dis_optimizer.validate()
 
