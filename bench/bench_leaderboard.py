@@ -263,8 +263,15 @@ def _refined_row(plain: dict[str, Any], run: Path, store: Any, n_train: int, ste
 
 
 def _plan(store: Any, prof: dict[str, Any]) -> list[tuple[str, str, str | None, list[str]]]:
-    latent_id = str(min(50, _n_train_ids(store) - 1))
-    return _methods(prof["epochs"], latent_id, prof["tiny"])
+    n_ids = _n_train_ids(store)
+    rows = _methods(prof["epochs"], str(min(50, n_ids - 1)), prof["tiny"])
+    if not prof["tiny"]:
+        # the closed forms at the code size of SAE-cGAN's (100 + 30) and VAE-GAN's (64 + 64) models,
+        # so that each neural row has a linear baseline of its own latent size
+        rows[3:3] = [("pca", "130", None, ["latent=130"]),
+                     ("linear", "100+30", None, [f"latent_id={min(100, n_ids - 1)}", "latent_exp=30"]),
+                     ("linear", "64+64", None, [f"latent_id={min(64, n_ids - 1)}", "latent_exp=64"])]
+    return rows
 
 
 def table(args: argparse.Namespace, runs: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
