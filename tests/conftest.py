@@ -15,3 +15,21 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+def _starts_as_linear(fresh, lin, store, parts, atol: float = 1e-4) -> None:
+    import numpy as np
+
+    for rows in parts:
+        x = torch.as_tensor(np.asarray(store.vertices[rows]), dtype=torch.float32)
+        with torch.no_grad():
+            torch.testing.assert_close(fresh.decode(fresh.encode(x)), lin.decode(lin.encode(x)).float(),
+                                       rtol=0, atol=atol)
+
+
+@pytest.fixture
+def assert_starts_as_linear():
+    """``check(fresh, lin, store, parts, atol=1e-4)``: an untrained ``residual=linear`` model
+    reconstructs the faces of every index array in ``parts`` as ``lin`` (facefactor's linear model
+    on the same split) does, to ``atol`` mm."""
+    return _starts_as_linear

@@ -401,7 +401,7 @@ def _avd(model, store: Store, rows) -> float:
 
 
 def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the_best(store_path, run_class,
-                                                                                      tmp_path):
+                                                                                      tmp_path, assert_starts_as_linear):
     import json
     import shutil
 
@@ -429,14 +429,10 @@ def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the
                                                                                 .astype(str)[fit])), cfg)
     fresh.set_prior(LinearPrior.fit(store.vertices, identity, store.samples.is_neutral, fit, cfg.latent_id,
                                     cfg.latent_exp))
-    for rows in (fit, val, test):
-        x = torch.as_tensor(np.asarray(store.vertices[rows]), dtype=torch.float32)
-        with torch.no_grad():
-            # measured: at most 1.5e-5 mm apart, float32 rounding of one least-squares projection
-            # computed in two orders (two ulps of a 94 mm coordinate); 1e-4 mm is seven times that,
-            # far below what a wrong offset_scale or mean would make
-            torch.testing.assert_close(fresh.decode(fresh.encode(x)), lin.decode(lin.encode(x)).float(),
-                                       rtol=0, atol=1e-4)
+    # measured: at most 1.5e-5 mm apart, float32 rounding of one least-squares projection
+    # computed in two orders (two ulps of a 94 mm coordinate); 1e-4 mm is seven times that,
+    # far below what a wrong offset_scale or mean would make
+    assert_starts_as_linear(fresh, lin, store, (fit, val, test))
     untrained = _avd(fresh, store, val)
     model = SaeCgan.train_model(store, train, cfg, tmp_path / "run")
     rows = _log(tmp_path / "run" / "sae" / "log.csv")

@@ -355,7 +355,8 @@ def _avd(model, store: Store, rows) -> float:
         return float((model.decode(model.encode(x)).double() - x.double()).norm(dim=-1).mean())
 
 
-def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the_best(store_path, tmp_path) -> None:
+def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the_best(store_path, tmp_path,
+                                                                                   assert_starts_as_linear) -> None:
     from facefactor.models.linear import LinearConfig, LinearModel
     from facefactor.models.residual import LinearPrior, offset_rms
     from facefactor.models.vae_gan_train import _HOLDOUT_STREAM
@@ -376,14 +377,10 @@ def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the
     fresh.set_prior(LinearPrior.fit(store.vertices, identity, store.samples.is_neutral, fit, 4, 4),
                     offset_rms(store.vertices, fit, store.mean_face(fit)))
     fresh.eval()
-    for rows in (fit, val, test):
-        x = torch.as_tensor(np.asarray(store.vertices[rows]), dtype=torch.float32)
-        with torch.no_grad():
-            # measured: at most 9e-6 mm apart, float32 rounding (coordinates up to 60 mm: an ulp is
-            # 4e-6 mm) of one least-squares projection computed in two orders; 1e-4 mm is ten times
-            # that and a thousandth of the smallest error a wrong unit or normalisation would make
-            torch.testing.assert_close(fresh.decode(fresh.encode(x)), lin.decode(lin.encode(x)).float(),
-                                       rtol=0, atol=1e-4)
+    # measured: at most 9e-6 mm apart, float32 rounding (coordinates up to 60 mm: an ulp is
+    # 4e-6 mm) of one least-squares projection computed in two orders; 1e-4 mm is ten times
+    # that and a thousandth of the smallest error a wrong unit or normalisation would make
+    assert_starts_as_linear(fresh, lin, store, (fit, val, test))
     untrained = _avd(fresh, store, val)
     assert untrained > 0.1  # the held-out identity lies partly outside the span of four neutrals
     # training with early stopping on the held-out identity: the best epoch, the untrained one
