@@ -360,7 +360,9 @@ def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
                     continue
                 if "sizes_methods" in prof and method not in prof["sizes_methods"]:
                     continue
-                run = runs / f"{regime}-sizes" / f"{method}-n{n}"
+                # one folder per (method, variant): the variants of a method must not share a run
+                slug = variant.replace(" ", "_").replace("/", "")
+                run = runs / f"{regime}-sizes" / f"{method}-{slug}-n{n}"
                 cached_run(method, store_path, run, config_yaml=ROOT / config if config else None,
                            overrides=overrides, split=split, retrain=args.retrain, log=_say)
                 doc = evaluate(load_model(run), store, split=split, generation=False)
