@@ -41,8 +41,10 @@ COLUMNS = ["regime", "n_train_ids", "latent", "extra", "pca_train", "pca_test", 
 
 
 def _err(a: np.ndarray, b: np.ndarray) -> float:
-    """Mean per-vertex Euclidean distance (mm) of flat (N, 3V) arrays."""
-    return float(np.linalg.norm((a - b).reshape(len(a), -1, 3), axis=-1).mean())
+    """Mean E_avd (mm) of flat (N, 3V) arrays (the protocol's per-vertex error)."""
+    from facefactor.metrics.reconstruction import per_vertex_error
+
+    return float(per_vertex_error(a.reshape(len(a), -1, 3), b.reshape(len(b), -1, 3)).mean())
 
 
 def diagnose(store_path: Path, latent: int, extra: int, epochs: int, hidden: int, seed: int = 0,

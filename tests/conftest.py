@@ -17,6 +17,21 @@ def one_torch_thread():
     torch.set_num_threads(before)
 
 
+def _avd(model, store, rows) -> float:
+    import numpy as np
+
+    x = torch.as_tensor(np.asarray(store.vertices[rows]), dtype=torch.float32)
+    with torch.no_grad():
+        return float((model.decode(model.encode(x)).double() - x.double()).norm(dim=-1).mean())
+
+
+@pytest.fixture
+def avd_of():
+    """``avd_of(model, store, rows)``: the mean vertex distance (mm, float64) of the model's
+    reconstructions of the store's faces ``rows``."""
+    return _avd
+
+
 def _starts_as_linear(fresh, lin, store, parts, atol: float = 1e-4) -> None:
     import numpy as np
 

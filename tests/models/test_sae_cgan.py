@@ -394,14 +394,11 @@ def test_samples_stay_in_the_data_bounding_box(run_class, store_path) -> None:
 
 
 # -- residual=linear, val_by, part_swap ---------------------------------------------------------------
-def _avd(model, store: Store, rows) -> float:
-    x = torch.as_tensor(np.asarray(store.vertices[rows]), dtype=torch.float32)
-    with torch.no_grad():
-        return float((model.decode(model.encode(x)).double() - x.double()).norm(dim=-1).mean())
 
 
 def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the_best(store_path, run_class,
-                                                                                      tmp_path, assert_starts_as_linear):
+                                                                                      tmp_path, assert_starts_as_linear,
+                                                                                      avd_of):
     import json
     import shutil
 
@@ -433,13 +430,13 @@ def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the
     # computed in two orders (two ulps of a 94 mm coordinate); 1e-4 mm is seven times that,
     # far below what a wrong offset_scale or mean would make
     assert_starts_as_linear(fresh, lin, store, (fit, val, test))
-    untrained = _avd(fresh, store, val)
+    untrained = avd_of(fresh, store, val)
     model = SaeCgan.train_model(store, train, cfg, tmp_path / "run")
     rows = _log(tmp_path / "run" / "sae" / "log.csv")
     # early stopping on the held-out identity, the untrained SAE (epoch 0) a candidate: the SAE the
     # cGAN learnt from is the best of them, never worse than the linear model there
     candidates = [untrained] + [float(r["val/v2v_mm"]) for r in rows]
-    final = _avd(model, store, val)
+    final = avd_of(model, store, val)
     assert final <= untrained + 1e-6 and final == pytest.approx(min(candidates), rel=1e-4)
     assert model.identity_names == sorted(set(identity[fit].astype(str)))  # held-out identities: no class
     # saved, reloaded (the prior is in the checkpoint) identical; a model.json of before the switch loads

@@ -349,14 +349,10 @@ def test_samples_stay_in_the_data_bounding_box(trained, store_path) -> None:
 
 
 # -- residual=linear, val_by, part_swap ---------------------------------------------------------------
-def _avd(model, store: Store, rows) -> float:
-    x = torch.as_tensor(np.asarray(store.vertices[rows]), dtype=torch.float32)
-    with torch.no_grad():
-        return float((model.decode(model.encode(x)).double() - x.double()).norm(dim=-1).mean())
 
 
 def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the_best(store_path, tmp_path,
-                                                                                   assert_starts_as_linear) -> None:
+                                                                                   assert_starts_as_linear, avd_of) -> None:
     from facefactor.models.linear import LinearConfig, LinearModel
     from facefactor.models.residual import LinearPrior, offset_rms
     from facefactor.models.vae_gan_train import _HOLDOUT_STREAM
@@ -381,14 +377,14 @@ def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the
     # 4e-6 mm) of one least-squares projection computed in two orders; 1e-4 mm is ten times
     # that and a thousandth of the smallest error a wrong unit or normalisation would make
     assert_starts_as_linear(fresh, lin, store, (fit, val, test))
-    untrained = _avd(fresh, store, val)
+    untrained = avd_of(fresh, store, val)
     assert untrained > 0.1  # the held-out identity lies partly outside the span of four neutrals
     # training with early stopping on the held-out identity: the best epoch, the untrained one
     # (epoch 0) a candidate, so never worse than the linear model there
     model = VaeGan.train_model(store, train, cfg, tmp_path / "run")
     rows = _log(tmp_path / "run" / "log.csv")
     candidates = [untrained] + [r["val/v2v_mm"] for r in rows]
-    final = _avd(model, store, val)
+    final = avd_of(model, store, val)
     assert final <= untrained + 1e-6 and final == pytest.approx(min(candidates), rel=1e-4)
     # saved and reloaded (the prior is in the checkpoint), identical; raw clouds cannot have linear codes
     model.save(tmp_path / "saved")

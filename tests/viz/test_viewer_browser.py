@@ -7,6 +7,7 @@ screenshot of the edited view there (docs/figures/viewer.png is made so).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 from pathlib import Path
@@ -19,6 +20,23 @@ CHROMIUM = os.environ.get("FACEFACTOR_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+@contextlib.contextmanager
+def _viewer_page(url: str, **page_options):
+    """A chromium page on the viewer at ``url`` and the list its page errors are collected in."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(**page_options)
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url)
+            yield page, errors
+        finally:
+            browser.close()
 
 
 def _missing() -> str | None:
@@ -105,172 +123,153 @@ _DRAWN_SHARE = """() => {
 
 
 def test_viewer_in_headless_chromium(served, tmp_path):
-    from playwright.sync_api import sync_playwright
-
     from facefactor.data import Store
     from facefactor.io import write_mesh
 
     srv, app = served["server"], served["app"]
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 640}, accept_downloads=True)
-            errors: list[str] = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(srv.url)
-            page.wait_for_function("window.facefactorViewer && window.facefactorViewer.ready", timeout=30_000)
-            _wait_computed(page, 1)
-            assert page.inner_text("#message") == "" and errors == []
-            labels = page.locator("#labels div").all_inner_texts()
-            assert [t.split("\n")[0] for t in labels] == ["input", "reconstruction", "edited", "identity", "expression"]
-            assert page.evaluate(_DRAWN_SHARE) > 0.05  # WebGL drew the faces, not an empty canvas
+    with _viewer_page(srv.url, viewport={"width": 1280, "height": 640}, accept_downloads=True) as (page, errors):
+        page.wait_for_function("window.facefactorViewer && window.facefactorViewer.ready", timeout=30_000)
+        _wait_computed(page, 1)
+        assert page.inner_text("#message") == "" and errors == []
+        labels = page.locator("#labels div").all_inner_texts()
+        assert [t.split("\n")[0] for t in labels] == ["input", "reconstruction", "edited", "identity", "expression"]
+        assert page.evaluate(_DRAWN_SHARE) > 0.05  # WebGL drew the faces, not an empty canvas
 
-            # load a face from the store by index
-            page.fill("#index", "17")
-            page.click("#load")
-            _wait_computed(page, 2)
-            assert "store#17 (" in page.inner_text("#label-input")
-            before = _download(page, tmp_path, "before.obj")
-            req = {"run": 0, "face": {"store": 0, "index": 17}}
-            _same_mesh(before, app.compute(req)["meshes"]["edited"])
+        # load a face from the store by index
+        page.fill("#index", "17")
+        page.click("#load")
+        _wait_computed(page, 2)
+        assert "store#17 (" in page.inner_text("#label-input")
+        before = _download(page, tmp_path, "before.obj")
+        req = {"run": 0, "face": {"store": 0, "index": 17}}
+        _same_mesh(before, app.compute(req)["meshes"]["edited"])
 
-            # move the identity pc1 slider to its end with the keyboard, as a user would
-            n = page.evaluate("window.facefactorViewer.computed")
-            page.focus("#slider-identity-1")
-            page.keyboard.press("End")
-            page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
-                                   timeout=30_000)
-            assert page.input_value("#slider-identity-1") == "3"
-            after = _download(page, tmp_path, "after.obj")
-            assert np.linalg.norm(after - before, axis=1).max() > 1.0  # the mesh changed (mm)
-            want = app.compute({**req, "edits": {"identity": [3.0, 0.0, 0.0]}})["meshes"]["edited"]
-            _same_mesh(after, want)
+        # move the identity pc1 slider to its end with the keyboard, as a user would
+        n = page.evaluate("window.facefactorViewer.computed")
+        page.focus("#slider-identity-1")
+        page.keyboard.press("End")
+        page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
+                               timeout=30_000)
+        assert page.input_value("#slider-identity-1") == "3"
+        after = _download(page, tmp_path, "after.obj")
+        assert np.linalg.norm(after - before, axis=1).max() > 1.0  # the mesh changed (mm)
+        want = app.compute({**req, "edits": {"identity": [3.0, 0.0, 0.0]}})["meshes"]["edited"]
+        _same_mesh(after, want)
 
-            # the heatmap
-            page.check("#heatmap")
-            assert page.is_visible("#colorbar") and page.inner_text("#cb-max").endswith("mm")
-            page.wait_for_timeout(200)
-            shot = tmp_path / "viewer.png"
-            page.screenshot(path=str(shot))
-            data = shot.read_bytes()
-            assert data[:8] == PNG_SIGNATURE and len(data) > 10_000
-            extra = os.environ.get("FACEFACTOR_VIEWER_SCREENSHOT")
-            if extra:
-                shutil.copyfile(shot, extra)
+        # the heatmap
+        page.check("#heatmap")
+        assert page.is_visible("#colorbar") and page.inner_text("#cb-max").endswith("mm")
+        page.wait_for_timeout(200)
+        shot = tmp_path / "viewer.png"
+        page.screenshot(path=str(shot))
+        data = shot.read_bytes()
+        assert data[:8] == PNG_SIGNATURE and len(data) > 10_000
+        extra = os.environ.get("FACEFACTOR_VIEWER_SCREENSHOT")
+        if extra:
+            shutil.copyfile(shot, extra)
 
-            # a malformed upload: a message in the page, the view unchanged, the server alive
-            page.set_input_files("#upload", files=[{"name": "broken.obj", "mimeType": "text/plain",
-                                                    "buffer": b"v 1.0 2.0 3.0\nv 1.0 oops 3.0\nf 1 2 3\n"}])
-            page.wait_for_function("document.getElementById('message').textContent.length > 0", timeout=30_000)
-            assert page.get_attribute("#message", "class") == "error"
-            assert page.inner_text("#message").startswith("broken.obj:2:")
-            # a face of another topology: both vertex counts named
-            other = Store.open(served["other"])
-            path = write_mesh(tmp_path / "other.obj", np.asarray(other.vertices[0], np.float64), other.faces)
-            page.set_input_files("#upload", files=[str(path)])
-            page.wait_for_function("document.getElementById('message').textContent.includes('other.obj')",
-                                   timeout=30_000)
-            msg = page.inner_text("#message")
-            assert f"{other.num_vertices} vertices, but model 'linear' has {app.runs[0].model.num_vertices}" in msg
-            page.screenshot(path=str(tmp_path / "viewer-error.png"))
-            assert "store#17 (" in page.inner_text("#label-input")
-            _same_mesh(_download(page, tmp_path, "still.obj"), want)
+        # a malformed upload: a message in the page, the view unchanged, the server alive
+        page.set_input_files("#upload", files=[{"name": "broken.obj", "mimeType": "text/plain",
+                                                "buffer": b"v 1.0 2.0 3.0\nv 1.0 oops 3.0\nf 1 2 3\n"}])
+        page.wait_for_function("document.getElementById('message').textContent.length > 0", timeout=30_000)
+        assert page.get_attribute("#message", "class") == "error"
+        assert page.inner_text("#message").startswith("broken.obj:2:")
+        # a face of another topology: both vertex counts named
+        other = Store.open(served["other"])
+        path = write_mesh(tmp_path / "other.obj", np.asarray(other.vertices[0], np.float64), other.faces)
+        page.set_input_files("#upload", files=[str(path)])
+        page.wait_for_function("document.getElementById('message').textContent.includes('other.obj')",
+                               timeout=30_000)
+        msg = page.inner_text("#message")
+        assert f"{other.num_vertices} vertices, but model 'linear' has {app.runs[0].model.num_vertices}" in msg
+        page.screenshot(path=str(tmp_path / "viewer-error.png"))
+        assert "store#17 (" in page.inner_text("#label-input")
+        _same_mesh(_download(page, tmp_path, "still.obj"), want)
 
-            # a good upload replaces the face
-            x = np.asarray(Store.open(served["store"]).vertices[3], np.float64)
-            good = write_mesh(tmp_path / "mine.obj", x, Store.open(served["store"]).faces)
-            n = page.evaluate("window.facefactorViewer.computed")
-            page.set_input_files("#upload", files=[str(good)])
-            page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
-                                   timeout=30_000)
-            assert page.get_attribute("#message", "class") == "info"
-            assert "mine.obj" in page.inner_text("#label-input")
+        # a good upload replaces the face
+        x = np.asarray(Store.open(served["store"]).vertices[3], np.float64)
+        good = write_mesh(tmp_path / "mine.obj", x, Store.open(served["store"]).faces)
+        n = page.evaluate("window.facefactorViewer.computed")
+        page.set_input_files("#upload", files=[str(good)])
+        page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
+                               timeout=30_000)
+        assert page.get_attribute("#message", "class") == "info"
+        assert "mine.obj" in page.inner_text("#label-input")
 
-            # the expression of a second face, at half intensity
-            page.click("#reset")
-            page.fill("#index", "17")
-            page.click("#load")
-            page.fill("#expr-index", "30")
-            n = page.evaluate("window.facefactorViewer.computed")
-            page.click("#load-expr")
-            page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
-                                   timeout=30_000)
-            n = page.evaluate("window.facefactorViewer.computed")
-            page.focus("#intensity")
-            for _ in range(10):  # 1.00 -> 0.50 in steps of 0.05
-                page.keyboard.press("ArrowLeft")
-            page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy "
-                                   "&& window.facefactorViewer.intensity === 0.5", timeout=30_000)
-            assert "store#30 (" in page.inner_text("#label-expression")
-            got = _download(page, tmp_path, "transfer.obj")
-            want = app.compute({"run": 0, "face": {"store": 0, "index": 17}, "expression": {"store": 0, "index": 30},
-                                "intensity": 0.5})["meshes"]["edited"]
-            _same_mesh(got, want)
+        # the expression of a second face, at half intensity
+        page.click("#reset")
+        page.fill("#index", "17")
+        page.click("#load")
+        page.fill("#expr-index", "30")
+        n = page.evaluate("window.facefactorViewer.computed")
+        page.click("#load-expr")
+        page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
+                               timeout=30_000)
+        n = page.evaluate("window.facefactorViewer.computed")
+        page.focus("#intensity")
+        for _ in range(10):  # 1.00 -> 0.50 in steps of 0.05
+            page.keyboard.press("ArrowLeft")
+        page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy "
+                               "&& window.facefactorViewer.intensity === 0.5", timeout=30_000)
+        assert "store#30 (" in page.inner_text("#label-expression")
+        got = _download(page, tmp_path, "transfer.obj")
+        want = app.compute({"run": 0, "face": {"store": 0, "index": 17}, "expression": {"store": 0, "index": 30},
+                            "intensity": 0.5})["meshes"]["edited"]
+        _same_mesh(got, want)
 
-            # another run: PCA has one code, no transfer and no intensity
-            n = page.evaluate("window.facefactorViewer.computed")
-            page.select_option("#run", "1")
-            page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
-                                   timeout=30_000)
-            assert page.locator("#labels div").count() == 3
-            assert not page.is_visible("#transfer-box") and not page.is_visible("#intensity-box")
-            assert page.locator("#sliders input[type=range]").count() == 3
-            page.focus("#slider-latent-2")
-            page.keyboard.press("Home")
-            page.wait_for_function("window.facefactorViewer.computed > 0 && !window.facefactorViewer.busy "
-                                   "&& window.facefactorViewer.edits.latent[1] === -3", timeout=30_000)
-            _wait_computed(page, page.evaluate("window.facefactorViewer.computed"))
-            got = _download(page, tmp_path, "pca.obj")
-            want = app.compute({"run": 1, "face": {"store": 0, "index": 0},
-                                "edits": {"latent": [0.0, -3.0, 0.0]}})["meshes"]["edited"]
-            _same_mesh(got, want)
-            assert errors == []
-        finally:
-            browser.close()
+        # another run: PCA has one code, no transfer and no intensity
+        n = page.evaluate("window.facefactorViewer.computed")
+        page.select_option("#run", "1")
+        page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
+                               timeout=30_000)
+        assert page.locator("#labels div").count() == 3
+        assert not page.is_visible("#transfer-box") and not page.is_visible("#intensity-box")
+        assert page.locator("#sliders input[type=range]").count() == 3
+        page.focus("#slider-latent-2")
+        page.keyboard.press("Home")
+        page.wait_for_function("window.facefactorViewer.computed > 0 && !window.facefactorViewer.busy "
+                               "&& window.facefactorViewer.edits.latent[1] === -3", timeout=30_000)
+        _wait_computed(page, page.evaluate("window.facefactorViewer.computed"))
+        got = _download(page, tmp_path, "pca.obj")
+        want = app.compute({"run": 1, "face": {"store": 0, "index": 0},
+                            "edits": {"latent": [0.0, -3.0, 0.0]}})["meshes"]["edited"]
+        _same_mesh(got, want)
+        assert errors == []
 
 
 def test_viewer_fills_the_canvas_picks_faces_by_name_and_labels_each_scale(served):
-    from playwright.sync_api import sync_playwright
 
     srv = served["server"]
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
-            errors: list[str] = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(srv.url)
-            page.wait_for_function("window.facefactorViewer && window.facefactorViewer.ready", timeout=30_000)
-            _wait_computed(page, 1)
-            # the meshes fill the window's height (was 1.3 x the panel width: the top 40%)
-            share = page.evaluate("document.getElementById('view').clientHeight / window.innerHeight")
-            assert share > 0.8, share
-            # a face by name; then a name that does not exist keeps the face and its label
-            page.fill("#index", "id0003/smile")
-            page.click("#load")
-            _wait_computed(page, 2)
-            assert "(id0003, smile)" in page.inner_text("#label-input")
-            page.fill("#index", "id0003/nosuch")
-            page.click("#load")
-            page.wait_for_function("document.getElementById('message').textContent.includes('nosuch')",
-                                   timeout=30_000)
-            assert "no expression 'nosuch'" in page.inner_text("#message")
-            assert "(id0003, smile)" in page.inner_text("#label-input")
-            assert page.evaluate("window.facefactorViewer.face.index") == "id0003/smile"
-            # each heatmap on its own scale, named under its panel
-            n = page.evaluate("window.facefactorViewer.computed")
-            page.focus("#slider-identity-1")
-            page.keyboard.press("End")
-            page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
-                                   timeout=30_000)
-            page.check("#heatmap")
-            s = page.evaluate("window.facefactorViewer.result.summary")
-            assert s["vmax_edited"] > s["vmax_reconstruction"]  # a 3-std edit moves more than the error
-            assert f"colours 0-{s['vmax_reconstruction']:g} mm" in page.inner_text("#label-reconstruction")
-            assert f"colours 0-{s['vmax_edited']:g} mm" in page.inner_text("#label-edited")
-            assert errors == []
-        finally:
-            browser.close()
+    with _viewer_page(srv.url, viewport={"width": 1280, "height": 800}) as (page, errors):
+        page.wait_for_function("window.facefactorViewer && window.facefactorViewer.ready", timeout=30_000)
+        _wait_computed(page, 1)
+        # the meshes fill the window's height (was 1.3 x the panel width: the top 40%)
+        share = page.evaluate("document.getElementById('view').clientHeight / window.innerHeight")
+        assert share > 0.8, share
+        # a face by name; then a name that does not exist keeps the face and its label
+        page.fill("#index", "id0003/smile")
+        page.click("#load")
+        _wait_computed(page, 2)
+        assert "(id0003, smile)" in page.inner_text("#label-input")
+        page.fill("#index", "id0003/nosuch")
+        page.click("#load")
+        page.wait_for_function("document.getElementById('message').textContent.includes('nosuch')",
+                               timeout=30_000)
+        assert "no expression 'nosuch'" in page.inner_text("#message")
+        assert "(id0003, smile)" in page.inner_text("#label-input")
+        assert page.evaluate("window.facefactorViewer.face.index") == "id0003/smile"
+        # each heatmap on its own scale, named under its panel
+        n = page.evaluate("window.facefactorViewer.computed")
+        page.focus("#slider-identity-1")
+        page.keyboard.press("End")
+        page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
+                               timeout=30_000)
+        page.check("#heatmap")
+        s = page.evaluate("window.facefactorViewer.result.summary")
+        assert s["vmax_edited"] > s["vmax_reconstruction"]  # a 3-std edit moves more than the error
+        assert f"colours 0-{s['vmax_reconstruction']:g} mm" in page.inner_text("#label-reconstruction")
+        assert f"colours 0-{s['vmax_edited']:g} mm" in page.inner_text("#label-edited")
+        assert errors == []
 
 
 def test_lazy_viewer_opens_at_once_and_shows_progress_while_the_directions_compute(served, monkeypatch):
@@ -280,7 +279,6 @@ def test_lazy_viewer_opens_at_once_and_shows_progress_while_the_directions_compu
     import threading
     import time
 
-    from playwright.sync_api import sync_playwright
 
     from facefactor.apps import edit
     from facefactor.viz.viewer import ViewerApp, make_server
@@ -302,36 +300,28 @@ def test_lazy_viewer_opens_at_once_and_shows_progress_while_the_directions_compu
     status = "document.getElementById('status').textContent"
     try:
         assert opened < 15 and not app.ready and app.info()["loading"]["total"] == 3
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-            try:
-                page = browser.new_page(viewport={"width": 1280, "height": 800})
-                errors: list[str] = []
-                page.on("pageerror", lambda e: errors.append(str(e)))
-                page.goto(srv.url)
-                page.wait_for_function("window.facefactorViewer && window.facefactorViewer.ready", timeout=30_000)
-                _wait_computed(page, 1)  # input, reconstruction, ... drawn while nothing is ready
-                assert page.evaluate(_DRAWN_SHARE) > 0.05
-                page.wait_for_function(f"{status}.includes('0/3 codes done')", timeout=30_000)
-                assert "identity code" in page.inner_text("#status") and started == ["identity"]
-                assert page.locator("#sliders input[type=range]").count() == 0
-                gate.release()  # the identity code's directions: the page counts one
-                page.wait_for_function(f"{status}.includes('1/3 codes done') && {status}.includes('expression code')",
-                                       timeout=30_000)
-                assert not app.ready and page.locator("#sliders input[type=range]").count() == 0
-                gate.release(2)  # the rest
-                page.wait_for_function(f"{status} === ''", timeout=60_000)
-                assert app.ready and started == ["identity", "expression", "latent"]
-                page.wait_for_function("document.querySelectorAll('#sliders input[type=range]').length === 6",
-                                       timeout=30_000)  # 3 per code of the linear run
-                n = page.evaluate("window.facefactorViewer.computed")
-                page.focus("#slider-identity-1")
-                page.keyboard.press("End")
-                page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
-                                       timeout=30_000)
-                assert page.input_value("#slider-identity-1") == "3" and errors == []
-            finally:
-                browser.close()
+        with _viewer_page(srv.url, viewport={"width": 1280, "height": 800}) as (page, errors):
+            page.wait_for_function("window.facefactorViewer && window.facefactorViewer.ready", timeout=30_000)
+            _wait_computed(page, 1)  # input, reconstruction, ... drawn while nothing is ready
+            assert page.evaluate(_DRAWN_SHARE) > 0.05
+            page.wait_for_function(f"{status}.includes('0/3 codes done')", timeout=30_000)
+            assert "identity code" in page.inner_text("#status") and started == ["identity"]
+            assert page.locator("#sliders input[type=range]").count() == 0
+            gate.release()  # the identity code's directions: the page counts one
+            page.wait_for_function(f"{status}.includes('1/3 codes done') && {status}.includes('expression code')",
+                                   timeout=30_000)
+            assert not app.ready and page.locator("#sliders input[type=range]").count() == 0
+            gate.release(2)  # the rest
+            page.wait_for_function(f"{status} === ''", timeout=60_000)
+            assert app.ready and started == ["identity", "expression", "latent"]
+            page.wait_for_function("document.querySelectorAll('#sliders input[type=range]').length === 6",
+                                   timeout=30_000)  # 3 per code of the linear run
+            n = page.evaluate("window.facefactorViewer.computed")
+            page.focus("#slider-identity-1")
+            page.keyboard.press("End")
+            page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
+                                   timeout=30_000)
+            assert page.input_value("#slider-identity-1") == "3" and errors == []
     finally:
         gate.release(10)
         srv.shutdown()

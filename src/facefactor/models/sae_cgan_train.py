@@ -13,7 +13,7 @@ from torch import Tensor
 from facefactor._batching import batches
 from facefactor.models.residual import offset_rms
 from facefactor.models.sae_cgan_losses import NO_CLASS, discriminator_loss, generator_loss, sae_loss
-from facefactor.train import Stage, holdout, restore_best, run_stages
+from facefactor.train import Stage, holdout, run_stages
 from facefactor.train.trainer import StepContext
 
 if TYPE_CHECKING:
@@ -119,12 +119,10 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
         sae_kwargs["collate_fn"] = PartSwapAugment.from_store(store, idx, prob=config.part_swap,
                                                               seed=config.seed).collate
     # the SAE, restored to its best epoch on the held-out faces, before the cGAN learns its codes
-    sae = run_stages(model, config, run_dir, [
-        Stage("sae", data, (model.sae_parameters, config.optimizer), loss_fn=sae_step, trainer_kwargs=sae_kwargs,
-              config={"val_start": has_val and config.residual == "linear"})])
-    if "sae" in sae:
-        restore_best(model, run_dir / "sae", sae["sae"], has_val and config.keep_best)
+    # (the cGAN's data, the SAE's codes, is made when its stage starts)
     run_stages(model, config, run_dir, [
+        Stage("sae", data, (model.sae_parameters, config.optimizer), loss_fn=sae_step, trainer_kwargs=sae_kwargs,
+              config={"val_start": has_val and config.residual == "linear"}, restore_best=has_val),
         Stage("gan", gan_data, {"dis": (model.discriminator_parameters, config.dis_optimizer),
                                 "gen": (model.generator_parameters, config.gen_optimizer)},
               step=_GanStep(config.gan_class_weight, config.au_weight),
