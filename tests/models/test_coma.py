@@ -193,16 +193,20 @@ def test_linear_residual_starts_as_pca_and_learns_what_it_misses(store: Path, tm
     groups = st.samples.identity[train]
     fit, val = holdout(np.asarray(train), 0.25, 0, 0xC0FA, "coma", groups=groups)
     assert set(st.samples.identity[val]).isdisjoint(st.samples.identity[fit]) and len(val) == 2 * N_EXP
-    mean, std = normalization_stats(st.vertices, fit)
+    # PCA of ALL the training meshes (the networks learn on `fit` and stop on `val`)
+    mean, std = normalization_stats(st.vertices, train)
     fresh = Coma.build(mean, st.faces, cfg, mean=mean, std=std)
-    pca = principal_components(RowSource(st.vertices, fit), 4)
+    pca = principal_components(RowSource(st.vertices, train), 4)
     fresh.set_linear_basis(pca.basis, np.sqrt(pca.sq_singular / (pca.n - 1)))
-    ref = PCAModel.fit(np.asarray(st.vertices[fit]), st.faces, PCAConfig(latent=4))
+    ref = PCAModel.fit(np.asarray(st.vertices[train]), st.faces, PCAConfig(latent=4))
     with torch.no_grad():
         torch.testing.assert_close(fresh.reconstruct(x), ref.reconstruct(x).float(), rtol=0, atol=2e-3)
     pca_err = float((ref.reconstruct(x).float() - x).norm(dim=-1).mean())
     # training lowers the error below PCA's on the fitted faces; the model saves and reloads
     trained = Coma.train_model(st, train, cfg, tmp_path / "run")
+    # train_model's prior is that PCA, not one of the identities left after the hold-out
+    torch.testing.assert_close(trained.lin_basis, fresh.lin_basis, rtol=0, atol=1e-9)
+    torch.testing.assert_close(trained.mean, fresh.mean, rtol=0, atol=1e-9)
     with torch.no_grad():
         err = float((trained.reconstruct(x) - x).norm(dim=-1).mean())
     assert err < 0.93 * pca_err, (err, pca_err)

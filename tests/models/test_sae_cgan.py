@@ -415,23 +415,26 @@ def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the
                                                 "epochs=4", "gan_epochs=2"])
     fit, val = holdout(train, 0.2, cfg.seed, _HOLDOUT_STREAM, "sae-cgan", groups=identity[train])
     assert set(identity[val]).isdisjoint(identity[fit]) and len(np.unique(identity[val])) == 1
-    n_fit = len(np.unique(identity[fit]))
-    # the untrained SAE reconstructs as the linear model of the same faces (identity rank n_fit - 1)
+    n_train = len(np.unique(identity[train]))
+    # the untrained SAE reconstructs as the linear model of ALL the training faces (identity rank
+    # n_train - 1), the held-out identity of the early stopping included
     lin = LinearModel.fit(store.vertices, store.faces, identity, store.samples.is_neutral,
-                          LinearConfig(latent_id=min(cfg.latent_id, n_fit - 1), latent_exp=cfg.latent_exp), fit,
+                          LinearConfig(latent_id=min(cfg.latent_id, n_train - 1), latent_exp=cfg.latent_exp), train,
                           truncate_exp=True)
     mean = store.mean_face(fit)
     fresh = SaeCgan.build(mean, store.faces, offset_rms(store.vertices, fit, mean),
                           sorted(set(identity[fit].astype(str))), sorted(set(np.asarray(store.samples.expression)
                                                                                 .astype(str)[fit])), cfg)
-    fresh.set_prior(LinearPrior.fit(store.vertices, identity, store.samples.is_neutral, fit, cfg.latent_id,
-                                    cfg.latent_exp))
+    prior = LinearPrior.fit(store.vertices, identity, store.samples.is_neutral, train, cfg.latent_id, cfg.latent_exp)
+    fresh.set_prior(prior)
     # measured: at most 1.5e-5 mm apart, float32 rounding of one least-squares projection
     # computed in two orders (two ulps of a 94 mm coordinate); 1e-4 mm is seven times that,
     # far below what a wrong offset_scale or mean would make
     assert_starts_as_linear(fresh, lin, store, (fit, val, test))
     untrained = avd_of(fresh, store, val)
     model = SaeCgan.train_model(store, train, cfg, tmp_path / "run")
+    for name, buf in prior.named_buffers():  # train_model's prior is that one
+        torch.testing.assert_close(model.prior.get_buffer(name), buf, rtol=0, atol=1e-9)
     rows = _log(tmp_path / "run" / "sae" / "log.csv")
     # early stopping on the held-out identity, the untrained SAE (epoch 0) a candidate: the SAE the
     # cGAN learnt from is the best of them, never worse than the linear model there

@@ -32,13 +32,18 @@ def train_coma(cls: Any, store: Any, train_indices: Any, config: ComaConfig, run
         raise ValueError("coma: no training samples")
     groups = store.samples.identity[idx] if config.val_by == "identity" else None
     fit_idx, val_idx = holdout(idx, config.val_fraction, config.seed, _HOLDOUT_STREAM, "coma", groups=groups)
-    mean, std = normalization_stats(store.vertices, fit_idx)
+    # residual="linear": PCA-L (and the normalisation it is expressed in) of ALL the training meshes,
+    # as facefactor's PCA model of the same split; the networks learn on fit_idx and are stopped
+    # on val_idx. The held-out identities are then in-sample for PCA, so a trained epoch is chosen
+    # only where it beats PCA on them (conservative: the selection can only favour the prior).
+    prior_idx = idx if config.residual == "linear" else fit_idx
+    mean, std = normalization_stats(store.vertices, prior_idx)
     model = cls.build(mean, store.faces, config, mean=mean, std=std)
     if config.residual == "linear":
         from facefactor.models.pca import RowSource, principal_components
 
         # where the data's rank is below the latent size, the extra code entries are the networks' own
-        pca = principal_components(RowSource(store.vertices, fit_idx), config.latent, truncate=True)
+        pca = principal_components(RowSource(store.vertices, prior_idx), config.latent, truncate=True)
         k = pca.basis.shape[1]
         basis = np.zeros((pca.basis.shape[0], config.latent))
         basis[:, :k] = pca.basis

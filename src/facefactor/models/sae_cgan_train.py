@@ -36,6 +36,7 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
         raise ValueError("sae-cgan: no training samples")
     samples = store.samples
     groups = np.asarray(samples.identity)[idx] if config.val_by == "identity" else None
+    all_idx = idx
     idx, val_idx = holdout(idx, config.val_fraction, config.seed, _HOLDOUT_STREAM, "sae-cgan", groups=groups)
     identity = np.asarray(samples.identity).astype(str)[idx]
     expression = np.asarray(samples.expression).astype(str)[idx]
@@ -58,8 +59,11 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
     if config.residual == "linear":
         from facefactor.models.residual import LinearPrior
 
-        model.set_prior(LinearPrior.fit(store.vertices, samples.identity, samples.is_neutral, idx, config.latent_id,
-                                        config.latent_exp, seed=config.seed))
+        # the linear model of ALL the training faces (facefactor's linear model of the same split);
+        # the held-out identities of the early stopping are in-sample for it, so a trained epoch is
+        # chosen only where it beats the prior on them (conservative)
+        model.set_prior(LinearPrior.fit(store.vertices, samples.identity, samples.is_neutral, all_idx,
+                                        config.latent_id, config.latent_exp, seed=config.seed))
     if au_columns:
         from facefactor.data.tables import group_means
 
