@@ -111,7 +111,10 @@ PROFILES: dict[str, dict[str, Any]] = {
                        "dr-vae": ["epochs=1", "augment=0"],
                        "vae-gan": ["epochs=6", "dis_pretrain_epochs=2"], "sae-cgan": ["epochs=20", "gan_epochs=40"]},
             "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600, "decimate": 600},
-            "sizes_methods": ["linear", "bilinear", "coma"]},
+            # the data-size curve at the cpu profile: the closed forms and the neural method of
+            # the table that beats them (CoMA on PCA-75), trained for the table's number of
+            # optimiser steps at every size (``sizes_steps``: epochs x 140 / N, at least 1)
+            "sizes_methods": ["linear", "bilinear", "coma:residual=linear"], "sizes_steps": 140},
     # the papers' sizes: the full narrow ICT face, default epochs of every method.
     "paper": {"store": {"ids": 150}, "tiny": False, "train_sample": 1000, "refine": 100,
               "epochs": {"coma": [], "dr-vae": [], "vae-gan": [], "sae-cgan": []},
@@ -338,6 +341,18 @@ def _size_splits(store_path: Path, sizes: list[int]) -> list[str]:
     return names
 
 
+def _same_steps(overrides: list[str], n_ref: int, n: int) -> list[str]:
+    """``overrides`` with ``epochs=E`` scaled to ``E * n_ref / n`` (at least 1): with N training
+    identities the run takes about as many optimiser steps as the table's run on ``n_ref``
+    (every identity has the same expressions), so the curve compares data, not compute."""
+    out = []
+    for o in overrides:
+        if o.startswith("epochs="):
+            o = f"epochs={max(1, round(int(o.split('=', 1)[1]) * n_ref / n))}"
+        out.append(o)
+    return out
+
+
 def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
     from facefactor.data import Store
     from facefactor.metrics.protocol import evaluate
@@ -358,8 +373,10 @@ def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
                     continue
                 if args.methods and method not in args.methods:
                     continue
-                if "sizes_methods" in prof and method not in prof["sizes_methods"]:
+                if "sizes_methods" in prof and not {method, f"{method}:{variant}"} & set(prof["sizes_methods"]):
                     continue
+                if "sizes_steps" in prof:
+                    overrides = _same_steps(overrides, prof["sizes_steps"], n)
                 # one folder per (method, variant): the variants of a method must not share a run
                 slug = variant.replace(" ", "_").replace("/", "")
                 run = runs / f"{regime}-sizes" / f"{method}-{slug}-n{n}"
