@@ -65,10 +65,13 @@ def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool) -> list[t
     dr_cfg = "configs/dr-vae-quick.yaml" if tiny else "configs/dr-vae-cpu.yaml"
     return [
         ("pca", "75", None, ["latent=75"]),
+        # the CoMA paper's own setting (Ranjan et al. 2018, Table 2): an 8-d code against PCA-8
+        ("pca", "8", None, ["latent=8"]),
         ("linear", "id+exp", None, [f"latent_id={latent_id}", "latent_exp=25"]),
         ("bilinear", "id x exp", None, [f"latent_id={latent_id}", "latent_exp=25"]),
         ("coma", "ae", cfg("coma"), epochs["coma"]),
         ("coma", "spiral", cfg("coma"), epochs["coma"] + ["backbone=spiral"]),
+        ("coma", "ae latent=8", cfg("coma"), epochs["coma"] + ["latent=8"]),
         ("coma", "residual=linear", cfg("coma"),
          # adamw: Adam's coupled L2 decays the zero-started residual to nothing (models/residual.py)
          # its own budget where the profile gives one: the residual learns slowly (docs/benchmarks.md)
