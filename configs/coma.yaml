@@ -18,6 +18,10 @@ residual: none
 val_by: sample
 # part_swap: probability of a part-swapped composite per training face (needs part labels)
 part_swap: 0.0
+# new_ids: probability of a training face carried onto a new identity (facefactor.data.augment);
+# new_ids_kind: linear (samples of the linear identity model) or interpolate (between two training neutrals)
+new_ids: 0.0
+new_ids_kind: linear
 loss: l1
 val_fraction: 0.0
 epochs: 300

@@ -37,3 +37,7 @@ val_by: sample
 # part_swap: probability of a part-swapped composite per SAE training face (a new identity: left
 # out of the identity cross-entropy; needs part labels)
 part_swap: 0.0
+# new_ids: probability of an SAE training face carried onto a new identity (left out of the
+# identity cross-entropy); new_ids_kind: linear (samples of the linear identity model) or interpolate
+new_ids: 0.0
+new_ids_kind: linear

@@ -339,3 +339,18 @@ def test_cli_resumes_after_sigkill(store: Path, tmp_path: Path) -> None:
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)
     assert len(_epoch_losses(run)) == epochs
     np.testing.assert_allclose(_epoch_losses(run), _epoch_losses(reference), rtol=1e-5)
+
+
+def test_new_identity_augmentation_is_seeded_and_changes_what_is_learnt(store: Path, tmp_path: Path) -> None:
+    from facefactor.data import Store
+
+    st = Store.open(store)
+    train = st.split("default").train
+    cfg = dict(epochs=2, factors="[2,2,2]")
+    plain = Coma.train_model(st, train, _tiny(**cfg), tmp_path / "plain")
+    new = [Coma.train_model(st, train, _tiny(new_ids=1.0, new_ids_kind="interpolate", **cfg), tmp_path / f"new{i}")
+           for i in (0, 1)]
+    state = [m.state_dict() for m in (plain, *new)]
+    gap = lambda a, b: max(float((a[k].double() - b[k].double()).abs().max()) for k in a)  # noqa: E731
+    assert gap(state[1], state[2]) < 1e-9 and gap(state[0], state[1]) > 1e-2, (gap(state[1], state[2]),
+                                                                              gap(state[0], state[1]))

@@ -473,3 +473,14 @@ def test_part_swap_composites_are_left_out_of_the_identity_term(store_path, tmp_
     assert all(math.isfinite(float(r["train/l1"])) and float(r["train/exp"]) > 0 for r in rows)
     with pytest.raises(ValueError, match="config part_swap: expected a probability"):
         SaeCganConfig(part_swap=2.0).validate()
+
+
+def test_new_identities_are_left_out_of_the_identity_term(store_path, tmp_path):
+    from facefactor.workflow import train_run
+
+    # every face carried onto a new identity (deformation transfer): no training class
+    run = train_run("sae-cgan", store_path, tmp_path / "new", config_yaml=TINY,
+                    overrides=["epochs=2", "gan_epochs=1", "new_ids=1.0"])
+    rows = _log(run / "sae" / "log.csv")
+    assert all(float(r["train/id_ce"]) == 0.0 and float(r["train/id_acc"]) == 0.0 for r in rows)
+    assert all(math.isfinite(float(r["train/l1"])) and float(r["train/exp"]) > 0 for r in rows)

@@ -452,10 +452,15 @@ class PartSwapAugment:
         is a new identity, so the batch also gets ``"part_donor"`` ((B,) int64 tensor, the pool
         row of each face's donor, -1 for faces kept) for a method to treat its labels.
         """
-        import torch
         from torch.utils.data import default_collate
 
-        batch = default_collate(list(items))
+        return self.augment(default_collate(list(items)))
+
+    def augment(self, batch: dict[str, Any]) -> dict[str, Any]:
+        """Augment a collated batch in place (``vertices``; ``index``, ``expression`` and
+        ``identity`` where present) and add ``part_donor`` (see :meth:`collate`)."""
+        import torch
+
         batch["vertices"], donors = self.apply(batch["vertices"], indices=batch.get("index"),
                                                expressions=batch.get("expression"),
                                                identities=batch.get("identity"))

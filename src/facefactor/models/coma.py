@@ -72,7 +72,7 @@ def _coma_optimizer() -> OptimizerConfig:
 @dataclass
 class ComaConfig(RecipeConfig):
     """Training config of CoMA: the shared loop's settings and the recipe switches
-    (:class:`facefactor.models.residual.RecipeConfig`: residual, val_fraction, val_by, part_swap)
+    (:class:`facefactor.models.residual.RecipeConfig`: residual, val_fraction, val_by, part_swap, new_ids)
     plus these.
 
     Attributes:
@@ -90,6 +90,8 @@ class ComaConfig(RecipeConfig):
         loss: ``"l1"`` (paper) or ``"l2"`` (mean squared error), on normalised coordinates.
         optimizer: optimizer and learning-rate schedule.
     """
+
+    new_ids_wired = True  # the training wires RecipeConfig.new_ids (facefactor.data.augment)
 
     epochs: int = 300
     batch_size: int = 16

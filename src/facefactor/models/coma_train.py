@@ -11,6 +11,7 @@ from torch import Tensor
 
 from facefactor._batching import batches
 from facefactor.models.coma_losses import coma_loss
+from facefactor.models.residual import recipe_collate
 
 if TYPE_CHECKING:
     from facefactor.models.coma import Coma, ComaConfig
@@ -57,13 +58,9 @@ def train_coma(cls: Any, store: Any, train_indices: Any, config: ComaConfig, run
 
     has_val = val_idx.size > 0
     kwargs: dict[str, Any] = {"val_data": store.torch_dataset(val_idx) if has_val else None}
-    if config.part_swap > 0:
-        from facefactor.data.swap import PartSwapAugment
-
-        if store.regions is None:
-            raise ValueError(f"coma: part_swap={config.part_swap} needs part labels (regions.npy) in the store")
-        kwargs["collate_fn"] = PartSwapAugment.from_store(store, fit_idx, prob=config.part_swap,
-                                                          seed=config.seed).collate
+    collate = recipe_collate(store, fit_idx, config, "coma")  # part_swap, new_ids
+    if collate is not None:
+        kwargs["collate_fn"] = collate
     # residual="linear": the untrained model is PCA-L, a candidate of the early stopping (epoch 0)
     stage = Stage("", store.torch_dataset(fit_idx), (model.parameters, config.optimizer), loss_fn=loss_fn,
                   trainer_kwargs=kwargs, config={"val_start": has_val and config.residual == "linear"})

@@ -23,7 +23,7 @@ it is smaller, the prior keeps its leading components.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -32,7 +32,7 @@ from torch import Tensor, nn
 from facefactor.train.trainer import TrainConfig
 
 __all__ = ["RESIDUALS", "VAL_BY", "LinearPrior", "RecipeConfig", "check_residual_optimizer", "offset_rms",
-           "zero_last_layer"]
+           "recipe_collate", "zero_last_layer"]
 
 #: The values of every method's ``residual`` config key.
 RESIDUALS = ("none", "linear")
@@ -56,12 +56,24 @@ class RecipeConfig(TrainConfig):
             with the nose, eyes and mouth of another training identity's face of the same
             expression, Laplacian-blended (:class:`facefactor.data.PartSwapAugment`, Gu 2024
             §4.1.4); 0 for none; needs part labels.
+        new_ids: probability that a training face is replaced, batch by batch, by its expression
+            carried by deformation transfer onto one of 64 new identities drawn once from the
+            training neutrals (:class:`facefactor.data.augment.IdentityAugment`; Jiang et al.
+            2019 §3.4 augment the same way in DR space); 0 for none. Wired for the methods whose
+            class sets ``new_ids_wired`` (CoMA, SAE-cGAN); the others refuse it.
+        new_ids_kind: how the new identities are made: ``"linear"`` (samples of the linear
+            identity model of the training neutrals) or ``"interpolate"`` (between two of them).
     """
+
+    #: whether the method's training wires ``new_ids`` (a class attribute, not a config key)
+    new_ids_wired: ClassVar[bool] = False
 
     residual: str = "none"
     val_fraction: float = 0.0
     val_by: str = "sample"
     part_swap: float = 0.0
+    new_ids: float = 0.0
+    new_ids_kind: str = "linear"
 
     def validate(self) -> None:
         super().validate()
@@ -73,8 +85,43 @@ class RecipeConfig(TrainConfig):
             raise ValueError(f"config val_by: expected 'sample' or 'identity', got {self.val_by!r}")
         if not 0.0 <= self.part_swap <= 1.0:
             raise ValueError(f"config part_swap: expected a probability in [0, 1], got {self.part_swap}")
+        if not 0.0 <= self.new_ids <= 1.0:
+            raise ValueError(f"config new_ids: expected a probability in [0, 1], got {self.new_ids}")
+        if self.new_ids > 0 and not self.new_ids_wired:
+            raise ValueError(f"config new_ids: {type(self).__name__}'s training has no new-identity augmentation "
+                             f"(CoMA and SAE-cGAN have it); use new_ids=0")
+        from facefactor.data.augment import IDENTITY_KINDS
+
+        if self.new_ids_kind not in IDENTITY_KINDS:
+            raise ValueError(f"config new_ids_kind: expected one of {list(IDENTITY_KINDS)}, got {self.new_ids_kind!r}")
         if self.residual == "linear":
             check_residual_optimizer(self.optimizer)
+
+
+def recipe_collate(store: Any, indices: Any, config: RecipeConfig, method: str) -> Any:
+    """The training collate function of a recipe's augmentations, or None (the DataLoader's).
+
+    ``config.part_swap`` (:class:`facefactor.data.PartSwapAugment` of the faces ``indices``, same
+    expression) and then ``config.new_ids`` (:class:`facefactor.data.augment.IdentityAugment` of
+    their identities; composites are left alone), each seeded by ``config.seed``. Batches get
+    ``part_donor`` / ``new_identity`` (-1 for faces kept) for the method's labels.
+
+    Raises:
+        ValueError: ``part_swap`` on a store without part labels (names ``method``).
+    """
+    from facefactor.data.augment import IdentityAugment, chain_collate
+
+    swap = ids = None
+    if config.part_swap > 0:
+        from facefactor.data.swap import PartSwapAugment
+
+        if store.regions is None:
+            raise ValueError(f"{method}: part_swap={config.part_swap} needs part labels (regions.npy) in the store")
+        swap = PartSwapAugment.from_store(store, indices, prob=config.part_swap, seed=config.seed)
+    if config.new_ids > 0:
+        ids = IdentityAugment.from_store(store, indices, kind=config.new_ids_kind, prob=config.new_ids,
+                                         seed=config.seed)
+    return chain_collate(swap, ids)
 
 
 def check_residual_optimizer(optimizer: Any) -> None:

@@ -146,6 +146,8 @@ class SaeCganConfig(RecipeConfig):
         gen_optimizer, dis_optimizer: the generators' and the discriminator's.
     """
 
+    new_ids_wired = True  # the training wires RecipeConfig.new_ids (facefactor.data.augment)
+
     epochs: int = 200
     batch_size: int = 32
     latent_id: int = 100

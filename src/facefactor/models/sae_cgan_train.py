@@ -85,8 +85,9 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
         zi, ze = m.encode_offsets(x)
         target = m.standardize_au(batch["au"]) if use_au else batch["exp_class"]
         id_class = batch["id_class"]
-        if "part_donor" in batch:  # a composite is a new identity, of no training class
-            id_class = torch.where(batch["part_donor"] >= 0, torch.full_like(id_class, NO_CLASS), id_class)
+        for key in ("part_donor", "new_identity"):  # a composite or a new identity: of no training class
+            if key in batch:
+                id_class = torch.where(batch[key] >= 0, torch.full_like(id_class, NO_CLASS), id_class)
         loss, logs = sae_loss(m.decode_offsets(zi, ze), x, m.id_head(zi), id_class, m.exp_head(ze),
                               target, weights)
         with torch.no_grad():
@@ -115,13 +116,11 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
     if has_val:
         # the untrained residual SAE is the linear model: a candidate of the early stopping
         sae_kwargs.update(val_data=store.torch_dataset(val_idx), val_fn=sae_validate, best_metric="val/v2v_mm")
-    if config.part_swap > 0:
-        from facefactor.data.swap import PartSwapAugment
+    from facefactor.models.residual import recipe_collate
 
-        if store.regions is None:
-            raise ValueError(f"sae-cgan: part_swap={config.part_swap} needs part labels (regions.npy) in the store")
-        sae_kwargs["collate_fn"] = PartSwapAugment.from_store(store, idx, prob=config.part_swap,
-                                                              seed=config.seed).collate
+    collate = recipe_collate(store, idx, config, "sae-cgan")  # part_swap, new_ids
+    if collate is not None:
+        sae_kwargs["collate_fn"] = collate
     # the SAE, restored to its best epoch on the held-out faces, before the cGAN learns its codes
     # (the cGAN's data, the SAE's codes, is made when its stage starts)
     run_stages(model, config, run_dir, [
