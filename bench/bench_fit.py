@@ -90,7 +90,7 @@ def main() -> None:
         print(rows6[-1])
     nicp = scans[:args.nicp_scans]
     for label, model in (("non-rigid ICP from the mean face", None), ("non-rigid ICP, linear-fit init", models.get("linear"))):
-        if label.endswith("init") and model is None:
+        if not nicp or (label.endswith("init") and model is None):
             continue
         errs, times, matched = [], [], []
         for _, truth, sc, lm in nicp:

@@ -88,6 +88,26 @@ def test_affine_decoder_jacobian_once_gives_the_same_fit(model: LinearModel, mon
     np.testing.assert_allclose(once.vertices, every.vertices, atol=1e-6)
 
 
+def test_bilinear_exact_jacobian_gives_the_central_difference_fit(monkeypatch) -> None:
+    """The bilinear model's analytic ``decode_jacobian`` (two contractions of the core) gives the fit
+    of the central-difference Jacobian it replaces, and the fit comes back to the face."""
+    from facefactor.models.bilinear import BilinearConfig, BilinearModel
+
+    verts, ident, neutral = surface_family(seed=2)
+    expr = np.tile(["e0", "e1", "e2"], len(verts) // 3)
+    bil = BilinearModel.fit(verts, surface_faces(), ident, expr, neutral,
+                            BilinearConfig(latent_id=6, latent_exp=3)).double().eval()
+    with torch.no_grad():
+        truth = bil.decode(bil.sample(1, generator=torch.Generator().manual_seed(5)))[0].numpy()
+    scan = make_raw_scan(truth, surface_faces(), n_points=3000, max_rotation=10, seed=4)
+    fast = fit(bil, scan.points, iterations=8)
+    monkeypatch.delattr(BilinearModel, "decode_jacobian")
+    slow = fit(bil, scan.points, iterations=8)
+    np.testing.assert_allclose(fast.vertices, slow.vertices, atol=1e-5)
+    np.testing.assert_allclose(fast.loss, slow.loss, rtol=1e-6)
+    assert np.linalg.norm(scan.from_scan(fast.vertices) - truth, axis=1).mean() < 0.5
+
+
 def test_fit_partial_noisy_scan_without_landmarks(model: LinearModel) -> None:
     truth = _face(model, 5)
     scan = make_raw_scan(truth, surface_faces(), resample="mesh", n_points=5000, front_only=True, holes=2,

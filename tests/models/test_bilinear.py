@@ -173,3 +173,28 @@ def test_errors() -> None:
         m.encode(torch.zeros(1, 41, 3))
     with pytest.raises(ValueError, match="1 identity codes but 2 expression codes"):
         m.decode(Codes(identity=torch.zeros(1, 2), expression=torch.zeros(2, 2)))
+
+
+def test_decode_jacobian_is_the_exact_derivative() -> None:
+    """dx/dw_id = C x_3 w_exp and dx/dw_exp = C x_2 w_id, against central differences of decode
+    (exact for a function linear in each code) and against the tensor itself."""
+    verts, identity, expression, neutral, _ = bilinear_tensor(seed=8)
+    model = fit(verts, identity, expression, neutral, latent_id=4, latent_exp=3).double()
+    codes = model.sample(2, torch.Generator().manual_seed(1))
+    jac = model.decode_jacobian(codes)
+    assert jac["identity"].shape == (2, 3 * V, 4) and jac["expression"].shape == (2, 3 * V, 3)
+    h = 1e-3
+    for name, n in (("identity", 4), ("expression", 3)):
+        for k in range(n):
+            step = torch.zeros(2, n, dtype=torch.float64)
+            step[:, k] = h
+            plus = model.decode(codes.with_(**{name: getattr(codes, name) + step}))
+            minus = model.decode(codes.with_(**{name: getattr(codes, name) - step}))
+            numeric = ((plus - minus) / (2 * h)).reshape(2, -1)
+            torch.testing.assert_close(jac[name][:, :, k], numeric, atol=1e-8, rtol=1e-8)
+    # bilinear: the decode is the Jacobian applied to its own code (Euler's theorem, degree 1 each)
+    x = model.decode(codes).reshape(2, -1)
+    torch.testing.assert_close(torch.einsum("bdl,bl->bd", jac["identity"], codes.identity), x)
+    torch.testing.assert_close(torch.einsum("bdl,bl->bd", jac["expression"], codes.expression), x)
+    with pytest.raises(ValueError, match="2 identity codes but 1 expression codes"):
+        model.decode_jacobian(Codes(identity=codes.identity, expression=codes.expression[:1]))

@@ -27,7 +27,10 @@ pose and units. :func:`fit` runs, for any model that decodes codes to vertices a
 
    ``optimizer="gauss-newton"`` (default): iteratively reweighted Gauss-Newton with the
    correspondences refreshed every step; the decoder's Jacobian from central differences in one
-   batched decode (exact for the linear models), the pose's analytic. ``optimizer="adam"``: the
+   batched decode (exact for the linear models; computed once for a model with ``affine_decode``),
+   or the model's own exact ``decode_jacobian(codes) -> {code name: (B, 3V, L)}`` where it has one
+   (bilinear: ``C_r x_3 w_exp`` and ``C_r x_2 w_id``, two contractions of the core instead of
+   ``2 L`` decodes); the pose's analytic. ``optimizer="adam"``: the
    optimiser of Tewari et al. (step 0.05, cosine-decayed to ``lr_final``), which needs hundreds of
    steps and in our tests stopped far short of the Gauss-Newton optimum (docs/benchmarks.md).
    The scale is refined only in the first ``scale_iters`` iterations and then fixed (Tewari et
@@ -537,12 +540,22 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
         return torch.exp(ls) * (pts_t @ rot.T) + centre_t + tr, rot
 
     corr: dict[str, Any] = {}
+    last: dict[str, Tensor] = {}
+
+    def decoded(z: Tensor) -> Tensor:
+        """``decode`` of the whitened codes z (V, 3), without gradients; the last one is kept (a
+        Gauss-Newton step decodes where the correspondences were just refreshed)."""
+        if "z" not in last or not torch.equal(last["z"], z):
+            with torch.no_grad():
+                last["verts"] = model.decode(prior.codes(dict(zip(names, torch.split(z, sizes)))))[0]
+            last["z"] = z.detach().clone()
+        return last["verts"]
 
     def update(th: Tensor) -> float:
         """Refresh the correspondences; return the rejection radius."""
         with torch.no_grad():
             q, _ = transform(th)
-            verts = model.decode(prior.codes(unpack(th)[0]))[0]
+            verts = decoded(th[:n_code].detach())
         qn = q.cpu().to(torch.float64).numpy()
         vn = verts.cpu().to(torch.float64).numpy()
         normals = vertex_normals(vn, faces)
@@ -627,25 +640,29 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
         return free
 
     jac_cache: list[Tensor] = []
+    # a model's exact Jacobian hook: decode_jacobian(codes) -> {flat code name: (1, 3V, L)}
+    jac_fn = getattr(model, "decode_jacobian", None)
+    jac_fn = jac_fn if callable(jac_fn) else None
 
     def gauss_newton_step(th: Tensor, free: Tensor, prior_weight: float) -> tuple[Tensor, float]:
         """One Gauss-Newton step of the Huber energy (iteratively reweighted least squares).
 
         The decoder's Jacobian d verts / d z (3V, L) comes from central differences of step
         ``jacobian_step`` (whitened units) in one batched decode, exact for linear decoders (for a
-        model with ``affine_decode`` it is computed at the first step only); the pose enters as an increment ``q' = e^ds exp([dw]x) (q - c - t)
-        + c + t + dt`` with analytic derivatives, composed into the pose after the solve. The
+        model with ``affine_decode`` it is computed at the first step only), or from the model's
+        own ``decode_jacobian`` where it has one (bilinear: two contractions of its core); the
+        pose enters as an increment ``q' = e^ds exp([dw]x) (q - c - t) + c + t + dt`` with analytic derivatives, composed into the pose after the solve. The
         normal equations (with the prior and a tiny Levenberg damping) are solved in float64.
         Returns the new parameters and the energy before the step.
         """
         zf = th[:n_code]
-
-        def dec(z: Tensor) -> Tensor:
-            return model.decode(prior.codes(dict(zip(names, torch.split(z, sizes)))))[0].reshape(-1)
-
         with torch.no_grad():
             if jac_cache:  # an affine decoder: the Jacobian of the first step holds everywhere
                 jv = jac_cache[0]
+            elif jac_fn is not None:  # the model's own exact Jacobian, chained through the prior's factor
+                jc = jac_fn(prior.codes(dict(zip(names, torch.split(zf, sizes)))))
+                jv = torch.cat([jc[k][0].to(torch.float64) @ prior.factor[k].to(torch.float64) for k in names],
+                               1).reshape(-1, 3, n_code)
             else:
                 # central differences in one batched decode (exact for linear decoders), the core
                 # that test-time code refinement (facefactor.models.refine) shares
@@ -655,7 +672,7 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
                         -1, 3, n_code)  # (V, 3, L)
                 if getattr(model, "affine_decode", False):
                     jac_cache.append(jv)
-            verts = dec(zf).to(torch.float64).reshape(-1, 3)
+            verts = decoded(zf).to(torch.float64).reshape(-1, 3)
             q, rot = transform(th)
             q, rot = q.to(torch.float64), rot.to(torch.float64)
             _, _, tr, ls = unpack(th)

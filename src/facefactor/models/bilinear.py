@@ -449,6 +449,32 @@ class BilinearModel(FaceModel):
             raise ValueError(f"bilinear.decode: {wi.shape[0]} identity codes but {we.shape[0]} expression codes")
         return self._mesh(wi, we, wi.dtype)
 
+    def decode_jacobian(self, codes: Codes) -> dict[str, Tensor]:
+        """The Jacobians of :meth:`decode` at ``codes``, from the core in one pass each.
+
+        ``x = C_r x_2 w_id x_3 w_exp`` is linear in each code with the other fixed, so
+        ``dx / dw_id = C_r x_3 w_exp`` (3V, L_id) and ``dx / dw_exp = C_r x_2 w_id`` (3V, L_exp),
+        exactly: two matrix products with the core, in the core's dtype (float32 as stored; no
+        float64 copy of the core is made), where central differences need ``2 (L_id + L_exp)``
+        decodes. :func:`facefactor.apps.fit.fit` uses them for its Gauss-Newton steps (the
+        residuals it minimises still come from the float64 :meth:`decode`).
+
+        Returns:
+            ``{"identity": (B, 3V, L_id), "expression": (B, 3V, L_exp)}`` float64, rows in the
+            order of ``decode(codes).reshape(B, -1)``.
+        """
+        wi = check_code(codes.identity, "identity", self.latent_id, "bilinear.decode_jacobian")
+        we = check_code(codes.expression, "expression", self.latent_exp, "bilinear.decode_jacobian")
+        if wi.shape[0] != we.shape[0]:
+            raise ValueError(f"bilinear.decode_jacobian: {wi.shape[0]} identity codes but {we.shape[0]} "
+                             "expression codes")
+        core, nb = self.core, wi.shape[0]
+        rows, li, le = core.shape
+        wi, we = wi.to(core.dtype), we.to(core.dtype)
+        j_id = (core.reshape(rows * li, le) @ we.T).reshape(rows, li, nb).permute(2, 0, 1)
+        j_exp = torch.matmul(wi, core).permute(1, 0, 2)  # (B, L_id) x (3V, L_id, L_exp) -> (3V, B, L_exp)
+        return {"identity": j_id.to(torch.float64), "expression": j_exp.to(torch.float64)}
+
     def identity_mesh(self, codes: Codes) -> Tensor:
         """``C_r x_2 w_id x_3 w_exp_neutral`` (B, V, 3)."""
         wi = check_code(codes.identity, "identity", self.latent_id, "bilinear.identity_mesh")
