@@ -54,7 +54,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -426,7 +426,7 @@ def align_scan(points: Any, verts: Any, faces: Any, *, landmarks: Any = None, la
 
 def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices: Any = None,
         init: Any = None, units: float | None = None, init_codes: Codes | None = None,
-        config: FitConfig | None = None,
+        config: FitConfig | None = None, progress: Callable[[int, int], Any] | None = None,
         **overrides: Any) -> FitResult:
     """Fit ``model`` to a raw scan; see the module docstring.
 
@@ -442,6 +442,8 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
             scale is then fixed to it instead of being estimated.
         init_codes: codes to start from (batch of one) instead of the prior's mean.
         config: a FitConfig; ``overrides`` replace its fields (``fit(m, s, iterations=50)``).
+        progress: called as ``progress(done, iterations)`` after the alignment (``done`` 0) and
+            after every iteration; an exception it raises ends the fit (a caller's deadline).
 
     An implicit model (:func:`is_implicit`, parts-sdf) is fitted by :func:`fit_implicit` instead
     (``config`` is then the model's code-fitting config, and ``overrides`` go to it: ``loss``,
@@ -742,6 +744,8 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
 
     losses: list[float] = []
     reject = cfg.max_reject
+    say = progress or (lambda done, total: None)
+    say(0, cfg.iterations)
     if cfg.optimizer == "adam":
         raw = torch.zeros_like(theta, requires_grad=True)
         adam = _Adam([raw])
@@ -753,12 +757,14 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
             loss = energy(raw * steps, prior_at(it, cfg.iterations))
             adam.step(loss, lr, mask=free_mask(it))
             losses.append(float(loss.detach()))
+            say(it + 1, cfg.iterations)
         theta = (raw * steps).detach()
     else:
         for it in range(cfg.iterations):
             reject = update(theta)
             theta, loss = gauss_newton_step(theta, free_mask(it), prior_at(it, cfg.iterations))
             losses.append(loss)
+            say(it + 1, cfg.iterations)
 
     with torch.no_grad():
         zs, w, tr, ls = unpack(theta)

@@ -11,6 +11,15 @@ triangles in the same order (the vertex order of a mesh is never changed, so a m
 model's vertex count but other faces is a different registration, not the model's topology).
 Mismatches raise :class:`facefactor.data.TopologyMismatchError` (a ValueError) naming both counts.
 
+Raw scans (``fit_scans=True``; the application commands' ``--fit``): a file that is not in the
+model's topology, a mesh of any topology or a point cloud (``.xyz .txt .pts .npy``, a PLY of
+points), is read by :func:`facefactor.io.read_scan`, the model is fitted to it
+(:func:`facefactor.apps.fit.fit`), and its fitted face, in the model's frame (mm), stands in for
+it; what the command computes is then in the model's frame too. Only files are fitted: a store
+sample and a file in the model's topology are taken as they are. The choice is explicit (a flag,
+not a guess from the vertex count), so a face registered to another template is never silently
+fitted where the user meant it to be the model's.
+
 Folders and stores of many faces (``recognize``, ``edit --stats``) are read by :func:`face_set`:
 a store gives its samples and their labels; a folder gives its mesh files, searched recursively
 in sorted order, with identities as :func:`folder_identity` describes.
@@ -25,7 +34,7 @@ import csv
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -37,6 +46,7 @@ from facefactor.models.base import Codes, FaceModel
 
 __all__ = [
     "MESH_SUFFIXES",
+    "SCAN_HINT",
     "FaceSet",
     "TopologyMismatchError",
     "check_topology",
@@ -224,25 +234,70 @@ def store_row(store: Any, selector: int | str, where: str) -> int:
     return selector % n
 
 
-def load_face(spec: str | os.PathLike, model: FaceModel, _stores: dict[Path, Any] | None = None) -> np.ndarray:
+#: The hint a face file in another topology gets when scans are not fitted.
+SCAN_HINT = ("if it is a raw scan, fit the model to it: --fit on the application commands "
+             "(fit_scans=True in load_face), or facefactor fit")
+
+
+def _fitted_scan(path: Path, model: FaceModel, where: str, on_fit: Callable[[str, Any], None] | None) -> np.ndarray:
+    """A face file as the model's face: as it is when in the model's topology, else read as a raw
+    scan (:func:`facefactor.io.read_scan`: any mesh or point cloud) and replaced by the model
+    fitted to it (:func:`facefactor.apps.fit.fit`, default settings; the fitted face in the
+    model's frame, mm)."""
+    from facefactor.apps.fit import fit
+    from facefactor.io.scan import read_scan
+
+    scan = read_scan(path)
+    if scan.is_mesh:
+        try:
+            check_topology(model, scan.points.shape[0], scan.faces, where)
+            return np.asarray(scan.points, dtype=np.float64)
+        except TopologyMismatchError:
+            pass
+    result = fit(model, scan)
+    if on_fit is not None:
+        on_fit(where, result)
+    if result.faces is not None:  # an implicit model: its own surface, not a template face
+        raise ValueError(f"{where}: model {model.name!r} is implicit (an SDF), so its fit is a surface of its "
+                         "own topology, not a face the application commands take")
+    return np.asarray(result.model_vertices, dtype=np.float64)
+
+
+def load_face(spec: str | os.PathLike, model: FaceModel, _stores: dict[Path, Any] | None = None, *,
+              fit_scans: bool = False, on_fit: Callable[[str, Any], None] | None = None) -> np.ndarray:
     """The vertices (V, 3) float64 of a face argument (a mesh file or ``STORE#index``).
 
     Args:
         spec: the face argument.
         model: the model whose topology the face must have.
+        fit_scans: a file not in the model's topology (a mesh of another topology, or a point
+            cloud ``.xyz .txt .pts .npy``, or a PLY of points) is a raw scan: the model is fitted
+            to it (:func:`facefactor.apps.fit.fit`) and the fitted face, in the model's frame
+            (mm), stands in for it. A file in the model's topology is used as it is.
+        on_fit: called as ``on_fit(spec, FitResult)`` after each fit.
 
     Raises:
         FileNotFoundError, ValueError: see :func:`parse_face_spec`; unreadable files
-            (:class:`facefactor.io.MeshFormatError`); TopologyMismatchError.
+            (:class:`facefactor.io.MeshFormatError`); TopologyMismatchError (without
+            ``fit_scans``, with :data:`SCAN_HINT`).
     """
     from facefactor.data import Store
     from facefactor.io import read_mesh
+    from facefactor.io.scan import POINT_SUFFIXES
 
     path, index = parse_face_spec(spec)
     where = os.fspath(spec)
     if index is None:
+        if fit_scans:
+            return _fitted_scan(path, model, where, on_fit)
+        if path.suffix.lower() in POINT_SUFFIXES:
+            raise ValueError(f"{where}: a point cloud ({path.suffix}), not a face in the model's topology; "
+                             + SCAN_HINT)
         mesh = read_mesh(path)
-        check_topology(model, mesh.n_vertices, mesh.faces, where)
+        try:
+            check_topology(model, mesh.n_vertices, mesh.faces, where)
+        except TopologyMismatchError as err:
+            raise TopologyMismatchError(f"{err}; {SCAN_HINT}") from None
         return mesh.vertices
     stores = {} if _stores is None else _stores
     key = path.resolve()
@@ -253,12 +308,14 @@ def load_face(spec: str | os.PathLike, model: FaceModel, _stores: dict[Path, Any
     return np.asarray(store.vertices[store_row(store, index, where)], dtype=np.float64)
 
 
-def load_faces(specs: Sequence[str | os.PathLike], model: FaceModel) -> np.ndarray:
-    """Vertices (B, V, 3) float64 of several face arguments (each store opened once)."""
+def load_faces(specs: Sequence[str | os.PathLike], model: FaceModel, *, fit_scans: bool = False,
+               on_fit: Callable[[str, Any], None] | None = None) -> np.ndarray:
+    """Vertices (B, V, 3) float64 of several face arguments (each store opened once; ``fit_scans``
+    and ``on_fit`` as :func:`load_face`)."""
     stores: dict[Path, Any] = {}
     if not specs:
         raise ValueError("no faces given")
-    return np.stack([load_face(s, model, stores) for s in specs])
+    return np.stack([load_face(s, model, stores, fit_scans=fit_scans, on_fit=on_fit) for s in specs])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """The application commands: transfer, neutralize, interpolate, sample, recognize, edit.
 
 Each loads the model of a run directory RUN (``facefactor train ... --out RUN``), reads faces given
-as mesh files in the model's topology or ``STORE#index``, calls the library function of
+as mesh files in the model's topology or ``STORE#index`` (with ``--fit``, raw scans too: the model
+is fitted to each and its fitted face used, :func:`facefactor.apps.inputs.load_face`), calls the library function of
 :mod:`facefactor.apps` and writes meshes atomically (files by their suffix, .obj or .ply; a
 folder is built beside its destination and renamed into place, with a ``manifest.json`` saying
 what each file is). A model that cannot do what is asked (PCA asked to transfer an expression)
@@ -39,9 +40,29 @@ def _run_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", metavar="RUN", help="the run directory holding the model")
 
 
+def _fit_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--fit", action="store_true",
+                   help="take face files not in the model's topology (a mesh of any topology, a point cloud "
+                        ".xyz/.txt/.pts/.npy/.ply) as raw scans: fit the model to each (as facefactor fit) and use "
+                        "the fitted face; the output is then in the model's frame, mm")
+
+
+def _faces(args: argparse.Namespace, specs: list[str], model: Any) -> Any:
+    """The faces of ``specs`` (with ``--fit``, raw scans fitted first, a line printed for each)."""
+    from facefactor.apps.inputs import load_faces
+
+    def said(where: str, result: Any) -> None:
+        s = result.summary()
+        print(f"fitted {where}: mean residual {s['mean_residual_mm']:.3f} mm over {s['points']} points, "
+              f"{s['iterations']} iterations, {s['seconds']:.1f} s")
+
+    return load_faces(specs, model, fit_scans=getattr(args, "fit", False), on_fit=said)
+
+
 def register(subparsers: Any) -> None:
     """Add the application commands to the CLI."""
-    face_help = "a mesh file in the model's topology, STORE#index or STORE#identity/expression"
+    face_help = ("a mesh file in the model's topology, STORE#index or STORE#identity/expression "
+                 "(a raw scan with --fit)")
 
     p = add_command(subparsers, "transfer", run_transfer, "a face with the identity of A and the expression of B")
     _run_arg(p)
@@ -49,11 +70,13 @@ def register(subparsers: Any) -> None:
     p.add_argument("--expression", required=True, metavar="B", help=f"the expression face ({face_help})")
     p.add_argument("--intensity", type=_finite_float, default=None, metavar="X",
                    help="scale the transferred expression's intensity (0 neutral, 1 as it is)")
+    _fit_arg(p)
     _mesh_out(p)
 
     p = add_command(subparsers, "neutralize", run_neutralize, "remove a face's expression (its identity mesh)")
     _run_arg(p)
     p.add_argument("face", metavar="FACE", help=face_help)
+    _fit_arg(p)
     _mesh_out(p)
 
     p = add_command(subparsers, "interpolate", run_interpolate,
@@ -65,6 +88,7 @@ def register(subparsers: Any) -> None:
                    help="identity, expression, latent, a part name, or all (every code)")
     p.add_argument("--steps", type=_positive_int, default=5, metavar="N",
                    help="number of faces, endpoints included (>= 2, default 5)")
+    _fit_arg(p)
     _dir_out(p)
 
     p = add_command(subparsers, "sample", run_sample, "random faces from the model's prior")
@@ -99,6 +123,7 @@ def register(subparsers: Any) -> None:
                    help="how far, in standard deviations along the direction")
     p.add_argument("--stats", default=None, metavar="DIR_OR_STORE",
                    help="faces whose codes give the directions (default: the training samples)")
+    _fit_arg(p)
     _mesh_out(p)
 
 
@@ -151,13 +176,12 @@ def _write_dir(out: Path, verts: Any, model: Any, stem: str, fmt: str, overwrite
 
 def run_transfer(args: argparse.Namespace) -> int:
     """Decode the identity code of A with the expression code of B."""
-    from facefactor.apps.inputs import load_faces
     from facefactor.apps.transfer import transfer_expression
 
     _check_mesh_suffix(args.out)
     model = _load(args.run)
     model.require("disentangle")
-    faces = load_faces([args.identity, args.expression], model)
+    faces = _faces(args, [args.identity, args.expression], model)
     out = transfer_expression(model, faces[:1], faces[1:], intensity=args.intensity)
     _write_one(args.out, out, model)
     extra = "" if args.intensity is None else f", intensity x{args.intensity:g}"
@@ -167,13 +191,12 @@ def run_transfer(args: argparse.Namespace) -> int:
 
 def run_neutralize(args: argparse.Namespace) -> int:
     """Write the neutral face of FACE as the model sees it."""
-    from facefactor.apps.inputs import load_faces
     from facefactor.apps.neutralize import neutralize
 
     _check_mesh_suffix(args.out)
     model = _load(args.run)
     model.require("disentangle")
-    _write_one(args.out, neutralize(model, load_faces([args.face], model)), model)
+    _write_one(args.out, neutralize(model, _faces(args, [args.face], model)), model)
     print(f"wrote {args.out}: the neutral of {args.face}")
     return 0
 
@@ -181,12 +204,11 @@ def run_neutralize(args: argparse.Namespace) -> int:
 def run_interpolate(args: argparse.Namespace) -> int:
     """Linear interpolation of one code from A's to B's, the other codes held at A's; writes
     DIR/step_000.obj ... (step 0 is A's reconstruction)."""
-    from facefactor.apps.inputs import load_faces
     from facefactor.apps.interpolate import interpolate, interpolation_weights
 
     t = interpolation_weights(args.steps)
     model = _load(args.run)
-    faces = load_faces([args.a, args.b], model)
+    faces = _faces(args, [args.a, args.b], model)
     out = interpolate(model, faces[:1], faces[1:], args.factor, args.steps)
     manifest = {"command": "interpolate", "run": str(args.run), "a": args.a, "b": args.b,
                 "factor": args.factor, "t": t}
@@ -256,12 +278,12 @@ def run_edit(args: argparse.Namespace) -> int:
     (RUN/config.json)."""
     from facefactor.apps.edit import edit_face, parse_direction, run_code_statistics
     from facefactor.apps.factors import require_factor
-    from facefactor.apps.inputs import encode_faces, load_faces
+    from facefactor.apps.inputs import encode_faces
 
     _check_mesh_suffix(args.out)
     k = parse_direction(args.direction)
     model = _load(args.run)
-    face = load_faces([args.face], model)
+    face = _faces(args, [args.face], model)
     require_factor(model, encode_faces(model, face), args.factor)  # a plain error before any statistics
     stats = run_code_statistics(model, args.factor, run_dir=args.run, source=args.stats)
     stats.direction(k)  # fail before decoding when K is out of range

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from facefactor.cli._command import add_command
+from facefactor.cli._types import positive_float as _positive_float
 from facefactor.cli._types import positive_int as _positive_int
 
 __all__ = ["register", "build_server"]
@@ -33,12 +34,13 @@ def build_server(args: argparse.Namespace):
         raise ValueError(f"--port: expected 0 to 65535, got {args.port}")
     app = ViewerApp(args.runs, args.store or [], max_upload_bytes=int(args.max_upload_mb * 2**20),
                     n_directions=args.directions, progress=lambda msg: print(msg, flush=True),
-                    lazy=getattr(args, "lazy", True))
+                    lazy=getattr(args, "lazy", True), fit_timeout=getattr(args, "fit_timeout", 120.0))
     return make_server(app, args.host, args.port, verbose=args.verbose)
 
 
 def _run(args: argparse.Namespace) -> int:
-    """Serve a page where you pick a run, load a face from a store or upload an OBJ/PLY, see input,
+    """Serve a page where you pick a run, load a face from a store or upload an OBJ/PLY (or a raw
+    scan, any mesh or point cloud, which the run's model is fitted to), see input,
     reconstruction, edited, identity and expression meshes side by side, move sliders along each
     code's principal directions, change the expression intensity, take the expression of a second
     face, toggle the error heatmap and download the edited face as OBJ."""
@@ -66,6 +68,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0: a free one)")
     p.add_argument("--max-upload-mb", type=_upload_mb, default=20.0, metavar="N",
                    help="largest accepted upload in MiB (default 20)")
+    p.add_argument("--fit-timeout", type=_positive_float, default=120.0, metavar="S",
+                   help="longest fit of an uploaded raw scan, seconds (default 120); longer ones are stopped")
     p.add_argument("--directions", type=_positive_int, default=5, metavar="K",
                    help="sliders per code: its first K principal directions (default 5)")
     p.add_argument("--verbose", action="store_true", help="log each request")

@@ -1,6 +1,8 @@
 """The browser viewer of ``facefactor serve``: a three.js page over a small stdlib HTTP server.
 
-A user picks a run, loads a face from a store (by index) or uploads an OBJ/PLY, and sees the input,
+A user picks a run, loads a face from a store (by index) or uploads an OBJ/PLY, or uploads a raw
+scan (any mesh or point cloud: the run's model is fitted to it and the fitted face stands in for
+it, beside the scan's points coloured by their residuals), and sees the input,
 its reconstruction, the edited face and, for models that disentangle, its identity and expression
 meshes side by side (one shared orbit camera). Sliders move each code (identity, expression,
 latent, each part) along its first principal directions; a slider sets the expression intensity;
@@ -33,14 +35,17 @@ repository. See docs/viewer.md.
 """
 
 from facefactor.viz.viewer.server import THREE_ENV, THREE_VERSION, ViewerServer, find_three, make_server
-from facefactor.viz.viewer.session import DEFAULT_MAX_UPLOAD_BYTES, UPLOAD_SUFFIXES, ViewerApp, ViewerRun
+from facefactor.viz.viewer.session import (DEFAULT_FIT_TIMEOUT, DEFAULT_MAX_UPLOAD_BYTES, UPLOAD_SUFFIXES, ViewerApp,
+                                           ViewerBusy, ViewerRun)
 
 __all__ = [
+    "DEFAULT_FIT_TIMEOUT",
     "DEFAULT_MAX_UPLOAD_BYTES",
     "THREE_ENV",
     "THREE_VERSION",
     "UPLOAD_SUFFIXES",
     "ViewerApp",
+    "ViewerBusy",
     "ViewerRun",
     "ViewerServer",
     "find_three",

@@ -9,7 +9,9 @@ Routes (nothing else is served; every other path is 404):
                                    from the npm package ``three`` installed at set-up
 ``/api/info``              GET     runs, codes, sliders, stores, the upload cap
 ``/api/topology?run=K``    GET     the triangles of run K's model
-``/api/upload?run=K&name=``POST    raw bytes of an .obj/.ply file -> ``{"token"}``
+``/api/upload?run=K&name=``POST    raw bytes of a face file (``&scan=1``: or of a raw scan, to be
+                                   fitted) -> ``{"token", "kind"}``
+``/api/fit?token=T``       GET     how far the fit of an uploaded scan is (state, iteration)
 ``/api/compute``           POST    JSON view request -> meshes and heatmaps
 ``/api/download``          POST    JSON view request -> the edited mesh as an OBJ attachment
 =========================  ======  ===========================================================
@@ -34,7 +36,9 @@ answered 503 at once, the listen backlog is 256, every request must be read with
 one request per connection; a client that vanishes is counted, not printed.
 
 Every error is a JSON ``{"error": message}`` with status 400 (bad input), 403, 404, 411, 413,
-415, 503 or 500, never a dropped connection or a traceback.
+415, 503 or 500, never a dropped connection or a traceback. An uploaded scan is fitted in the
+app's own fitting thread, not in a request's worker (:class:`ViewerApp`): the upload answers at
+once, a full fitting queue is a 503, and the page polls ``/api/fit``.
 
 Arrays travel as ``{"dtype": "f4" | "u1" | "u4", "shape": [...], "b64": base64 of the
 little-endian bytes}``: vertices as float32 (enough for display; downloads are written from the
@@ -65,7 +69,7 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-from facefactor.viz.viewer.session import ViewerApp
+from facefactor.viz.viewer.session import ViewerApp, ViewerBusy
 
 __all__ = ["THREE_VERSION", "THREE_ENV", "ViewerServer", "find_three", "make_server", "encode_array",
            "static_files"]
@@ -136,7 +140,8 @@ def _compute_json(result: dict[str, Any]) -> dict[str, Any]:
     return {"meshes": {k: encode_array(v, "f4") for k, v in result["meshes"].items()},
             "colors": {k: encode_array(v, "u1") for k, v in result["colors"].items()},
             "vmax": result["vmax"], "face": result["face"], "expression": result["expression"],
-            "summary": result["summary"]}
+            "summary": result["summary"],
+            **({"scan": encode_array(result["scan"], "f4")} if result.get("scan") is not None else {})}
 
 
 def _json_depth(doc: Any) -> int:
@@ -545,6 +550,8 @@ class _Handler(BaseHTTPRequestHandler):
             handler()
         except _HTTPError as err:
             self._fail(err.status, str(err))
+        except ViewerBusy as err:
+            self._fail(HTTPStatus.SERVICE_UNAVAILABLE, str(err))
         except MemoryError:
             self._fail(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, "the request needs more memory than the viewer has")
         except (ValueError, TypeError, KeyError, OSError) as err:
@@ -578,6 +585,7 @@ class _Handler(BaseHTTPRequestHandler):
         routes: dict[str, Any] = {url: (lambda u=url: self._static(u)) for url in self.server.files}
         routes["/api/info"] = lambda: self._json(HTTPStatus.OK, self.server.app.info())
         routes["/api/topology"] = self._topology
+        routes["/api/fit"] = lambda: self._json(HTTPStatus.OK, self.server.app.fit_status(self._query().get("token", "")))
         self._handle(routes)
 
     do_HEAD = do_GET
@@ -599,7 +607,10 @@ class _Handler(BaseHTTPRequestHandler):
         n = self._length(self.server.app.max_upload_bytes)
         data = self._read_body(n)
         name = self._query().get("name") or self.headers.get("X-Filename") or "upload"
-        self._json(HTTPStatus.OK, self.server.app.add_upload(run_id, name, data))
+        scan = self._query().get("scan", "0")
+        if scan not in ("0", "1"):
+            raise _HTTPError(HTTPStatus.BAD_REQUEST, f"scan: expected 0 or 1, got {scan!r}")
+        self._json(HTTPStatus.OK, self.server.app.add_upload(run_id, name, data, scan=scan == "1"))
 
     def _compute(self) -> None:
         self._json(HTTPStatus.OK, _compute_json(self.server.app.compute(self._body_json())))

@@ -16,6 +16,19 @@ each run (computed once, at start). Every operation is a library call of :mod:`f
 The client names runs, stores and uploads by number or token only, never by path: nothing outside
 the runs and stores given at start can be reached.
 
+Raw scans. A file uploaded as a scan (the page's own file input; ``scan=True``) that is not a face
+in the run's topology (a mesh of another topology, or a point cloud ``.xyz .txt .pts .npy``, or a
+PLY of points; :func:`facefactor.io.read_scan`) is fitted: the run's model is fitted to it with :func:`facefactor.apps.fit.fit` (default settings,
+no landmarks, the scale estimated) in the viewer's one fitting thread, at most ``max_fit_queue``
+scans waiting (more: :class:`ViewerBusy`, the server's 503), each within ``fit_timeout`` seconds;
+:meth:`ViewerApp.fit_status` says how far it is (the page polls it). Once fitted, the scan stands
+as a face whose codes are the fitted ones: the view starts from them (``codes = fitted``, not
+``encode``), so the sliders, the intensity and the transfer edit the fitted face, and a fitted
+scan may lend its expression. Its meshes are ``fitted`` (the fitted face, in the model's frame)
+in place of ``input`` and ``reconstruction``, and the scan's points (at most
+``MAX_SCAN_POINTS``, moved into the model's frame by the fitted similarity) come with their
+distances to the fitted surface (mm); the summary holds the fit's (mean residual mm, ...).
+
 A computed view (:meth:`ViewerApp.compute`), for a face ``x`` (V, 3):
 
 1. ``codes = encode(x)``; with a second face ``y``: ``codes = transfer_codes(codes, encode(y))``;
@@ -34,8 +47,10 @@ import math
 import os
 import re
 import secrets
+import queue
 import tempfile
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,10 +61,17 @@ import torch
 
 from facefactor.models.base import CapabilityError, FaceModel
 
-__all__ = ["ViewerApp", "ViewerRun", "ViewerStore", "UPLOAD_SUFFIXES", "DEFAULT_MAX_UPLOAD_BYTES"]
+__all__ = ["ViewerApp", "ViewerBusy", "ViewerRun", "ViewerStore", "UPLOAD_SUFFIXES", "FACE_SUFFIXES",
+           "DEFAULT_MAX_UPLOAD_BYTES", "DEFAULT_FIT_TIMEOUT", "MAX_SCAN_POINTS"]
 
-#: Suffixes an upload may have (read with the project's strict readers).
-UPLOAD_SUFFIXES = (".obj", ".ply")
+#: Suffixes of an uploaded face in the model's topology (read with the project's strict readers).
+FACE_SUFFIXES = (".obj", ".ply")
+#: Suffixes an upload may have: faces, and raw scans (meshes of any topology, point clouds).
+UPLOAD_SUFFIXES = (".obj", ".ply", ".off", ".wrl", ".xyz", ".txt", ".pts", ".npy")
+#: Default limit on one scan's fit, seconds (the linear and bilinear models take a few).
+DEFAULT_FIT_TIMEOUT = 120.0
+#: Scan points sent to the page at most (a random subset; the residuals are the fit's).
+MAX_SCAN_POINTS = 20000
 #: Default cap on one upload (20 MiB: an OBJ of a 26k-vertex ICT face is about 2 MB).
 DEFAULT_MAX_UPLOAD_BYTES = 20 * 1024 * 1024
 #: Slider range, in standard deviations of the codes along a direction.
@@ -87,11 +109,52 @@ class ViewerRun:
     stores: list[int] = field(default_factory=list)
 
 
+class ViewerBusy(Exception):
+    """The viewer cannot take more work now (the server answers 503)."""
+
+
 @dataclass
 class _Upload:
     name: str
     vertices: np.ndarray  # (V, 3) float64
     faces: np.ndarray  # (F, 3) int64
+    codes: Any = None  # a fitted scan's codes (batch of one); None for a face
+    run_id: int = -1  # the run a scan was fitted with
+    scan_points: np.ndarray | None = None  # (P, 3) float64, model frame
+    residuals: np.ndarray | None = None  # (P,) mm
+    fit_summary: dict[str, Any] | None = None
+
+
+@dataclass
+class _FitJob:
+    """A scan waiting for, or being, fitted."""
+
+    token: str
+    name: str
+    run_id: int
+    scan: Any  # facefactor.io.scan.Scan
+    submitted: float
+    state: str = "queued"  # queued, running, done, failed
+    done: int = 0
+    total: int = 0
+    started: float = 0.0
+    ended: float = 0.0
+    error: str = ""
+    finished: threading.Event = field(default_factory=threading.Event)
+
+    def status(self) -> dict[str, Any]:
+        now = time.monotonic()
+        out: dict[str, Any] = {"token": self.token, "name": self.name, "state": self.state,
+                               "iteration": self.done, "iterations": self.total,
+                               "waited_s": round((self.started or now) - self.submitted, 3),
+                               "elapsed_s": round(((self.ended or now) - self.started) if self.started else 0.0, 3)}
+        if self.error:
+            out["error"] = self.error
+        return out
+
+
+class _FitTimeout(Exception):
+    pass
 
 
 def _display_name(name: str) -> str:
@@ -140,7 +203,8 @@ class ViewerApp:
 
     def __init__(self, runs: Sequence[str | os.PathLike], stores: Sequence[str | os.PathLike] = (), *,
                  max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES, n_directions: int = 5,
-                 max_uploads: int = 32, progress: Any = None, lazy: bool = False):
+                 max_uploads: int = 32, progress: Any = None, lazy: bool = False,
+                 fit_timeout: float = DEFAULT_FIT_TIMEOUT, max_fit_queue: int = 4):
         from facefactor.apps.inputs import check_topology
         from facefactor.data import Store
         from facefactor.models import load_model
@@ -154,6 +218,13 @@ class ViewerApp:
         self.max_upload_bytes = int(max_upload_bytes)
         self.n_directions = int(n_directions)
         self.max_uploads = int(max_uploads)
+        if not (math.isfinite(float(fit_timeout)) and fit_timeout > 0) or int(max_fit_queue) < 1:
+            raise ValueError(f"viewer: fit_timeout and max_fit_queue must be positive, got {fit_timeout} "
+                             f"and {max_fit_queue}")
+        self.fit_timeout = float(fit_timeout)
+        self._fit_queue: queue.Queue = queue.Queue(maxsize=int(max_fit_queue))
+        self._fits: OrderedDict[str, _FitJob] = OrderedDict()
+        self._fit_thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._uploads: OrderedDict[str, _Upload] = OrderedDict()
         self._store_cache: dict[Path, Any] = {}
@@ -271,6 +342,7 @@ class ViewerApp:
                   for s in self.stores]
         bar = colormap(np.linspace(0.0, 1.0, 11), "jet", vmin=0.0, vmax=1.0)
         return {"runs": runs, "stores": stores, "max_upload_bytes": self.max_upload_bytes,
+                "upload_suffixes": list(UPLOAD_SUFFIXES), "fit_timeout": self.fit_timeout,
                 "ready": self.ready, "loading": dict(self.loading),
                 "slider_range": SLIDER_RANGE, "colorbar": np.round(255 * bar).astype(int).tolist()}
 
@@ -295,24 +367,32 @@ class ViewerApp:
         return faces
 
     # -- faces -----------------------------------------------------------------------------------
-    def add_upload(self, run_id: Any, name: str, data: bytes) -> dict[str, Any]:
-        """Read an uploaded mesh file and keep its vertices under a new token.
+    def add_upload(self, run_id: Any, name: str, data: bytes, scan: bool = False) -> dict[str, Any]:
+        """Read an uploaded file: a face in the run's topology is kept under a new token; with
+        ``scan``, any other mesh or a point cloud is a raw scan, queued to be fitted (see the
+        module docstring).
 
         Args:
-            run_id: the run whose topology the face must have.
+            run_id: the run whose topology the face must have, or whose model a scan is fitted with.
             name: the file's name as the user gave it (only its suffix and last component are used).
             data: the file's bytes.
+            scan: the file may be a raw scan (the page's scan upload; ``/api/upload?...&scan=1``).
 
         Returns:
-            ``{"token", "name", "vertices"}``.
+            ``{"token", "name", "kind": "face", "vertices"}`` or ``{"token", "name", "kind": "scan",
+            "points", "fit": fit_status}``.
 
         Raises:
-            ValueError: over the size cap, a suffix other than .obj / .ply, a malformed file
-                (the reader's message, with the file's name), another topology (naming both
-                vertex counts).
+            ValueError: over the size cap, a suffix not in :data:`FACE_SUFFIXES` (with ``scan``:
+                :data:`UPLOAD_SUFFIXES`), a malformed file (the reader's message, with the file's
+                name), another topology without ``scan`` (naming both vertex counts), a scan the
+                run's model cannot be fitted to (no prior to sample, no template surface, implicit).
+            ViewerBusy: ``max_fit_queue`` scans are waiting already.
         """
-        from facefactor.apps.inputs import check_topology
+        from facefactor.apps.fit import as_scan, is_implicit
+        from facefactor.apps.inputs import check_topology, model_faces
         from facefactor.io import MeshFormatError, read_mesh
+        from facefactor.io.scan import Scan, read_scan
 
         run = self.run(run_id)
         shown = _display_name(name)
@@ -320,24 +400,186 @@ class ViewerApp:
             raise ValueError(f"{shown}: {len(data)} bytes, over the upload cap of {self.max_upload_bytes} "
                              "bytes (facefactor serve --max-upload-mb)")
         suffix = Path(shown).suffix.lower()
-        if suffix not in UPLOAD_SUFFIXES:
-            raise ValueError(f"{shown}: expected an .obj or .ply mesh file, got suffix {suffix or '(none)'!r}")
+        if scan and suffix not in UPLOAD_SUFFIXES:
+            raise ValueError(f"{shown}: expected a scan file, a mesh or a point cloud "
+                             f"({', '.join(UPLOAD_SUFFIXES)}), got suffix {suffix or '(none)'!r}")
+        if not scan and suffix not in FACE_SUFFIXES:
+            hint = "; upload a point cloud as a raw scan" if suffix in UPLOAD_SUFFIXES else ""
+            raise ValueError(f"{shown}: expected an .obj or .ply mesh file, got suffix {suffix or '(none)'!r}{hint}")
         with tempfile.TemporaryDirectory(prefix="facefactor-upload-") as tmp:
             path = Path(tmp) / f"upload{suffix}"
             path.write_bytes(data)
+            mesh = points = None
             try:
-                mesh = read_mesh(path, max_bytes=self.max_upload_bytes)
+                if suffix in FACE_SUFFIXES:
+                    try:
+                        mesh = read_mesh(path, max_bytes=self.max_upload_bytes)
+                    except MeshFormatError as err:
+                        if not (scan and suffix == ".ply" and "no faces" in err.reason):
+                            raise
+                if mesh is None:  # a point cloud, or a mesh in a format a face is never uploaded in
+                    points = read_scan(path)
             except MeshFormatError as err:
                 where = shown if err.line is None else f"{shown}:{err.line}"
                 raise ValueError(f"{where}: {err.reason}") from None
-        check_topology(run.model, mesh.n_vertices, mesh.faces, shown)
+        if mesh is not None:
+            try:
+                check_topology(run.model, mesh.n_vertices, mesh.faces, shown)
+            except ValueError as err:
+                if not scan:
+                    raise type(err)(f"{err}; or upload it as a raw scan to fit the model to it") from None
+                points = Scan(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
+            else:
+                token = secrets.token_hex(8)
+                self._keep(token, _Upload(shown, np.asarray(mesh.vertices, np.float64),
+                                          np.asarray(mesh.faces, np.int64)))
+                return {"token": token, "name": shown, "kind": "face", "vertices": int(mesh.n_vertices)}
+        elif points is not None and points.is_mesh:
+            try:  # a mesh in another format that is in the model's topology after all
+                check_topology(run.model, points.points.shape[0], points.faces, shown)
+            except ValueError:
+                pass
+            else:
+                token = secrets.token_hex(8)
+                self._keep(token, _Upload(shown, points.points, points.faces))
+                return {"token": token, "name": shown, "kind": "face", "vertices": int(points.points.shape[0])}
+        scan_obj = points
+        model = run.model
+        why = ("it is implicit (an SDF): fit it with facefactor fit" if is_implicit(model) else
+               "it cannot sample, so it has no prior to fit against" if not model.supports("sample") else
+               "it stores no template surface" if model_faces(model) is None else "")
+        if why:
+            raise ValueError(f"{shown}: a raw scan ({'a point cloud' if not scan_obj.is_mesh else 'a mesh of another topology'}"
+                             f", not the {model.num_vertices}-vertex topology of run {run.name}), and run "
+                             f"{run.name}'s model {model.name!r} cannot be fitted to it here: {why}")
+        try:
+            as_scan(scan_obj.points)  # enough points, all finite
+        except ValueError as err:
+            raise ValueError(f"{shown}: {err}") from None
         token = secrets.token_hex(8)
+        job = _FitJob(token, shown, run.id, scan_obj, time.monotonic())
+        try:
+            self._fit_queue.put_nowait(job)
+        except queue.Full:
+            raise ViewerBusy(f"{shown}: the viewer is fitting {self._fit_queue.qsize()} scans already; "
+                             "upload it again in a while") from None
         with self._lock:
-            self._uploads[token] = _Upload(shown, np.asarray(mesh.vertices, np.float64),
-                                           np.asarray(mesh.faces, np.int64))
+            self._fits[token] = job
+            while len(self._fits) > self.max_uploads:
+                old = next(iter(self._fits))
+                if self._fits[old].state in ("queued", "running"):
+                    break
+                self._fits.popitem(last=False)
+            if self._fit_thread is None:
+                self._fit_thread = threading.Thread(target=self._fit_loop, daemon=True, name="facefactor-viewer-fit")
+                self._fit_thread.start()
+        return {"token": token, "name": shown, "kind": "scan", "points": int(scan_obj.points.shape[0]),
+                "fit": job.status()}
+
+    def _keep(self, token: str, upload: _Upload) -> None:
+        with self._lock:
+            self._uploads[token] = upload
             while len(self._uploads) > self.max_uploads:
                 self._uploads.popitem(last=False)
-        return {"token": token, "name": shown, "vertices": int(mesh.n_vertices)}
+
+    def _fit_loop(self) -> None:
+        """The fitting thread: one scan at a time, in the order they came."""
+        while True:
+            job = self._fit_queue.get()
+            try:
+                self._fit_one(job)
+            except Exception as err:  # noqa: BLE001 - a thread: the page gets the reason
+                job.state, job.error = "failed", f"fitting {job.name} failed: {type(err).__name__}: {err}"
+            finally:
+                job.ended = time.monotonic()
+                job.scan = None  # the points are not needed any more
+                job.finished.set()
+
+    @torch.no_grad()
+    def _fit_one(self, job: _FitJob) -> None:
+        from facefactor.apps.fit import fit
+        from facefactor.apps.inputs import model_faces
+
+        run = self.runs[job.run_id]
+        job.state, job.started = "running", time.monotonic()
+        deadline = job.started + self.fit_timeout
+
+        def progress(done: int, total: int) -> None:
+            job.done, job.total = done, total
+            if time.monotonic() > deadline:
+                raise _FitTimeout
+
+        with torch.enable_grad():  # the Adam optimiser needs gradients; Gauss-Newton does not mind
+            try:
+                res = fit(run.model, job.scan, progress=progress)
+            except _FitTimeout:
+                job.state = "failed"
+                job.error = (f"fitting {job.name} took longer than {self.fit_timeout:g} s (stopped after "
+                             f"{job.done} of {job.total} iterations); facefactor fit has no such limit")
+                return
+            except ValueError as err:
+                job.state, job.error = "failed", f"{job.name}: cannot be fitted: {' '.join(str(err).split())}"
+                return
+        pts = job.scan.points
+        keep = np.arange(pts.shape[0])
+        if keep.size > MAX_SCAN_POINTS:
+            keep = np.sort(np.random.default_rng(0).choice(keep.size, MAX_SCAN_POINTS, replace=False))
+        # scan frame -> model frame: the inverse of x_scan = s R x + t
+        model_pts = ((pts[keep] - res.translation) @ res.rotation) / res.scale
+        summary = {k: v for k, v in res.summary().items() if k != "config"}
+        faces = model_faces(run.model)
+        self._keep(job.token, _Upload(job.name, np.asarray(res.model_vertices, np.float64), faces,
+                                      codes=res.codes, run_id=run.id, scan_points=model_pts,
+                                      residuals=np.asarray(res.residuals[keep], np.float64), fit_summary=summary))
+        job.state = "done"
+
+    def fit_status(self, token: Any) -> dict[str, Any]:
+        """How far the fit of an uploaded scan is: ``{"state": "queued" | "running" | "done" |
+        "failed", "iteration", "iterations", "waited_s", "elapsed_s", "error"?, "summary"?}``.
+
+        Raises:
+            ValueError: an unknown token.
+        """
+        with self._lock:
+            job = self._fits.get(str(token))
+            up = self._uploads.get(str(token))
+        if job is None:
+            raise ValueError("fit: unknown scan (scans are kept while the viewer runs, at most "
+                             f"{self.max_uploads}); upload it again")
+        out = job.status()
+        if job.state == "done" and up is not None:
+            out["summary"] = up.fit_summary
+        return out
+
+    def wait_fit(self, token: Any, timeout: float | None = None) -> dict[str, Any]:
+        """Wait until the fit of an uploaded scan ends (or ``timeout`` seconds); its status."""
+        with self._lock:
+            job = self._fits.get(str(token))
+        if job is not None:
+            job.finished.wait(timeout)
+        return self.fit_status(token)
+
+    def _upload(self, run: ViewerRun, ref: dict[str, Any], what: str) -> _Upload:
+        """The upload of ``{"upload": token}``: a face in the run's topology, or a scan fitted with this run."""
+        from facefactor.apps.inputs import check_topology
+
+        token = str(ref["upload"])
+        with self._lock:
+            up = self._uploads.get(token)
+            job = self._fits.get(token)
+        if up is None and job is not None and job.state in ("queued", "running"):
+            raise ValueError(f"{what}: {job.name} is still being fitted ({job.state}, iteration "
+                             f"{job.done} of {job.total or '?'}); wait for its fit")
+        if up is None and job is not None and job.error:
+            raise ValueError(f"{what}: {job.error}")
+        if up is None:
+            raise ValueError(f"{what}: unknown upload (uploads are kept while the viewer runs, at most "
+                             f"{self.max_uploads}); upload the file again")
+        if up.codes is not None and up.run_id != run.id:
+            raise ValueError(f"{what}: the scan {up.name} was fitted with run {self.runs[up.run_id].name}; "
+                             f"upload it again to fit it with run {run.name}")
+        check_topology(run.model, len(up.vertices), up.faces, up.name)
+        return up
 
     def face(self, run: ViewerRun, ref: Any, what: str = "face") -> tuple[np.ndarray, str]:
         """The vertices (V, 3) float64 and a name of a face reference.
@@ -358,12 +600,7 @@ class ViewerApp:
         if not isinstance(ref, dict):
             raise ValueError(f"{what}: expected {{'store': id, 'index': i}} or {{'upload': token}}, got {ref!r}")
         if "upload" in ref:
-            with self._lock:
-                up = self._uploads.get(str(ref["upload"]))
-            if up is None:
-                raise ValueError(f"{what}: unknown upload (uploads are kept while the viewer runs, at most "
-                                 f"{self.max_uploads}); upload the file again")
-            check_topology(run.model, len(up.vertices), up.faces, up.name)
+            up = self._upload(run, ref, what)
             return up.vertices, up.name
         sid = _int(ref.get("store"), f"{what}: store")
         if not 0 <= sid < len(self.stores):
@@ -394,7 +631,10 @@ class ViewerApp:
 
         Returns:
             ``{"meshes": {name: (V, 3) float64}, "colors": {"reconstruction", "edited": (V, 3)
-            uint8}, "error": (V,), "change": (V,), "vmax", "face", "expression", "summary"}``.
+            uint8}, "error": (V,), "change": (V,), "vmax", "face", "expression", "summary"}``;
+            for a fitted scan the meshes are ``fitted, edited[, identity, expression]``, ``"scan"``
+            holds its points (P, 3) in the model's frame, ``colors["scan"]`` and ``"error"`` (P,)
+            their distances to the fitted surface, and ``summary["fit"]`` the fit's summary.
 
         Raises:
             ValueError / CapabilityError: a bad request, or one the model cannot do (transfer or
@@ -410,17 +650,25 @@ class ViewerApp:
             raise ValueError(f"compute: expected a JSON object, got {type(request).__name__}")
         run = self.run(request.get("run"))
         model = run.model
-        x, face_name = self.face(run, request.get("face"), "face")
+        ref = request.get("face")
+        scan = self._upload(run, ref, "face") if isinstance(ref, dict) and "upload" in ref else None
+        scan = scan if scan is not None and scan.codes is not None else None
+        x, face_name = self.face(run, ref, "face")
+        expr_ref, expr_name, y, y_codes = request.get("expression"), None, None, None
+        if expr_ref is not None:
+            if not model.supports("disentangle"):
+                raise CapabilityError(f"model {model.name!r} does not disentangle identity from expression, "
+                                      "so it cannot take the expression of another face")
+            y, expr_name = self.face(run, expr_ref, "expression face")
+            if isinstance(expr_ref, dict) and "upload" in expr_ref:
+                y_codes = self._upload(run, expr_ref, "expression face").codes
         with self._lock:
-            codes = model.encode(to_model(model, x[None]))
+            # a fitted scan starts from its fitted codes; any other face from its encoding
+            codes = scan.codes if scan is not None else model.encode(to_model(model, x[None]))
             recon = decode_numpy(model.decode(codes))[0]
-            expr_name = None
-            if request.get("expression") is not None:
-                if not model.supports("disentangle"):
-                    raise CapabilityError(f"model {model.name!r} does not disentangle identity from expression, "
-                                          "so it cannot take the expression of another face")
-                y, expr_name = self.face(run, request["expression"], "expression face")
-                codes = transfer_codes(model, codes, model.encode(to_model(model, y[None])))
+            if y is not None:
+                codes = transfer_codes(model, codes, y_codes if y_codes is not None
+                                       else model.encode(to_model(model, y[None])))
             intensity = _number(request.get("intensity", 1.0), "intensity")
             if intensity != 1.0:
                 codes = scale_expression(model, codes, intensity)
@@ -462,12 +710,24 @@ class ViewerApp:
         def rgb(v: np.ndarray, top: float) -> np.ndarray:
             return np.round(255 * colormap(v, "jet", vmin=0.0, vmax=top)).astype(np.uint8)
 
+        if scan is not None:
+            # the scan's points and their distances to the fitted surface in place of the input and
+            # its reconstruction (the fitted face is the input to every edit)
+            meshes = {"fitted": meshes.pop("input"), **{k: v for k, v in meshes.items() if k != "reconstruction"}}
+            error = scan.residuals
+            vmax_rec = _nice_max(float(error.max(initial=0.0)))
+            vmax = max(vmax_rec, vmax_edit)
         summary = {"e_avd": float(error.mean()), "e_max": float(error.max(initial=0.0)),
                    "change_mean": float(change.mean()), "change_max": float(change.max(initial=0.0)),
                    "vmax_reconstruction": vmax_rec, "vmax_edited": vmax_edit}
-        return {"meshes": meshes, "colors": {"reconstruction": rgb(error, vmax_rec), "edited": rgb(change, vmax_edit)},
-                "error": error, "change": change, "vmax": vmax, "face": face_name, "expression": expr_name,
-                "summary": summary}
+        colors = {"reconstruction": rgb(error, vmax_rec), "edited": rgb(change, vmax_edit)}
+        out = {"meshes": meshes, "colors": colors, "error": error, "change": change, "vmax": vmax,
+               "face": face_name, "expression": expr_name, "summary": summary}
+        if scan is not None:
+            colors["scan"] = colors.pop("reconstruction")
+            summary["fit"] = dict(scan.fit_summary or {})
+            out["scan"] = scan.scan_points
+        return out
 
     def download(self, request: dict[str, Any]) -> tuple[str, bytes]:
         """``(file name, OBJ bytes)`` of the edited mesh of a view (written by :func:`facefactor.io.write_mesh`)."""
