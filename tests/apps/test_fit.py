@@ -200,3 +200,45 @@ def test_register_scan_with_and_without_model(model: LinearModel) -> None:
         assert (~res.matched[hole]).mean() >= 0.6
         assert res.matched.mean() > 0.5
     assert init.fit is not None and plain.fit is None
+
+
+def test_apps_take_a_raw_scan_with_fit(model: LinearModel, tmp_path, capsys) -> None:
+    """``--fit``: an application command fits the model to a raw scan (a point cloud in its own
+    pose) and works on the fitted face, in the model's frame; without it the scan is refused with
+    the way to fit it; a face file in the model's topology is taken as it is."""
+    from facefactor.cli.main import main
+    from facefactor.io import read_mesh, write_mesh
+
+    run = tmp_path / "run"
+    model.save(run)
+    codes = model.sample(2, generator=torch.Generator().manual_seed(11))
+    with torch.no_grad():
+        truth = model.decode(codes).numpy()
+        neutral = model.identity_mesh(codes).numpy()
+    scan = make_raw_scan(truth[0], surface_faces(), n_points=2000, max_rotation=20, max_translation=30,
+                         scale_range=(0.9, 1.1), seed=5)
+    xyz = tmp_path / "scan.xyz"
+    np.savetxt(xyz, scan.points, fmt="%.5f")
+    code = main(["neutralize", str(run), str(xyz), "--fit", "--out", str(tmp_path / "n.obj")])
+    out = capsys.readouterr().out
+    assert code == 0 and out.startswith(f"fitted {xyz}: mean residual ") and f"over {len(scan.points)} points" in out
+    got = read_mesh(tmp_path / "n.obj")
+    assert np.array_equal(got.faces, surface_faces())
+    assert np.linalg.norm(got.vertices - neutral[0], axis=1).mean() < 0.2  # the scan's neutral, model frame
+    # transfer: the identity of the scan, the expression of a face file in the topology (not fitted)
+    face_b = write_mesh(tmp_path / "b.obj", truth[1], surface_faces())
+    code = main(["transfer", str(run), "--identity", str(xyz), "--expression", str(face_b), "--fit",
+                 "--out", str(tmp_path / "t.obj")])
+    out = capsys.readouterr().out
+    assert code == 0 and out.count("fitted ") == 1 and "b.obj" not in out.splitlines()[0]
+    want = model.decode(codes.with_(expression=codes.expression[1:])[:1]).detach().numpy()[0]
+    assert np.linalg.norm(read_mesh(tmp_path / "t.obj").vertices - want, axis=1).mean() < 0.2
+    # without --fit: one line naming the file and how to fit it, nothing written
+    code = main(["neutralize", str(run), str(xyz), "--out", str(tmp_path / "n2.obj")])
+    err = capsys.readouterr().err
+    assert code == 1 and err.count("\n") == 1 and "a point cloud (.xyz)" in err and "--fit" in err
+    assert not (tmp_path / "n2.obj").exists()
+    other = write_mesh(tmp_path / "other.obj", scan.points[:100], np.array([[0, 1, 2]]))
+    code = main(["neutralize", str(run), str(other), "--out", str(tmp_path / "n3.obj")])
+    err = capsys.readouterr().err
+    assert code == 1 and "100 vertices, but model" in err and "--fit" in err

@@ -697,3 +697,179 @@ def test_faces_by_name_and_separate_heatmap_scales(app, runs):
     assert s["vmax_reconstruction"] >= s["e_max"] and s["vmax_edited"] >= s["change_max"]
     assert s["vmax_edited"] > s["vmax_reconstruction"]
     assert edited["vmax"] == max(s["vmax_reconstruction"], s["vmax_edited"])
+
+
+# -- raw scans: uploaded, fitted, then edited from the fitted codes ---------------------------------
+
+
+def _npy_bytes(points: np.ndarray) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(points, np.float64))
+    return buf.getvalue()
+
+
+@pytest.fixture(scope="module")
+def held_out_scan(runs):
+    """A held-out face of the store (default split's test part) as a raw scan: 4000 uniform surface
+    points, 0.2 mm noise, moved by a random similarity; and the surface distance of the same points
+    to the model's own encoding of the true registered face (the floor a fit should reach)."""
+    from facefactor.data import Store
+    from facefactor.data.scans import make_raw_scan
+    from facefactor.geometry import MeshProjector
+    from facefactor.models import load_model
+
+    st = Store.open(runs["store"])
+    i = int(st.split("default").test[0])
+    truth = np.asarray(st.vertices[i], np.float64)
+    scan = make_raw_scan(truth, st.faces, n_points=4000, noise=0.2, max_rotation=15, max_translation=20, seed=2)
+    model = load_model(runs["linear"])
+    with torch.no_grad():
+        enc = model.decode(model.encode(torch.as_tensor(truth[None], dtype=torch.float32)))[0].double().numpy()
+    floor = MeshProjector(enc, st.faces).project(scan.from_scan(scan.points), k=4, exact=False).distance.mean()
+    return {"scan": scan, "truth": truth, "floor": float(floor), "faces": st.faces}
+
+
+def test_scan_upload_is_fitted_then_edited_and_transferred_from_its_codes(app, runs, held_out_scan):
+    from facefactor.apps.edit import edit_codes
+    from facefactor.apps.transfer import transfer_codes
+    from facefactor.apps.inputs import to_model
+    from facefactor.geometry import MeshProjector
+
+    sc = held_out_scan["scan"]
+    up = app.add_upload(0, "scan.npy", _npy_bytes(sc.points), scan=True)
+    assert up["kind"] == "scan" and up["points"] == 4000 and up["fit"]["state"] in ("queued", "running", "done")
+    status = app.wait_fit(up["token"], timeout=120)
+    assert status["state"] == "done", status
+    assert status["iteration"] == status["iterations"] == 15
+    fit = status["summary"]
+    # as close to the scan as the model's own encoding of the true registered face, or closer
+    assert fit["points"] == 4000 and fit["mean_residual_mm"] <= held_out_scan["floor"], (fit, held_out_scan["floor"])
+    view = app.compute({"run": 0, "face": {"upload": up["token"]}})
+    assert list(view["meshes"]) == ["fitted", "edited", "identity", "expression"]
+    assert view["face"] == "scan.npy" and view["summary"]["fit"]["mean_residual_mm"] == fit["mean_residual_mm"]
+    # the scan's points come in the model's frame: their distances to the fitted face are the residuals
+    pts = view["scan"]
+    assert pts.shape == (4000, 3) and view["colors"]["scan"].shape == (4000, 3)
+    dist = MeshProjector(view["meshes"]["fitted"], held_out_scan["faces"]).project(pts, k=4, exact=False).distance
+    np.testing.assert_allclose(dist, view["error"], atol=1e-4)  # float32 decoding
+    assert view["error"].mean() == pytest.approx(fit["mean_residual_mm"])
+    # no edit: the edited face is the fitted one (the view starts from the fitted codes, not encode)
+    np.testing.assert_allclose(view["meshes"]["edited"], view["meshes"]["fitted"], atol=1e-5)
+    model, codes = app.runs[0].model, app._uploads[up["token"]].codes
+    with torch.no_grad():
+        want = model.decode(edit_codes(codes, "identity", app.runs[0].stats["identity"], 1, 2.0))[0].double().numpy()
+        edited = app.compute({"run": 0, "face": {"upload": up["token"]}, "edits": {"identity": [2.0]}})
+        np.testing.assert_allclose(edited["meshes"]["edited"], want, atol=1e-5)
+        assert edited["summary"]["change_mean"] > 0.1
+        y = _store_face(runs["store"], 7)
+        want = model.decode(transfer_codes(model, codes, model.encode(to_model(model, y[None]))))[0].double().numpy()
+        moved = app.compute({"run": 0, "face": {"upload": up["token"]}, "expression": {"store": 0, "index": 7}})
+        np.testing.assert_allclose(moved["meshes"]["edited"], want, atol=1e-5)
+        # a fitted scan lends its expression too
+        lent = app.compute({"run": 0, "face": {"store": 0, "index": 7}, "expression": {"upload": up["token"]}})
+        want = model.decode(transfer_codes(model, model.encode(to_model(model, y[None])), codes))[0].double().numpy()
+        np.testing.assert_allclose(lent["meshes"]["edited"], want, atol=1e-5)
+    # the download is the edited fitted face in the model's topology
+    from facefactor.io import read_mesh
+    import tempfile
+
+    name, data = app.download({"run": 0, "face": {"upload": up["token"]}, "edits": {"identity": [2.0]}})
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / name).write_bytes(data)
+        np.testing.assert_allclose(read_mesh(Path(tmp) / name).vertices, edited["meshes"]["edited"], atol=1e-5)
+    with pytest.raises(ValueError, match="was fitted with run run-linear; upload it again to fit it with run run-pca"):
+        app.compute({"run": 1, "face": {"upload": up["token"]}})
+
+
+def test_scan_upload_errors_are_one_clear_message(app, runs, tmp_path, monkeypatch):
+    from facefactor.data import Store
+
+    with pytest.raises(ValueError, match=r"^bad\.xyz:2: expected numbers x y z, got '1 oops 3'"):
+        app.add_upload(0, "bad.xyz", b"0 0 0\n1 oops 3\n", scan=True)
+    with pytest.raises(ValueError, match=r"^bad\.npy: not a numeric \.npy array"):
+        app.add_upload(0, "bad.npy", b"\x93NUMPY garbage", scan=True)
+    with pytest.raises(ValueError, match=r"^few\.xyz: scan: expected points of shape \(P, 3\) with P >= 4, got \(3, 3\)"):
+        app.add_upload(0, "few.xyz", b"0 0 0\n1 0 0\n0 1 0\n", scan=True)
+    with pytest.raises(ValueError, match=r"expected a scan file, a mesh or a point cloud .*got suffix '\.stl'"):
+        app.add_upload(0, "x.stl", b"solid x\n", scan=True)
+    with pytest.raises(ValueError, match="over the upload cap of 200000 bytes"):
+        app.add_upload(0, "big.xyz", b"#" * 200_001, scan=True)
+    # without the scan flag a point cloud or another topology is refused, saying how to fit it
+    with pytest.raises(ValueError, match=r"expected an \.obj or \.ply mesh file, got suffix '\.xyz'; upload a point "
+                                         "cloud as a raw scan"):
+        app.add_upload(0, "p.xyz", b"0 0 0\n1 0 0\n0 1 0\n1 1 1\n")
+    other = Store.open(runs["other"])
+    wrong = _obj_bytes(tmp_path, np.asarray(other.vertices[0], np.float64), other.faces)
+    with pytest.raises(ValueError, match="a different topology.*; or upload it as a raw scan to fit the model to it"):
+        app.add_upload(0, "other.obj", wrong)
+    # a fit past its deadline ends with the reason, which the view then names
+    monkeypatch.setattr(app, "fit_timeout", 1e-9)
+    up = app.add_upload(0, "other.obj", wrong, scan=True)
+    status = app.wait_fit(up["token"], timeout=60)
+    assert status["state"] == "failed" and "took longer than 1e-09 s" in status["error"]
+    with pytest.raises(ValueError, match="took longer than"):
+        app.compute({"run": 0, "face": {"upload": up["token"]}})
+    with pytest.raises(ValueError, match="unknown scan"):
+        app.fit_status("nope")
+    # a full fitting queue is ViewerBusy (the server's 503)
+    from facefactor.viz.viewer import ViewerBusy
+
+    def full(item):
+        raise __import__("queue").Full
+
+    monkeypatch.setattr(app._fit_queue, "put_nowait", full)
+    with pytest.raises(ViewerBusy, match="fitting 0 scans already"):
+        app.add_upload(0, "other.obj", wrong, scan=True)
+    assert not list(tmp_path.glob("facefactor-upload-*"))
+
+
+def test_server_scan_upload_fit_and_errors(server, held_out_scan, monkeypatch):
+    sc = held_out_scan["scan"]
+    text = "\n".join(" ".join(f"{v:.4f}" for v in p) for p in sc.points[:3000]).encode()
+    status, _, body = _post(server, "/api/upload?run=0&name=scan.xyz&scan=1", text, "application/octet-stream")
+    up = json.loads(body)
+    assert status == 200 and up["kind"] == "scan" and up["points"] == 3000
+    for _ in range(600):
+        status, _, body = _get(server, f"/api/fit?token={up['token']}")
+        doc = json.loads(body)
+        assert status == 200 and doc["state"] in ("queued", "running", "done"), doc
+        if doc["state"] == "done":
+            break
+        __import__("time").sleep(0.1)
+    assert doc["state"] == "done" and doc["summary"]["mean_residual_mm"] <= held_out_scan["floor"]
+    status, _, body = _post(server, "/api/compute", json.dumps({"run": 0, "face": {"upload": up["token"]}}).encode())
+    view = json.loads(body)
+    assert status == 200 and list(view["meshes"]) == ["fitted", "edited", "identity", "expression"]
+    assert view["scan"]["dtype"] == "f4" and view["scan"]["shape"] == [3000, 3]
+    assert view["summary"]["fit"]["points"] == 3000 and set(view["colors"]) == {"scan", "edited"}
+    # a malformed scan: one clear message, 400
+    status, _, body = _post(server, "/api/upload?run=0&name=bad.xyz&scan=1", b"1 2 3\n4 5\n",
+                            "application/octet-stream")
+    assert status == 400 and json.loads(body) == {"error": "bad.xyz:2: expected at least 3 numbers (x y z) per "
+                                                           "point, got 2: '4 5'"}
+    status, _, body = _post(server, "/api/upload?run=0&name=s.xyz&scan=yes", b"1 2 3\n", "application/octet-stream")
+    assert status == 400 and "scan: expected 0 or 1" in json.loads(body)["error"]
+    # an oversized scan: 413, sent whole or refused from its Content-Length before it is sent
+    status, _, body = _post(server, "/api/upload?run=0&name=big.npy&scan=1", b"\0" * 200_001,
+                            "application/octet-stream")
+    assert status == 413 and "over the cap of 200000 bytes" in json.loads(body)["error"]
+    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=20)
+    conn.putrequest("POST", "/api/upload?run=0&name=big.npy&scan=1")
+    conn.putheader("X-Facefactor-Token", server.token)
+    conn.putheader("Content-Length", str(10**9))
+    conn.endheaders()
+    r = conn.getresponse()
+    assert r.status == 413 and "over the cap of 200000 bytes" in json.loads(r.read())["error"]
+    conn.close()
+    status, _, body = _get(server, "/api/fit?token=nope")
+    assert status == 400 and "unknown scan" in json.loads(body)["error"]
+
+    def full(item):
+        raise __import__("queue").Full
+
+    monkeypatch.setattr(server.app._fit_queue, "put_nowait", full)
+    status, headers, body = _post(server, "/api/upload?run=0&name=scan.xyz&scan=1", text, "application/octet-stream")
+    assert status == 503 and "fitting 0 scans already" in json.loads(body)["error"]
+    assert _get(server, "/api/info")[0] == 200  # still serving

@@ -2,7 +2,8 @@
 
 Skips when chromium, Playwright or three.js are missing, unless ``FACEFACTOR_REQUIRE_BROWSER=1``
 (set by .ci/run), where their absence fails. ``FACEFACTOR_VIEWER_SCREENSHOT=PATH`` also saves the
-screenshot of the edited view there (docs/figures/viewer.png is made so).
+screenshot of the edited view there (docs/figures/viewer.png is made so), and
+``FACEFACTOR_VIEWER_SCAN_SCREENSHOT=PATH`` that of a fitted scan (docs/figures/viewer_scan.png).
 """
 
 from __future__ import annotations
@@ -326,3 +327,51 @@ def test_lazy_viewer_opens_at_once_and_shows_progress_while_the_directions_compu
         gate.release(10)
         srv.shutdown()
         srv.server_close()
+
+
+def test_viewer_fits_an_uploaded_scan_and_edits_it(served, tmp_path):
+    """A raw scan through the page: fitted with its progress shown, drawn as points beside the
+    fitted face with the mean residual, then edited from the fitted codes; a malformed scan is
+    one message in the page."""
+    from facefactor.data import Store
+    from facefactor.data.scans import make_raw_scan
+
+    srv, app = served["server"], served["app"]
+    st = Store.open(served["store"])
+    truth = np.asarray(st.vertices[int(st.split("default").test[0])], np.float64)
+    sc = make_raw_scan(truth, st.faces, n_points=3000, noise=0.2, max_rotation=10, max_translation=10, seed=3)
+    path = tmp_path / "scan.xyz"
+    np.savetxt(path, sc.points, fmt="%.4f")
+    with _viewer_page(srv.url, viewport={"width": 1280, "height": 640}, accept_downloads=True) as (page, errors):
+        page.wait_for_function("window.facefactorViewer && window.facefactorViewer.ready", timeout=30_000)
+        _wait_computed(page, 1)
+        page.set_input_files("#upload-scan", files=[{"name": "bad.xyz", "mimeType": "text/plain",
+                                                     "buffer": b"1 2 3\n4 5\n"}])
+        page.wait_for_function("document.getElementById('message').textContent.length > 0", timeout=30_000)
+        assert page.get_attribute("#message", "class") == "error"
+        assert page.inner_text("#message") == "bad.xyz:2: expected at least 3 numbers (x y z) per point, got 2: '4 5'"
+        n = page.evaluate("window.facefactorViewer.computed")
+        page.set_input_files("#upload-scan", files=[str(path)])
+        page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
+                               timeout=120_000)
+        assert "scan.xyz: 3000 points, fitted: mean residual" in page.inner_text("#message")
+        labels = page.locator("#labels div").all_inner_texts()
+        assert [t.split("\n")[0] for t in labels] == ["scan", "fitted", "edited", "identity", "expression"]
+        fit = page.evaluate("window.facefactorViewer.result.summary.fit")
+        assert f"mean residual {fit['mean_residual_mm']:.3f} mm" in page.inner_text("#label-fitted")
+        assert page.evaluate(_DRAWN_SHARE) > 0.05
+        token = page.evaluate("window.facefactorViewer.face.upload")
+        n = page.evaluate("window.facefactorViewer.computed")
+        page.focus("#slider-identity-1")
+        page.keyboard.press("End")
+        page.wait_for_function(f"window.facefactorViewer.computed > {n} && !window.facefactorViewer.busy",
+                               timeout=30_000)
+        want = app.compute({"run": 0, "face": {"upload": token}, "edits": {"identity": [3.0, 0.0, 0.0]}})
+        _same_mesh(_download(page, tmp_path, "scan_edited.obj"), want["meshes"]["edited"])
+        page.check("#heatmap")  # the scan's points coloured by their residuals
+        assert "residual colours 0-" in page.inner_text("#label-scan")
+        extra = os.environ.get("FACEFACTOR_VIEWER_SCAN_SCREENSHOT")
+        if extra:
+            page.wait_for_timeout(200)
+            page.screenshot(path=extra)
+        assert errors == []

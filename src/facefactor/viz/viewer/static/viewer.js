@@ -8,13 +8,14 @@ import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 const $ = (id) => document.getElementById(id);
 const SKIN = [0.80, 0.74, 0.68];
 const TITLES = { input: "input", reconstruction: "reconstruction", edited: "edited",
-                 identity: "identity", expression: "expression" };
+                 identity: "identity", expression: "expression", scan: "scan", fitted: "fitted" };
+const SCAN_GREY = [0.45, 0.47, 0.52];
 
 // The page's state; `window.facefactorViewer` lets a test see what was drawn.
 const state = {
   info: null, run: null, face: null, faceName: "", expr: null, exprName: "",
   intensity: 1, edits: {}, heatmap: false, result: null, computed: 0, busy: false, pending: false,
-  ready: false, topology: {},
+  ready: false, topology: {}, fitting: null,
 };
 window.facefactorViewer = state;
 
@@ -81,9 +82,15 @@ function setPanels(names, faces) {
   panels = names.map((name) => {
     const scene = makeScene();
     const geometry = new THREE.BufferGeometry();
+    let mesh;
+    if (name === "scan") {  // a raw scan's points (in the model's frame), coloured by their residual
+      mesh = new THREE.Points(geometry, new THREE.PointsMaterial({ vertexColors: true, size: 1.2 }));
+      scene.add(mesh);
+      return { name, scene, mesh };
+    }
     geometry.setIndex(new THREE.BufferAttribute(faces, 1));
     const material = new THREE.MeshPhongMaterial({ vertexColors: true, side: THREE.DoubleSide, shininess: 18 });
-    const mesh = new THREE.Mesh(geometry, material);
+    mesh = new THREE.Mesh(geometry, material);
     scene.add(mesh);
     return { name, scene, mesh };
   });
@@ -150,33 +157,40 @@ function skinColors(nv) {
 }
 
 function showResult(result, refit) {
-  const names = Object.keys(result.meshes);
+  const names = (result.scan ? ["scan"] : []).concat(Object.keys(result.meshes));
   const run = state.info.runs[state.run];
   const faces = state.topology[state.run];
   if (panels.length !== names.length || panels.some((p, i) => p.name !== names[i]) || refit) {
     setPanels(names, faces);
   }
   for (const p of panels) {
-    const verts = decode(result.meshes[p.name]);
+    const verts = decode(p.name === "scan" ? result.scan : result.meshes[p.name]);
     const g = p.mesh.geometry;
     g.setAttribute("position", new THREE.BufferAttribute(verts, 3));
-    let colors = skinColors(verts.length / 3);
+    let colors = p.name === "scan" ? skinColors(verts.length / 3).map((v, i) => SCAN_GREY[i % 3])
+                                   : skinColors(verts.length / 3);
     if (state.heatmap && result.colors[p.name]) {
       const c = decode(result.colors[p.name]);
       colors = Float32Array.from(c, (v) => v / 255);
     }
     g.setAttribute("color", new THREE.BufferAttribute(colors, 3));
-    g.computeVertexNormals();
+    if (p.name !== "scan") g.computeVertexNormals();
     g.computeBoundingSphere();
   }
-  if (refit) fitCamera(decode(result.meshes.input));
+  if (refit) fitCamera(decode(result.meshes.input || result.meshes.fitted));
   const s = result.summary;
   const small = (n, text) => { const el = $(`label-${n}`); if (el) el.querySelector("small").textContent = text; };
   small("input", result.face);
+  if (result.scan) {
+    const f = s.fit;
+    small("scan", `${result.face}: ${f.points} points` + (state.heatmap ? `; residual colours 0-${+Number(s.vmax_reconstruction).toPrecision(3)} mm` : ""));
+    small("fitted", `mean residual ${f.mean_residual_mm.toFixed(3)} mm (median ${f.median_residual_mm.toFixed(3)}), ` +
+                    `${f.iterations} iterations, ${f.seconds.toFixed(1)} s`);
+  }
   const mm = (v) => `${+Number(v).toPrecision(3)}`;
   const scale = (top) => (state.heatmap ? `; colours 0-${mm(top)} mm` : "");
   small("reconstruction", `E_avd ${s.e_avd.toFixed(3)} mm, max ${s.e_max.toFixed(3)}${scale(s.vmax_reconstruction)}`);
-  small("edited", `from input: mean ${s.change_mean.toFixed(3)} mm, max ${s.change_max.toFixed(3)}${scale(s.vmax_edited)}`);
+  small("edited", `from ${result.scan ? "fitted" : "input"}: mean ${s.change_mean.toFixed(3)} mm, max ${s.change_max.toFixed(3)}${scale(s.vmax_edited)}`);
   if (result.expression) small("expression", `of ${result.expression}`);
   $("colorbar").hidden = !state.heatmap;
   $("cb-max").textContent = `top: reconstruction ${mm(s.vmax_reconstruction)} mm, edited ${mm(s.vmax_edited)} mm`;
@@ -218,18 +232,45 @@ async function compute(refit = false) {
   return ok;
 }
 
-async function upload(file, onto) {
+const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+
+// Wait for the server's fit of an uploaded scan, showing its progress; the final status.
+async function waitForFit(r) {
+  state.fitting = r.token;
+  try {
+    for (;;) {
+      const f = await api(`/api/fit?token=${encodeURIComponent(r.token)}`);
+      if (f.state === "done" || f.state === "failed") return f;
+      showMessage(`${r.name}: ${r.points} points; fitting the model (${f.state}` +
+                  (f.iterations ? `, iteration ${f.iteration} of ${f.iterations}` : "") +
+                  `, ${(f.waited_s + f.elapsed_s).toFixed(1)} s)`, "info");
+      await sleep(300);
+    }
+  } finally {
+    state.fitting = null;
+  }
+}
+
+async function upload(file, onto, scan = false) {
   if (!file) return;
   if (file.size > state.info.max_upload_bytes) {
     showMessage(`${file.name}: ${file.size} bytes, over the upload cap of ${state.info.max_upload_bytes} bytes`);
     return;
   }
   try {
-    const r = await api(`/api/upload?run=${state.run}&name=${encodeURIComponent(file.name)}`,
+    const r = await api(`/api/upload?run=${state.run}&name=${encodeURIComponent(file.name)}&scan=${scan ? 1 : 0}`,
                         { method: "POST", body: file, headers: { "Content-Type": "application/octet-stream" } });
+    let note = `${r.name}: ${r.vertices} vertices, read`;
+    if (r.kind === "scan") {
+      const f = await waitForFit(r);
+      if (f.state === "failed") { showMessage(f.error); return; }
+      const s = f.summary;
+      note = `${r.name}: ${r.points} points, fitted: mean residual ${s.mean_residual_mm.toFixed(3)} mm ` +
+             `(${s.iterations} iterations, ${s.seconds.toFixed(1)} s)`;
+    }
     if (onto === "face") { state.face = { upload: r.token }; state.faceName = r.name; }
     else { state.expr = { upload: r.token }; state.exprName = r.name; }
-    showMessage(`${r.name}: ${r.vertices} vertices, read`, "info");
+    showMessage(note, "info");
     updateFaceNames();
     await compute(onto === "face");
   } catch (err) {
@@ -347,6 +388,8 @@ function wire() {
     updateFaceNames();
   });
   $("upload").addEventListener("change", async (ev) => { await upload(ev.target.files[0], "face"); ev.target.value = ""; });
+  $("upload-scan").addEventListener("change", async (ev) => { await upload(ev.target.files[0], "face", true); ev.target.value = ""; });
+  $("upload-expr-scan").addEventListener("change", async (ev) => { await upload(ev.target.files[0], "expr", true); ev.target.value = ""; });
   $("load-expr").addEventListener("click", () => {
     const text = $("expr-index").value.trim();
     state.expr = { store: Number($("expr-store").value), index: text.includes("/") ? text : Math.trunc(Number(text)) };
