@@ -13,7 +13,7 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "python.md"
 
 def test_python_tour_runs(tmp_path, monkeypatch, capsys) -> None:
     blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(encoding="utf-8"), flags=re.S)
-    assert len(blocks) == 3
+    assert len(blocks) == 4
     monkeypatch.chdir(tmp_path)
     namespace: dict = {}
     with warnings.catch_warnings():
@@ -28,6 +28,12 @@ def test_python_tour_runs(tmp_path, monkeypatch, capsys) -> None:
     assert a.vertices.shape == b.vertices.shape and np.array_equal(a.faces, b.faces)
     assert np.abs(a.vertices - b.vertices).max() > 0.01  # the edit moved the face
     assert ff.read_mesh("id0001_anger.obj").n_vertices == a.n_vertices
+    # the raw scan: fitted close to its points, then given another face's expression
+    fitted, face = namespace["fitted"], namespace["face"]
+    assert "mean residual" in out and fitted.residuals.mean() < 1.0
+    smiling = ff.read_mesh("scan_smiling.obj")
+    assert np.array_equal(smiling.faces, a.faces)
+    assert np.linalg.norm(smiling.vertices - fitted.model_vertices, axis=1).mean() > 0.1  # the expression moved it
 
 
 def test_top_level_names_resolve() -> None:
