@@ -653,7 +653,8 @@ def fit(model: FaceModel, scan: Any, *, landmarks: Any = None, landmark_indices:
         ``jacobian_step`` (whitened units) in one batched decode, exact for linear decoders (for a
         model with ``affine_decode`` it is computed at the first step only), or from the model's
         own ``decode_jacobian`` where it has one (bilinear: two contractions of its core); the
-        pose enters as an increment ``q' = e^ds exp([dw]x) (q - c - t) + c + t + dt`` with analytic derivatives, composed into the pose after the solve. The
+        pose enters as an increment ``q' = e^ds exp([dw]x) (q - c - t) + c + t + dt`` with
+        analytic derivatives, composed into the pose after the solve. The
         normal equations (with the prior and a tiny Levenberg damping) are solved in float64.
         Returns the new parameters and the energy before the step.
         """

@@ -585,7 +585,7 @@ class _Handler(BaseHTTPRequestHandler):
         routes: dict[str, Any] = {url: (lambda u=url: self._static(u)) for url in self.server.files}
         routes["/api/info"] = lambda: self._json(HTTPStatus.OK, self.server.app.info())
         routes["/api/topology"] = self._topology
-        routes["/api/fit"] = lambda: self._json(HTTPStatus.OK, self.server.app.fit_status(self._query().get("token", "")))
+        routes["/api/fit"] = self._fit_status
         self._handle(routes)
 
     do_HEAD = do_GET
@@ -601,6 +601,9 @@ class _Handler(BaseHTTPRequestHandler):
         faces = self.server.app.topology(self._run_id())
         self._json(HTTPStatus.OK, {"faces": encode_array(faces, "u4"),
                                    "num_vertices": self.server.app.run(self._run_id()).model.num_vertices})
+
+    def _fit_status(self) -> None:
+        self._json(HTTPStatus.OK, self.server.app.fit_status(self._query().get("token", "")))
 
     def _upload(self) -> None:
         run_id = self._run_id()

@@ -18,8 +18,9 @@ the runs and stores given at start can be reached.
 
 Raw scans. A file uploaded as a scan (the page's own file input; ``scan=True``) that is not a face
 in the run's topology (a mesh of another topology, or a point cloud ``.xyz .txt .pts .npy``, or a
-PLY of points; :func:`facefactor.io.read_scan`) is fitted: the run's model is fitted to it with :func:`facefactor.apps.fit.fit` (default settings,
-no landmarks, the scale estimated) in the viewer's one fitting thread, at most ``max_fit_queue``
+PLY of points; :func:`facefactor.io.read_scan`) is fitted: the run's model is fitted to it with
+:func:`facefactor.apps.fit.fit` (default settings, no landmarks, the scale estimated) in the
+viewer's one fitting thread, at most ``max_fit_queue``
 scans waiting (more: :class:`ViewerBusy`, the server's 503), each within ``fit_timeout`` seconds;
 :meth:`ViewerApp.fit_status` says how far it is (the page polls it). Once fitted, the scan stands
 as a face whose codes are the fitted ones: the view starts from them (``codes = fitted``, not
@@ -45,9 +46,9 @@ from __future__ import annotations
 
 import math
 import os
+import queue
 import re
 import secrets
-import queue
 import tempfile
 import threading
 import time
@@ -449,8 +450,9 @@ class ViewerApp:
                "it cannot sample, so it has no prior to fit against" if not model.supports("sample") else
                "it stores no template surface" if model_faces(model) is None else "")
         if why:
-            raise ValueError(f"{shown}: a raw scan ({'a point cloud' if not scan_obj.is_mesh else 'a mesh of another topology'}"
-                             f", not the {model.num_vertices}-vertex topology of run {run.name}), and run "
+            kind = "a mesh of another topology" if scan_obj.is_mesh else "a point cloud"
+            raise ValueError(f"{shown}: a raw scan ({kind}, not the {model.num_vertices}-vertex topology of run "
+                             f"{run.name}), and run "
                              f"{run.name}'s model {model.name!r} cannot be fitted to it here: {why}")
         try:
             as_scan(scan_obj.points)  # enough points, all finite
@@ -595,7 +597,7 @@ class ViewerApp:
             ValueError: a malformed reference, an unknown store or upload, an index out of range,
                 another topology.
         """
-        from facefactor.apps.inputs import check_topology, load_face
+        from facefactor.apps.inputs import load_face
 
         if not isinstance(ref, dict):
             raise ValueError(f"{what}: expected {{'store': id, 'index': i}} or {{'upload': token}}, got {ref!r}")
