@@ -873,3 +873,23 @@ def test_server_scan_upload_fit_and_errors(server, held_out_scan, monkeypatch):
     status, headers, body = _post(server, "/api/upload?run=0&name=scan.xyz&scan=1", text, "application/octet-stream")
     assert status == 503 and "fitting 0 scans already" in json.loads(body)["error"]
     assert _get(server, "/api/info")[0] == 200  # still serving
+
+
+def test_an_uploaded_face_lends_its_expression_without_deadlock(app, runs, tmp_path):
+    """The expression face may be an upload (compute took the app's lock, then the upload's: a
+    threading.Lock taken twice hung the request and every later one)."""
+    import threading
+
+    from facefactor.data import Store
+
+    st = Store.open(runs["store"])
+    tok = app.add_upload(0, "e.obj", _obj_bytes(tmp_path, _store_face(runs["store"], 9), st.faces))["token"]
+    out: dict = {}
+    t = threading.Thread(target=lambda: out.update(app.compute({"run": 0, "face": {"store": 0, "index": 2},
+                                                                "expression": {"upload": tok}})), daemon=True)
+    t.start()
+    t.join(60)
+    assert not t.is_alive(), "compute hung on an uploaded expression face"
+    want = app.compute({"run": 0, "face": {"store": 0, "index": 2}, "expression": {"store": 0, "index": 9}})
+    np.testing.assert_allclose(out["meshes"]["edited"], want["meshes"]["edited"], atol=1e-9)
+    assert out["expression"] == "e.obj"
