@@ -54,9 +54,14 @@ def _log(msg: str) -> None:
 
 
 # -- data -----------------------------------------------------------------------------------
-def build_data(work: Path, ids: int, decimate: int, pairs: int, counts: dict[str, int], seed: int) -> dict[str, Any]:
+def build_data(work: Path, ids: int, decimate: int, pairs: int, counts: dict[str, int], seed: int,
+               expressions: int = 0) -> dict[str, Any]:
+    """The store, its split ``parts`` (``expressions`` scans per identity, the neutral first; 0:
+    all), the part-swap stores of distinct (a, b) pairs of training neutrals and every SDF
+    sample store, cached under ``work``."""
     from facefactor.data import Store
     from facefactor.data.sdf_store import SDFConfig, write_sdf_store
+    from facefactor.data.splits import explicit_split, save_split
     from facefactor.data.swap import write_swap_store
     from facefactor.data.synth import SynthConfig, synthesize
 
@@ -67,26 +72,33 @@ def build_data(work: Path, ids: int, decimate: int, pairs: int, counts: dict[str
         synthesize(SynthConfig(preset="scape", ids=ids, seed=seed, decimate=decimate), store_path, overwrite=True)
     store = Store.open(store_path)
     split = store.split("default")
-    train_ids = sorted({str(store.samples.identity[i]) for i in split.train})
-    neutral = {str(store.samples.identity[i]): int(i) for i in np.flatnonzero(store.samples.is_neutral)}
+    expr = np.asarray(store.samples.expression)
+    neutral_mask = np.asarray(store.samples.is_neutral)
+    names = sorted(set(expr[~neutral_mask].tolist()))
+    keep_expr = set(names if expressions <= 0 else names[:max(0, expressions - 1)])
+    keep = neutral_mask | np.isin(expr, sorted(keep_expr))
+    train = np.asarray(split.train)[keep[np.asarray(split.train)]]
+    test = np.asarray(split.test)[keep[np.asarray(split.test)]]
+    save_split(store_path, explicit_split(len(store), train, test, name="parts"), overwrite=True)
+    train_ids = sorted({str(store.samples.identity[i]) for i in train})
+    neutral = {str(store.samples.identity[i]): int(i) for i in np.flatnonzero(neutral_mask)}
     rng = np.random.default_rng(seed)
     pool = [neutral[n] for n in train_ids if n in neutral]
-    chosen = []
-    for _ in range(pairs):
-        a, b = rng.choice(len(pool), 2, replace=False)
-        chosen.append((pool[a], pool[b]))
-    out: dict[str, Any] = {"store": store_path}
+    every = [(a, b) for a in pool for b in pool if a != b]
+    chosen = [every[k] for k in rng.permutation(len(every))[:pairs]]  # distinct ordered pairs
+    out: dict[str, Any] = {"store": store_path, "split": "parts", "train": train, "test": test}
     sdf_main = work / "scape.sdf"
     cfg = SDFConfig(surface=counts["surface"], near=counts["near"], uniform=counts["uniform"], seed=seed)
+    used = np.sort(np.concatenate([train, test]))
     if not (sdf_main / "meta.json").is_file():
-        _log(f"sdf samples of {len(store)} faces")
-        write_sdf_store(store, sdf_main, cfg, overwrite=True)
+        _log(f"sdf samples of {len(used)} faces")
+        write_sdf_store(store, sdf_main, cfg, indices=used, overwrite=True)
     out["sdf"] = sdf_main
     ball = json.loads((sdf_main / "meta.json").read_text())["ball"]
     for blend in ("laplacian", "affine"):
         sp = work / f"swap-{blend}"
         if not (sp / "meta.json").is_file():
-            _log(f"swap store ({blend}): {pairs} pairs, sequential targets")
+            _log(f"swap store ({blend}): {len(chosen)} pairs, sequential targets")
             write_swap_store(store, sp, chosen, blend=blend, sequential=True, overwrite=True)
         sd = work / f"swap-{blend}.sdf"
         if not (sd / "meta.json").is_file():
@@ -116,16 +128,17 @@ def train_variant(name: str, data: dict[str, Any], work: Path, profile: str, ext
     swap = data["swap_affine"] if name == "parts-affine-swaps" else data["swap_laplacian"]
     overrides = VARIANTS[name] + [f"data.swap_sdf={swap}"] + extra
     run = work / f"run-{profile}-{name}"
-    key = {"profile": profile, "overrides": overrides}
-    if (run / "model.json").is_file() and (run / "bench_key.json").is_file():
-        if json.loads((run / "bench_key.json").read_text()) == key:
+    key_file = work / f"run-{profile}-{name}.key.json"  # beside the run: a run holds only what train writes
+    key = {"profile": profile, "overrides": overrides, "train": [int(i) for i in data["train"]]}
+    if (run / "model.json").is_file() and key_file.is_file():
+        if json.loads(key_file.read_text()) == key:
             doc = json.loads((run / "train_summary.json").read_text())
             return run, float(doc["train_time_s"])
     _log(f"train {name}: {' '.join(overrides)}")
     t0 = time.perf_counter()
     train_run("parts-sdf", data["sdf"], run, config_yaml=REPO / "configs" / f"parts-sdf-{profile}.yaml",
-              overrides=overrides, overwrite=True)
-    (run / "bench_key.json").write_text(json.dumps(key) + "\n")
+              overrides=overrides, split=data["split"], overwrite=True)
+    key_file.write_text(json.dumps(key) + "\n")
     return run, time.perf_counter() - t0
 
 
@@ -178,8 +191,8 @@ class FaceScorer:
         return out
 
 
-def test_faces(store: Any, k: int, seed: int) -> np.ndarray:
-    test = np.asarray(store.split("default").test)
+def test_faces(store: Any, k: int, seed: int, split: str = "parts") -> np.ndarray:
+    test = np.asarray(store.split(split).test)
     rng = np.random.default_rng(seed)
     return np.sort(rng.choice(test, size=min(k, len(test)), replace=False))
 
@@ -223,11 +236,11 @@ def eval_linear(data: dict[str, Any], work: Path, faces: np.ndarray, scorer: Fac
     run = work / "run-linear"
     if not (run / "model.json").is_file():
         store = scorer.store
-        train = np.asarray(store.split("default").train)
+        train = np.asarray(data["train"])
         n_ids = len(set(np.asarray(store.samples.identity)[train].tolist()))
         # latent sizes capped by what the few training identities / expressions allow
         n_exp = len(set(np.asarray(store.samples.expression)[train].tolist()))
-        train_run("linear", data["store"], run, overwrite=True,
+        train_run("linear", data["store"], run, overwrite=True, split=data["split"],
                   overrides=[f"latent_id={max(1, min(50, n_ids - 1))}", f"latent_exp={max(1, min(25, n_exp - 1))}"])
     model = load_model(run)
     t0 = time.perf_counter()
@@ -239,42 +252,33 @@ def eval_linear(data: dict[str, Any], work: Path, faces: np.ndarray, scorer: Fac
     return rows, time.perf_counter() - t0
 
 
-def disentanglement(run: Path, scorer: FaceScorer, resolution: int, sigma: float = 3.0) -> list[dict[str, float]]:
-    """Fig. 4.18: move one part's code along its first principal component; displacement inside
-    the part over outside it (parts by nearest point of the first training face's registered mesh)."""
-    from scipy.spatial import cKDTree
-
-    from facefactor.geometry.sampling import sample_points
+def disentanglement(run: Path, scorer: FaceScorer, faces: int = 2, components: int = 3,
+                    sigma: float = 3.0) -> list[dict[str, float]]:
+    """Fig. 4.18: one part's code moved by +/- ``sigma`` standard deviations along each of the
+    first ``components`` principal directions of that part's training codes, the other codes
+    fixed, on the neutrals of the first ``faces`` training identities; the mean motion of the
+    surface points of that part over that of the others (:func:`facefactor.apps.parts.disentanglement`:
+    the registered vertices moved onto the model's surface, then onto the moved surface)."""
+    from facefactor.apps.parts import disentanglement as measure
     from facefactor.models import load_model
     from facefactor.models.parts_sdf_train import load_codes
 
     model = load_model(run)
     codes, names = load_codes(run / "train_codes.safetensors")
-    base = codes[0:1]
-    v0, f0 = model.extract_mesh(base, resolution=resolution)
-    pts = sample_points(v0, f0, scorer.n, seed=0)
-    # parts of the base mesh's points: those of the nearest vertex of the face it reconstructs
-    ident, expr = names[0].split("/", 1)
-    gt_row = int(scorer.store.indices(identity=ident, expression=expr)[0])
-    gt = np.asarray(scorer.store.vertices[gt_row], dtype=np.float64)
-    part = scorer.vertex_part[cKDTree(gt).query(pts)[1]]
-    rows = []
-    for p in PARTS:
-        z = codes.parts[p]
-        zc = z - z.mean(0)
-        _, s, vt = torch.linalg.svd(zc, full_matrices=False)
-        step = sigma * float(s[0]) / max(1.0, float(len(z) - 1) ** 0.5)
-        disp = []
-        for sign in (-1.0, 1.0):
-            moved = base.with_(parts={**base.parts, p: base.parts[p] + sign * step * vt[0][None]})
-            v1, f1 = model.extract_mesh(moved, resolution=resolution)
-            q = sample_points(v1, f1, 4 * scorer.n, seed=1)
-            disp.append(cKDTree(q).query(pts)[0])
-        d = np.mean(disp, axis=0)
-        inside, outside = d[part == p].mean(), d[part != p].mean()
-        rows.append({"part": p, "inside_mm": float(inside), "outside_mm": float(outside),
-                     "ratio": float(inside / max(outside, 1e-9))})
-    return rows
+    store = scorer.store
+    bases, seen = [], set()
+    for k, name in enumerate(names):
+        ident, expr = name.split("/", 1)
+        if "+" in ident or ident in seen:
+            continue
+        row = store.indices(identity=ident, expression=expr)
+        if len(row) and bool(store.samples.is_neutral[int(row[0])]):
+            seen.add(ident)
+            bases.append((codes[k:k + 1], np.asarray(store.vertices[int(row[0])], dtype=np.float64)))
+        if len(bases) == faces:
+            break
+    part = np.array([p if p in PARTS[:3] else "rest" for p in scorer.vertex_part])
+    return measure(model, codes, bases, part, sigma=sigma, components=components)
 
 
 def _mean(rows: list[dict[str, float]], key: str) -> float:
@@ -288,7 +292,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=REPO / "runs" / "bench-parts-sdf")
     ap.add_argument("--ids", type=int, default=6)
     ap.add_argument("--decimate", type=int, default=3000)
-    ap.add_argument("--pairs", type=int, default=8)
+    ap.add_argument("--pairs", type=int, default=8, help="distinct (a, b) pairs of training neutrals swapped")
+    ap.add_argument("--expressions", type=int, default=0,
+                    help="scans per identity used (the neutral and the first K-1 expressions; 0: all)")
     ap.add_argument("--surface", type=int, default=20000)
     ap.add_argument("--near", type=int, default=5000)
     ap.add_argument("--uniform", type=int, default=3000)
@@ -300,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tag", default="", help="suffix of the results files")
+    ap.add_argument("--data-only", action="store_true", help="build (cache) the stores and stop")
     ap.add_argument("overrides", nargs="*", help="config overrides for every variant")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -307,7 +314,11 @@ def main(argv: list[str] | None = None) -> int:
     from facefactor.data import Store
 
     data = build_data(args.work, args.ids, args.decimate, args.pairs,
-                      {"surface": args.surface, "near": args.near, "uniform": args.uniform}, args.seed)
+                      {"surface": args.surface, "near": args.near, "uniform": args.uniform}, args.seed,
+                      expressions=args.expressions)
+    if args.data_only:
+        _log(f"data under {args.work}: {len(data['train'])} training scans, {len(data['test'])} test scans")
+        return 0
     store = Store.open(data["store"])
     scorer = FaceScorer(store, args.samples, args.seed)
     faces = test_faces(store, args.test_faces, args.seed)
@@ -348,11 +359,13 @@ def main(argv: list[str] | None = None) -> int:
                  notes="SCD (mm, sum of the two directed means) and F-score at 1 mm (f1) / 5 mm (f5) on "
                        "held-out faces; parts by nearest point on the closed ground truth", out_dir=RESULTS)
     if "parts" in per_face:
-        dis = disentanglement(runs["parts"], scorer, args.resolution)
+        dis = disentanglement(runs["parts"], scorer)
         print(format_table(dis), flush=True)
         write_result(f"parts_sdf_disentanglement_{args.profile}{tag}", dis, params=params,
-                     notes="+/-3 sigma along the first principal component of one part's training codes: mean "
-                           "displacement of the base mesh's points inside that part over outside it", out_dir=RESULTS)
+                     notes="+/-3 sigma along each of the first 3 principal components of one part's training codes "
+                           "(2 training neutrals): mean motion of that part's surface points (registered vertices "
+                           "projected onto the model's surface, then onto the moved one) over the other parts'",
+                     out_dir=RESULTS)
     with open(args.work / f"per_face_{args.profile}{tag}.json", "w") as fh:
         json.dump(per_face, fh, indent=1, default=float)
     _log(f"done in {time.perf_counter() - t_all:.0f} s")

@@ -25,7 +25,7 @@ KNOWN_ENTRIES = {
     "store": frozenset({"meta.json", "vertices.npy", "faces.npy", "samples.csv", "labels", "landmarks.npy",
                         "regions.npy", "splits.json"}),
     "run": frozenset({"config.json", "model.json", "model.safetensors", "log.csv", "steps.csv", "checkpoints",
-                      "tensorboard", "train_summary.json", "dr_vae_data.json"}),
+                      "tensorboard", "train_summary.json", "dr_vae_data.json", "train_codes.safetensors"}),
     "export": frozenset({"manifest.csv"}),
 }
 

@@ -39,6 +39,23 @@ def test_zero_code_gives_a_siren_initialised_network() -> None:
     assert 0 < float(rel) < 0.5
 
 
+def test_zero_code_gives_the_template_exactly_at_any_scale_down() -> None:
+    from facefactor.nn.hypernet import _flatten_params
+    from facefactor.nn.siren import Siren
+
+    for down, lo, hi in ((100.0, 0.0, 0.05), (1.0, 0.05, 5.0)):
+        torch.manual_seed(1)  # HyperSiren draws its template SIREN first, with these arguments
+        init = _flatten_params(*Siren(3, 16, 3, 2, omega_0=30.0).params()).detach()
+        torch.manual_seed(1)
+        hs = HyperSiren(8, [8, 8], 3, 16, 3, 2, weight_scale_down=down)
+        w, b = hs.hyper(torch.zeros(1, 8))
+        assert torch.allclose(_flatten_params([x[0] for x in w], [x[0] for x in b]), init, atol=1e-6)
+        # a code of entries ~0.1 moves the generated weights by ~1e-3 (100) or ~0.1 (1) of their size
+        w2, _ = hs.hyper(0.1 * torch.randn(1, 8))
+        rel = float((w2[1] - w[1]).norm() / w[1].norm())
+        assert lo < rel < hi, (down, rel)
+
+
 def test_batched_equals_unbatched() -> None:
     torch.manual_seed(3)
     hs = HyperSiren(6, [6, 6], 15, 12, 4, 15).double()

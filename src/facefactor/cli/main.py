@@ -26,6 +26,7 @@ _COMMAND_MODULES = (
     "facefactor.cli.train",
     "facefactor.cli.eval",
     "facefactor.cli.decode",
+    "facefactor.cli.parts",
     "facefactor.cli.apps",
     "facefactor.cli.fit",
     "facefactor.cli.demo",
@@ -96,6 +97,8 @@ _EXAMPLES = {
     "data sdf": "facefactor data sdf stores/scape stores/scape.sdf --workers 2",
     "decode": "facefactor decode runs/parts-sdf runs/parts-sdf/train_codes.safetensors --name id0001/e00 "
               "--resolution 128 --out face.obj",
+    "edit-part": "facefactor edit-part runs/parts-sdf runs/parts-sdf/train_codes.safetensors --name id0001/1_neutral "
+                 "--store stores/scape --part nose --axis x --scale 1.2 --out edits/wider-nose",
 }
 
 

@@ -115,6 +115,16 @@ class NetworkConfig:
         omega_0: SIREN frequency factor (30).
         deform_init_scale: the Deform-Nets' initial last layer is scaled by this, so the cascade
             starts near the identity map.
+        part_radius: reach (mm) of the nose, eyes and mouth modules: their displacement is
+            multiplied by ``exp(-d^2 / (2 r^2))``, d the distance to the nearest of the module's
+            5 generated landmarks, so a part module moves its part and leaves the far face alone
+            (the thesis blends the local fields with weights that sum to 1 everywhere, so a part
+            field is as free at the forehead as at its part, and only long training on many
+            subjects keeps it there at zero); 0: no envelope (the thesis).
+        hyper_scale_down: the Hyper-Nets' last layer weights are divided by this at
+            initialisation (100: Sitzmann et al.'s hyper-network initialisation; the generated
+            Deform-Net then hardly depends on a code of entries ~0.01, and it takes the thesis's
+            long training for that to grow: a short run needs a smaller value).
     """
 
     variant: str = "parts"
@@ -134,6 +144,8 @@ class NetworkConfig:
     deepsdf_layers: int = 6
     omega_0: float = 30.0
     deform_init_scale: float = 0.01
+    hyper_scale_down: float = 100.0
+    part_radius: float = 20.0
 
     def code_sizes(self) -> dict[str, int]:
         """Code name -> size, in cascade order (the deepsdf variant: ``{"latent": L}``)."""
@@ -150,6 +162,10 @@ class NetworkConfig:
                      "sdf_hidden", "sdf_layers", "deepsdf_hidden", "deepsdf_layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"config network.{name}: expected >= 1, got {getattr(self, name)}")
+        if not self.part_radius >= 0:
+            raise ValueError(f"config network.part_radius: expected >= 0 (mm), got {self.part_radius}")
+        if not self.hyper_scale_down > 0:
+            raise ValueError(f"config network.hyper_scale_down: expected > 0, got {self.hyper_scale_down}")
         if not self.deform_width_scale > 0:
             raise ValueError(f"config network.deform_width_scale: expected > 0, got {self.deform_width_scale}")
 
@@ -167,7 +183,14 @@ class LossConfig:
         landmark_deform: lambda_dl (100): the landmarks carried through the cascade against their
             targets after each module (the template's, see ``parts_sdf_train``).
         landmark_gen: lambda_gl (1e3): each Landmarks-Net against the landmarks of its input face.
-        surface_only_normals: the normal term on surface samples only (their normals are known).
+        region_deform: weight of the dense form of the landmark deformation term: every vertex of
+            a training face's registered mesh carried through the cascade against its target
+            after each module, by the part it lies in (after ExpNet the subject's neutral; after
+            NoseNet the template's nose and the face's other parts unchanged, ..., after RemNet
+            the template): the sequential swap targets of §4.1.4 as intermediate targets of the
+            cascade. Not in the thesis, which anchors the part modules at 5 landmarks each only;
+            without it nothing ties a part module's field to its part between its landmarks and
+            the last module (RemNet) absorbs the identity (see docs/benchmarks.md). 0: off.
     """
 
     eikonal: float = 50.0
@@ -176,6 +199,7 @@ class LossConfig:
     reg: float = 1e6
     landmark_deform: float = 100.0
     landmark_gen: float = 1e3
+    region_deform: float = 100.0
 
 
 @dataclass
@@ -193,6 +217,8 @@ class DataConfig:
             drawn when training from a mesh store): surface points with normals, near-surface and
             uniform points with signed distances.
         near_sigma: standard deviation (mm) of the near-surface offsets (mesh stores only).
+        region_points: registered vertices drawn per face and step for ``loss.region_deform``
+            (stores with vertex regions nose / eyes / mouth; 0: none).
     """
 
     points_per_face: int = 4096
@@ -202,6 +228,7 @@ class DataConfig:
     n_uniform: int = 5000
     n_near: int = 5000
     near_sigma: float = 2.0
+    region_points: int = 256
 
 
 @dataclass
@@ -267,6 +294,8 @@ class PartsSdfConfig:
             raise ValueError(f"config data.surface_fraction: expected a value in (0, 1], got {self.data.surface_fraction}")
         if self.data.points_per_face < 1:
             raise ValueError(f"config data.points_per_face: expected >= 1, got {self.data.points_per_face}")
+        if self.data.region_points < 0:
+            raise ValueError(f"config data.region_points: expected >= 0, got {self.data.region_points}")
         if not self.code_lr > 0:
             raise ValueError(f"config code_lr: expected > 0, got {self.code_lr}")
 
@@ -289,18 +318,22 @@ class DeformModule(nn.Module):
         landmark_hidden, weights_hidden: hidden widths of the landmark and weights nets.
         correction: also output an SDF correction per landmark (RemNet, eq. 4.5).
         omega_0, init_scale: SIREN frequency and initial output scale.
+        hyper_scale_down: see :class:`~facefactor.nn.hypernet.HyperNet`.
+        radius: the module's reach (normalised units; 0: none), see ``NetworkConfig.part_radius``.
     """
 
     def __init__(self, latent: int, width: int, layers: int, base_landmarks: Tensor, landmark_hidden: list[int],
-                 weights_hidden: list[int], correction: bool, omega_0: float, init_scale: float):
+                 weights_hidden: list[int], correction: bool, omega_0: float, init_scale: float,
+                 hyper_scale_down: float = 100.0, radius: float = 0.0):
         super().__init__()
         k = int(base_landmarks.shape[0])
         self.num_landmarks = k
+        self.radius = float(radius)
         self.correction = bool(correction)
         self.landmark_net = LandmarkNet(latent, landmark_hidden, base_landmarks)
         out = k * (4 if correction else 3)
         self.deform = HyperSiren(latent, [width, width], 3 * k, width, layers, out, omega_0=omega_0,
-                                 last_scale=init_scale)
+                                 last_scale=init_scale, weight_scale_down=hyper_scale_down)
         self.weights_net = BlendWeightsNet(3, weights_hidden, k)
 
     def forward(self, points: Tensor, code: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
@@ -310,6 +343,9 @@ class DeformModule(nn.Module):
         B, P, K = points.shape[0], points.shape[1], self.num_landmarks
         w = self.weights_net(points)  # (B, P, K)
         v = blend(out[..., :3 * K].reshape(B, P, K, 3), w)
+        if self.radius > 0:  # a part module's reach: a Gaussian of the distance to its nearest landmark
+            d2 = rel.reshape(B, P, K, 3).pow(2).sum(-1).min(dim=-1).values
+            v = v * torch.exp(-0.5 * d2 / self.radius ** 2)[..., None]
         eps = None
         if self.correction:
             eps = blend(out[..., 3 * K:].reshape(B, P, K, 1), w)[..., 0]
@@ -397,7 +433,9 @@ class PartsSdf(FaceModel):
             base = self.template_landmarks[self.stage_landmarks[s]]
             self.modules_[s] = DeformModule(L, width, net.deform_layers, base, list(net.landmark_hidden),
                                             list(net.weights_hidden), correction=k == len(self.stages) - 1,
-                                            omega_0=net.omega_0, init_scale=net.deform_init_scale)
+                                            omega_0=net.omega_0, init_scale=net.deform_init_scale,
+                                            hyper_scale_down=net.hyper_scale_down,
+                                            radius=net.part_radius / scale if s in ("nose", "eyes", "mouth") else 0.0)
         if self.variant == "deepsdf":
             self.deepsdf = _DeepSdfNet(net.global_latent, net.deepsdf_hidden, net.deepsdf_layers)
         else:

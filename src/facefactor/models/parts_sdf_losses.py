@@ -12,7 +12,12 @@ All in the model's normalised units (the unit ball of the data), means over the 
   the face's landmarks carried through the cascade up to module j against their target after j
   (:func:`landmark_targets`), and each module's Landmarks-Net against the landmarks of the face
   that enters it;
-- eq. (4.11) L = L_rec + L_lmk + lambda_reg L_reg.
+- eq. (4.11) L = L_rec + L_lmk + lambda_reg L_reg;
+- the dense form of the landmark deformation term (``region_deform``, not in the thesis): the
+  registered vertices of a training face carried through the cascade against the same per-module
+  targets, each vertex by the part it lies in (:func:`region_stage_groups`): the sequential swap
+  targets of §4.1.4 (after NoseNet the template's nose, the rest unchanged, ...) everywhere on the
+  face, not at five landmarks per part only.
 """
 
 from __future__ import annotations
@@ -23,7 +28,10 @@ import torch
 from torch import Tensor
 
 __all__ = ["eikonal_loss", "normal_loss", "sdf_l1_loss", "latent_reg_loss", "landmark_targets",
-           "landmark_stage_groups", "parts_sdf_loss"]
+           "landmark_stage_groups", "region_stage_groups", "parts_sdf_loss"]
+
+#: The part codes in the order of a vertex's part index (as ``parts_sdf_train.PART_CODE_NAMES``).
+_PARTS = ("nose", "eyes", "mouth", "rest")
 
 
 def eikonal_loss(grad: Tensor) -> Tensor:
@@ -74,6 +82,23 @@ def landmark_stage_groups(stages: tuple[str, ...], stage_landmarks: Mapping[str,
     return groups
 
 
+def region_stage_groups(stages: tuple[str, ...], part: Tensor) -> Tensor:
+    """For each vertex (its part index into nose, eyes, mouth, rest), the module after which it
+    must sit on the template: its part's module in the parts variant; the last module otherwise
+    (the rest's module is the last one in the parts variant too).
+
+    Args:
+        stages: the cascade's module names.
+        part: (...) int64 part indices.
+
+    Returns:
+        (...) int64 module indices.
+    """
+    last = len(stages) - 1
+    table = torch.tensor([stages.index(p) if p in stages else last for p in _PARTS], device=part.device)
+    return table[part]
+
+
 def landmark_targets(neutral: Tensor, template: Tensor, groups: list[int], stage: int, has_expression: bool) -> Tensor:
     """Where the landmarks should be after module ``stage``.
 
@@ -117,12 +142,16 @@ def parts_sdf_loss(model: Any, codes: Mapping[str, Tensor], batch: Mapping[str, 
     x = model.normalise(batch["points"]).detach().requires_grad_(True)
     P = x.shape[1]
     use_lmk = with_landmarks and bool(model.stages) and "landmarks" in batch
+    use_region = (with_landmarks and bool(model.stages) and "region_points" in batch
+                  and getattr(weights, "region_deform", 0.0) > 0)
+    query = [x]
     if use_lmk:
         lmk_in = model.normalise(batch["landmarks"])
-        query = torch.cat([x, lmk_in], dim=1)
-    else:
-        query = x
-    tr = model.trace(query, dict(codes))
+        query.append(lmk_in)
+    K = query[-1].shape[1] if use_lmk else 0
+    if use_region:
+        query.append(model.normalise(batch["region_points"]))
+    tr = model.trace(torch.cat(query, dim=1) if len(query) > 1 else x, dict(codes))
     sdf = tr.sdf[:, :P]
     (grad,) = torch.autograd.grad(sdf.sum(), x, create_graph=True)
     l_sdf = sdf_l1_loss(sdf, batch["sdf"] / scale)
@@ -144,7 +173,7 @@ def parts_sdf_loss(model: Any, codes: Mapping[str, Tensor], batch: Mapping[str, 
         if bool(has.any()):
             for j, s in enumerate(model.stages):
                 target = landmark_targets(neutral, model.template_landmarks, groups, j, has_exp)
-                moved = tr.points[j][:, P:]
+                moved = tr.points[j][:, P:P + K]
                 l_dl = l_dl + (moved - target)[has].abs().mean()
                 ids = model.stage_landmarks[s]
                 l_gl = l_gl + (tr.landmarks[s] - entering[:, ids])[has].abs().mean()
@@ -152,4 +181,17 @@ def parts_sdf_loss(model: Any, codes: Mapping[str, Tensor], batch: Mapping[str, 
         loss = loss + weights.landmark_deform * l_dl + weights.landmark_gen * l_gl
         logs["landmark_deform_mm"] = (l_dl * scale / len(model.stages)).detach()
         logs["landmark_gen_mm"] = (l_gl * scale / len(model.stages)).detach()
+    if use_region:
+        # the sequential targets of every drawn vertex: after ExpNet its neutral position, after a
+        # part module the template's for the vertices of that part (and of the parts before it)
+        neutral = model.normalise(batch["region_neutral"])
+        template = model.normalise(batch["region_template"])
+        groups = region_stage_groups(model.stages, batch["region_part"])  # (B, R)
+        has_exp = model.stages[0] == "expression"
+        l_rd = x.new_zeros(())
+        for j in range(len(model.stages)):
+            target = neutral if has_exp and j == 0 else torch.where((groups <= j)[..., None], template, neutral)
+            l_rd = l_rd + (tr.points[j][:, P + K:] - target).abs().mean()
+        loss = loss + weights.region_deform * l_rd
+        logs["region_deform_mm"] = (l_rd * scale / len(model.stages)).detach()
     return loss, logs

@@ -48,6 +48,10 @@ class SdfFaceSet:
         landmarks: (F, 68, 3) float32 Multi-PIE landmarks of each face (mm), or None.
         landmarks_neutral: (F, 68, 3) float32 landmarks of each face's neutral, or None.
         names: (F,) names for reports.
+        vertices: (F, V, 3) float32 registered meshes of the faces (mm), or None.
+        vertices_neutral: (F, V, 3) float32 those of each face's neutral, or None.
+        vertex_part: (V,) int64 part of each vertex (an index into :data:`PART_CODE_NAMES`), or
+            None; with the two above it feeds ``loss.region_deform``.
     """
 
     points: np.ndarray
@@ -60,6 +64,9 @@ class SdfFaceSet:
     landmarks: np.ndarray | None = None
     landmarks_neutral: np.ndarray | None = None
     names: list[str] = field(default_factory=list)
+    vertices: np.ndarray | None = None
+    vertices_neutral: np.ndarray | None = None
+    vertex_part: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = self.points.shape[0]
@@ -83,6 +90,19 @@ class SdfFaceSet:
                 raise ValueError(f"SDF samples: expected {name} of shape ({F}, 68, 3), got {value.shape}")
         if not self.names:
             self.names = [f"face_{i}" for i in range(F)]
+        if (self.vertices is None) != (self.vertices_neutral is None) or (self.vertices is None) != (
+                self.vertex_part is None):
+            raise ValueError("SDF samples: vertices, vertices_neutral and vertex_part go together")
+        if self.vertices is not None:
+            V = self.vertices.shape[1] if self.vertices.ndim == 3 else -1
+            if (self.vertices.shape != (F, V, 3) or self.vertices_neutral.shape != (F, V, 3)
+                    or np.shape(self.vertex_part) != (V,)):
+                raise ValueError(f"SDF samples: expected vertices and vertices_neutral (F={F}, V, 3) and vertex_part "
+                                 f"(V,), got {self.vertices.shape}, {self.vertices_neutral.shape} and "
+                                 f"{np.shape(self.vertex_part)}")
+            self.vertex_part = np.asarray(self.vertex_part, dtype=np.int64)
+            if self.vertex_part.min() < 0 or self.vertex_part.max() >= len(PART_CODE_NAMES):
+                raise ValueError(f"SDF samples: vertex_part must index {PART_CODE_NAMES}")
 
     @property
     def num_faces(self) -> int:
@@ -265,30 +285,51 @@ def faces_from_store(store: Any, indices: Sequence[int], config: PartsSdfConfig,
                     raise ValueError(f"swap store {swaps.path}: composite {ident!r} uses subject {d!r}, which is "
                                      f"not among the training identities (swap only training faces)")
         parts.append((swaps, swap_idx))
-    items, donors, names, lms, lmns = [], [], [], [], []
+    items, donors, names, lms, lmns, verts, vertns = [], [], [], [], [], [], []
+    vertex_part = _vertex_parts(store) if cfg.region_points > 0 else None
     for src, idx in parts:
         lm_ids = getattr(src, "landmarks", None)
         have_lm = lm_ids is not None and len(lm_ids) == 68
         ident = np.asarray(src.samples.identity)
         expr = np.asarray(src.samples.expression)
+        same_mesh = vertex_part is not None and src.num_vertices == len(vertex_part)
         for i in idx:
             items.append(_face_samples(src, int(i), cfg, center, radius, seed))
             donors.append(_donors(str(ident[i]), str(expr[i])))
             names.append(f"{ident[i]}/{expr[i]}")
+            row = src.neutral_index(str(ident[i])) if "+" not in str(ident[i]) else None
+            v = np.asarray(src.vertices[i], dtype=np.float64)
+            vn = np.asarray(src.vertices[row], dtype=np.float64) if row is not None else v
             if have_lm:
                 ids = np.asarray(lm_ids)
-                lms.append(np.asarray(src.vertices[i], dtype=np.float64)[ids])
-                row = src.neutral_index(str(ident[i])) if "+" not in str(ident[i]) else None
-                lmns.append(np.asarray(src.vertices[row], dtype=np.float64)[ids] if row is not None else lms[-1])
+                lms.append(v[ids])
+                lmns.append(vn[ids])
+            if same_mesh:
+                verts.append(v.astype(np.float32))
+                vertns.append(vn.astype(np.float32))
     have = len(lms) == len(items)
+    have_v = vertex_part is not None and len(verts) == len(items)
     cat = _concat_samples(items)
     table = {d: k for k, d in enumerate(sorted({d for row in donors for d in row}))}
     donor_ids = np.asarray([[table[d] for d in row] for row in donors], dtype=np.int64)
     face_set = SdfFaceSet(cat["points"], cat["sdf"], cat["normals"], cat["surface"], cat["offsets"],
                           donors=donor_ids, scan=np.arange(len(items)),
                           landmarks=np.asarray(lms, dtype=np.float32) if have else None,
-                          landmarks_neutral=np.asarray(lmns, dtype=np.float32) if have else None, names=names)
+                          landmarks_neutral=np.asarray(lmns, dtype=np.float32) if have else None, names=names,
+                          vertices=np.asarray(verts) if have_v else None,
+                          vertices_neutral=np.asarray(vertns) if have_v else None,
+                          vertex_part=vertex_part if have_v else None)
     return face_set, center, radius
+
+
+def _vertex_parts(store: Any) -> np.ndarray | None:
+    """(V,) part index (into :data:`PART_CODE_NAMES`) of every vertex of a store with regions
+    nose / eyes / mouth (every other region is the rest), or None."""
+    regions, names = getattr(store, "regions", None), getattr(store, "region_names", None)
+    if regions is None or names is None or not {"nose", "eyes", "mouth"} <= set(names):
+        return None
+    table = np.array([PART_CODE_NAMES.index(n) if n in PART_CODE_NAMES[:3] else 3 for n in names], dtype=np.int64)
+    return table[np.asarray(regions, dtype=np.int64)]
 
 
 # -- the dataset the trainer iterates ------------------------------------------------------
@@ -297,7 +338,7 @@ class SdfFaceDataset(torch.utils.data.Dataset):
     the surface), its code rows and landmarks (in the order of ``landmark_ids``)."""
 
     def __init__(self, faces: SdfFaceSet, rows: Mapping[str, np.ndarray], points_per_face: int,
-                 surface_fraction: float, landmark_ids: Sequence[int] | None):
+                 surface_fraction: float, landmark_ids: Sequence[int] | None, region_points: int = 0):
         self.faces = faces
         self.rows = {k: torch.as_tensor(v) for k, v in rows.items()}
         self.n = int(points_per_face)
@@ -311,6 +352,13 @@ class SdfFaceDataset(torch.utils.data.Dataset):
             ids = list(landmark_ids)
             self.lm = torch.from_numpy(np.ascontiguousarray(faces.landmarks[:, ids], dtype=np.float32))
             self.lmn = torch.from_numpy(np.ascontiguousarray(faces.landmarks_neutral[:, ids], dtype=np.float32))
+        self.region_points = int(region_points) if faces.vertices is not None else 0
+        if self.region_points:
+            self.verts = torch.from_numpy(np.ascontiguousarray(faces.vertices, dtype=np.float32))
+            self.verts_n = torch.from_numpy(np.ascontiguousarray(faces.vertices_neutral, dtype=np.float32))
+            #: the template's registered mesh: the mean neutral (as the template landmarks)
+            self.template_mesh = self.verts_n.double().mean(0).float()
+            self.vertex_part = torch.from_numpy(faces.vertex_part)
         # per face, its surface and off-surface sample indices
         self._surf: list[Tensor] = []
         self._off: list[Tensor] = []
@@ -335,6 +383,10 @@ class SdfFaceDataset(torch.utils.data.Dataset):
                                 "surface": self.surface[idx], "code_index": {k: v[f] for k, v in self.rows.items()}}
         if self.lm is not None:
             item.update(landmarks=self.lm[f], landmarks_neutral=self.lmn[f], has_landmarks=torch.tensor(True))
+        if self.region_points:
+            vi = torch.randint(self.verts.shape[1], (self.region_points,))
+            item.update(region_points=self.verts[f, vi], region_neutral=self.verts_n[f, vi],
+                        region_template=self.template_mesh[vi], region_part=self.vertex_part[vi])
         return item
 
 
@@ -395,7 +447,8 @@ def train_on_faces(faces: SdfFaceSet, config: PartsSdfConfig, run_dir: str | os.
     rows = faces.code_rows(net.variant)
     auto = _AutoDecoder(model, rows, config.code_init_std, config.seed)
     data = SdfFaceDataset(faces, rows, config.data.points_per_face, config.data.surface_fraction,
-                          model.landmark_ids if tl is not None else None)
+                          model.landmark_ids if tl is not None else None,
+                          config.data.region_points if config.loss.region_deform > 0 else 0)
     weights: LossConfig = config.loss
 
     def loss_fn(module: nn.Module, batch: Mapping[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:

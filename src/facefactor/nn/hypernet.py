@@ -8,10 +8,10 @@ every weight and bias of that module's SIREN Deform-Net::
 and runs the Deform-Net with ``theta`` (:func:`facefactor.nn.siren.siren_forward`), so a batch of
 B codes gives B different networks in one call.
 
-Initialisation: the last layer's bias holds the flattened parameters of a freshly
-SIREN-initialised network and its weights are the default ``nn.Linear`` initialisation divided by
-``weight_scale_down`` (100, as Sitzmann et al.'s hyper-network initialisation), so for codes near
-zero the generated network is a SIREN-initialised one and the code perturbs it slightly.
+Initialisation: the last layer's weights are the default ``nn.Linear`` initialisation divided by
+``weight_scale_down`` (100, as Sitzmann et al.'s hyper-network initialisation) and its bias is
+set so that the zero code generates exactly the flattened parameters of a freshly
+SIREN-initialised network; a code perturbs it, the more the smaller ``weight_scale_down``.
 """
 
 from __future__ import annotations
@@ -60,7 +60,11 @@ class HyperNet(nn.Module):
             if init_params is not None:
                 if init_params.shape != (self.num_params,):
                     raise ValueError(f"init_params: expected shape ({self.num_params},), got {tuple(init_params.shape)}")
-                self.out.bias.copy_(init_params)
+                # the zero code gives exactly ``init_params``: the bias takes away what the hidden
+                # layers' relu(bias) passes through the last layer, so a smaller scale-down (a
+                # network that depends on its code more from the start) leaves the start intact
+                h0 = self.mlp(torch.zeros(1, latent))
+                self.out.bias.copy_(init_params - (h0 @ self.out.weight.T)[0])
         self.latent = latent
 
     def flat(self, z: Tensor) -> Tensor:
@@ -106,14 +110,17 @@ class HyperSiren(nn.Module):
         in_features, hidden, num_hidden, out_features: the SIREN (see :class:`Siren`).
         omega_0: frequency factor.
         last_scale: scale of the SIREN's initial last layer (0.01: a field that starts near zero).
+        weight_scale_down: the hyper-network's last layer's weights are divided by this (100).
     """
 
     def __init__(self, latent: int, hyper_hidden: Sequence[int], in_features: int, hidden: int,
-                 num_hidden: int, out_features: int, omega_0: float = 30.0, last_scale: float = 1.0):
+                 num_hidden: int, out_features: int, omega_0: float = 30.0, last_scale: float = 1.0,
+                 weight_scale_down: float = 100.0):
         super().__init__()
         template = Siren(in_features, hidden, num_hidden, out_features, omega_0=omega_0, last_scale=last_scale)
         init = _flatten_params(*template.params()).detach()
-        self.hyper = HyperNet(latent, hyper_hidden, template.sizes, init_params=init)
+        self.hyper = HyperNet(latent, hyper_hidden, template.sizes, init_params=init,
+                              weight_scale_down=weight_scale_down)
         self.omega_0 = float(omega_0)
 
     def forward(self, points: Tensor, z: Tensor) -> Tensor:
