@@ -105,9 +105,14 @@ def test_deform_module_matches_a_naive_per_landmark_computation() -> None:
         out = siren_forward(rel[None], [t[i:i + 1] for t in w], [t[i:i + 1] for t in b])[0]
         weights = mod.weights_net(x[i])
         ref = sum(weights[:, k:k + 1] * out[:, 3 * k:3 * k + 3] for k in range(5))
+        # the part module's reach: 20 mm (the default) of the 100 mm scale, from the nearest landmark
+        near = torch.stack([(x[i] - lmk[i, k]).norm(dim=-1) for k in range(5)]).min(0).values
+        ref = ref * torch.exp(-0.5 * (near / 0.2) ** 2)[:, None]
+        assert mod.radius == pytest.approx(0.2)
         assert torch.allclose(v[i], ref, atol=1e-6)
     assert torch.allclose(relative_coordinates(x, lmk)[0, 0, :3], x[0, 0] - lmk[0, 0])
-    # RemNet also gives the SDF correction
+    # RemNet also gives the SDF correction, and reaches everywhere
+    assert model.modules_["rest"].radius == 0 and model.modules_["expression"].radius == 0
     _, eps, _ = model.modules_["rest"](x, torch.randn(2, 8))
     assert eps is not None and eps.shape == (2, 6)
 
@@ -199,8 +204,9 @@ def _ellipsoids() -> tuple[SdfFaceSet, list[np.ndarray], np.ndarray]:
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     fs, meshes, faces = _ellipsoids()
+    # the ellipsoids have no parts (their landmarks are random vertices): every module reaches everywhere
     cfg = _tiny_config(**{"train.epochs": 70, "train.batch_size": 2, "optimizer.lr": 0.003,
-                          "data.points_per_face": 384})
+                          "data.points_per_face": 384, "network.part_radius": 0})
     run = tmp_path_factory.mktemp("parts_sdf_run")
     model, codes = train_on_faces(fs, cfg, run, center=np.zeros(3), radius=100.0)
     return model, codes, fs, meshes, faces, run

@@ -223,3 +223,13 @@ def test_cli_edit_part(tmp_path, capsys) -> None:
     assert "no face named 'nobody'" in capsys.readouterr().err
     assert main(args[:3] + ["--sample", "7"] + args[5:]) == 1
     assert "holds 3 samples" in capsys.readouterr().err
+
+
+def test_part_reach_in_normalised_units_and_old_runs_without_it() -> None:
+    new = PartsSdf({"network": {"part_radius": 20.0}, "scale": 100.0})
+    assert [new.modules_[s].radius for s in ("expression", "nose", "eyes", "mouth", "rest")] == [0, 0.2, 0.2, 0.2, 0]
+    # a model.json from before the reach existed loads as it was trained: no envelope
+    old = PartsSdf({"network": {"exp_latent": 128}, "scale": 100.0})
+    assert all(m.radius == 0 for m in old.modules_.values())
+    with pytest.raises(ValueError, match="part_radius"):
+        PartsSdf({"network": {"part_radius": -1.0}})

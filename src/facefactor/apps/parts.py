@@ -1,6 +1,6 @@
 """Facial parts of the parts-based implicit model (Gu 2024, ch. 4): how far one part's code moves
 each part of the surface (Fig. 4.18), and part editing, one part's code optimised towards a
-geometric target with the other codes fixed (Gu 2024, §5.x, Figs. 5.11-5.13: "wider nose",
+geometric target with the other codes fixed (Gu 2024, §5.2.4, Figs. 5.11-5.13: "wider nose",
 "thicker lips").
 
 Both work on points of the model's own surface that carry a part: the vertices of a registered

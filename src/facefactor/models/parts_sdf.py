@@ -404,7 +404,8 @@ class PartsSdf(FaceModel):
 
     def __init__(self, config: dict[str, Any]):
         super().__init__(config)
-        net = NetworkConfig(**config.get("network", {}))
+        # a model.json written before the part modules had a reach (part_radius) had none
+        net = NetworkConfig(**{"part_radius": 0.0, **config.get("network", {})})
         net.validate()
         self.net = net
         self.variant = net.variant
