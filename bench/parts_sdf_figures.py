@@ -40,8 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--figures", default="interpolation,random,pc1", help="which pictures")
     ap.add_argument("--store", type=Path, default=None, help="the training store (motion and edit pictures)")
     ap.add_argument("--vmax", type=float, default=4.0, help="top of the motion colour scale (mm)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: two were ~20x slower on the loaded machine)")
     args = ap.parse_args(argv)
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     from facefactor.models import load_model
     from facefactor.models.parts_sdf_train import load_codes
     from facefactor.viz.render import save_png
