@@ -74,6 +74,10 @@ def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool) -> list[t
          # its own budget where the profile gives one: the residual learns slowly (docs/benchmarks.md)
          epochs.get("coma-residual", epochs["coma"])
          + ["residual=linear", "val_fraction=0.1", "val_by=identity", "optimizer.name=adamw"]),
+        # not in the paper: an MLP head from the code to every vertex beside the decoder (models/coma.py)
+        ("coma", "residual=linear mlp", cfg("coma"),
+         epochs.get("coma-residual-mlp", epochs.get("coma-residual", epochs["coma"]))
+         + ["residual=linear", "val_fraction=0.1", "val_by=identity", "optimizer.name=adamw", "residual_head=mlp"]),
         ("dr-vae", "full", dr_cfg, epochs["dr-vae"]),
         ("dr-vae", "w/o DR", dr_cfg, epochs["dr-vae"] + ["representation=euclidean"]),
         ("dr-vae", "residual=linear", dr_cfg,
@@ -108,6 +112,7 @@ PROFILES: dict[str, dict[str, Any]] = {
     # CoMA (``sizes_methods``).
     "cpu": {"store": {"ids": 150, "decimate": 600}, "tiny": False, "train_sample": 500, "refine": 100,
             "epochs": {"coma": ["epochs=8"] + _ADAM, "coma-residual": ["epochs=24"] + _ADAM,
+                       "coma-residual-mlp": ["epochs=24"] + _ADAM + ["optimizer.schedule=cosine", "loss=v2v"],
                        "dr-vae": ["epochs=1", "augment=0"],
                        "vae-gan": ["epochs=6", "dis_pretrain_epochs=2"], "sae-cgan": ["epochs=20", "gan_epochs=40"]},
             "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600, "decimate": 600},
@@ -286,6 +291,8 @@ def table(args: argparse.Namespace, runs: Path) -> tuple[list[dict[str, Any]], l
         for method, variant, config, overrides in _plan(store, prof):
             if method not in available_models() or (args.methods and method not in args.methods):
                 continue
+            if getattr(args, "variants", None) and variant not in args.variants:
+                continue
             run = runs / regime / f"{method}-{variant.replace(' ', '_').replace('/', '')}"
             t0 = time.perf_counter()
             with _curve_hook(store):
@@ -354,7 +361,8 @@ def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
             for method, variant, config, overrides in _methods(prof["epochs"], latent_id, prof["tiny"]):
                 if method == "pca" or (method, variant) in (("dr-vae", "w/o DR"), ("vae-gan", "-ne-gt -id-dis"),
                                                             ("vae-gan", "residual=linear"),
-                                                            ("sae-cgan", "residual=linear")):
+                                                            ("sae-cgan", "residual=linear"),
+                                                            ("coma", "residual=linear mlp")):
                     continue
                 if args.methods and method not in args.methods:
                     continue
@@ -480,12 +488,15 @@ def main() -> None:
     add_common_flags(ap, sorted(PROFILES), experiments=EXPERIMENTS)
     ap.add_argument("--regimes", default=",".join(REGIMES), help="comma-separated subset of the regimes")
     ap.add_argument("--methods", default="", help="comma-separated subset of the methods (default: all)")
+    ap.add_argument("--variants", default="", help="comma-separated subset of the variants of the table, e.g. "
+                    "'residual=linear mlp' (default: all)")
     ap.add_argument("--refine", type=int, default=None, metavar="K",
                     help="steps of the '+refine=K' rows of the neural runs (default: the profile's; 0: none)")
     args = ap.parse_args()
     args.t0 = time.perf_counter()
     args.regimes = [r for r in args.regimes.split(",") if r]
     args.methods = [m for m in args.methods.split(",") if m]
+    args.variants = [v for v in args.variants.split(",") if v]
     apply_threads(args.threads)
     runs = args.runs or CACHE / f"leaderboard-{args.profile}"
     wanted = selected(args.experiments, EXPERIMENTS)

@@ -14,10 +14,15 @@ spiral_length: 9
 spiral_dilation: 1
 # residual: none (the paper's autoencoder) or linear (PCA of the same latent size plus the networks' residual)
 residual: none
+# residual_head (residual=linear only): conv (the paper's decoder is the residual) or mlp (not in
+# the paper: plus an MLP latent -> per-vertex offsets, head_hidden wide, its last layer zero)
+residual_head: conv
+head_hidden: 512
 # val_by: what val_fraction holds out, sample or identity (early stopping on new identities)
 val_by: sample
 # part_swap: probability of a part-swapped composite per training face (needs part labels)
 part_swap: 0.0
+# loss: l1 (paper) or l2 of the normalised coordinates, or v2v (not in the paper: mean vertex distance, mm)
 loss: l1
 val_fraction: 0.0
 epochs: 300

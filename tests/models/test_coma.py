@@ -105,6 +105,10 @@ def test_normalisation_and_loss() -> None:
     expected = ((pred - x) / model.std).abs().mean()
     torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(logs["v2v_mm"], (pred - x).norm(dim=-1).mean(), rtol=1e-5, atol=1e-5)
+    v2v, _ = coma_loss(model, x, "v2v")  # the mean vertex distance in mm itself
+    torch.testing.assert_close(v2v, (pred - x).norm(dim=-1).mean(), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="config loss: expected one of"):
+        _tiny(loss="huber")
     # a vertex that never moves gets a floor, not a zero, standard deviation
     floored = Coma.build(mean, faces, _tiny(), mean=mean, std=np.where(np.arange(642)[:, None] == 0, 0.0, std))
     assert float(floored.std[0].min()) == pytest.approx(0.01 * float(std.mean()) * 641 / 642, rel=1e-2)
@@ -212,6 +216,48 @@ def test_linear_residual_starts_as_pca_and_learns_what_it_misses(store: Path, tm
         assert torch.equal(loaded.reconstruct(x), trained.reconstruct(x))
     with pytest.raises(ValueError, match="config residual: expected one of"):
         _tiny(residual="pca")
+
+
+def test_mlp_residual_head_starts_as_pca_trains_and_reloads(store: Path, tmp_path: Path) -> None:
+    # residual_head=mlp (not in the paper): the decoder's output plus an MLP of the latent, its
+    # last layer zero, so the untrained model is still exactly PCA-L
+    from facefactor.data import Store
+    from facefactor.models.pca import PCAConfig, PCAModel, RowSource, principal_components
+
+    with pytest.raises(ValueError, match="config residual_head: expected one of"):
+        _tiny(residual="linear", residual_head="spiral")
+    with pytest.raises(ValueError, match="config residual_head: 'mlp' is a head of residual=linear"):
+        _tiny(residual_head="mlp")
+    with pytest.raises(ValueError, match="config head_hidden: expected >= 1"):
+        _tiny(residual="linear", residual_head="mlp", head_hidden=0)
+    st = Store.open(store)
+    train = np.asarray(st.split("default").train)
+    x = torch.from_numpy(np.asarray(st.vertices[train])).float()
+    cfg = _tiny(residual="linear", latent=4, residual_head="mlp", head_hidden=32)
+    mean, std = normalization_stats(st.vertices, train)
+    fresh = Coma.build(mean, st.faces, cfg, mean=mean, std=std)
+    assert [m.out_features for m in fresh.head if isinstance(m, torch.nn.Linear)] == [32, 32, 3 * 642]
+    pca = principal_components(RowSource(st.vertices, train), 4)
+    fresh.set_linear_basis(pca.basis, np.sqrt(pca.sq_singular / (pca.n - 1)))
+    ref = PCAModel.fit(np.asarray(st.vertices[train]), st.faces, PCAConfig(latent=4))
+    with torch.no_grad():
+        torch.testing.assert_close(fresh.reconstruct(x), ref.reconstruct(x).float(), rtol=0, atol=2e-3)
+    # the head gets a gradient at the start (its last layer's), so it learns from the first step
+    loss, _ = coma_loss(fresh, x[:8])
+    loss.backward()
+    assert float(fresh.head[-1].weight.grad.abs().sum()) > 0
+    trained = Coma.train_model(st, train, _tiny(epochs=12, residual="linear", latent=4, residual_head="mlp",
+                                                head_hidden=32), tmp_path / "run")
+    assert float(trained.head[-1].weight.abs().sum()) > 0
+    with torch.no_grad():
+        err = float((trained.reconstruct(x) - x).norm(dim=-1).mean())
+    pca_err = float((ref.reconstruct(x).float() - x).norm(dim=-1).mean())
+    assert err < 0.95 * pca_err, (err, pca_err)
+    trained.save(tmp_path / "saved")
+    loaded = load_model(tmp_path / "saved")
+    assert loaded.config["residual_head"] == "mlp" and loaded.config["head_hidden"] == 32
+    with torch.no_grad():
+        assert torch.equal(loaded.reconstruct(x), trained.reconstruct(x))
 
 
 def test_linear_residual_refuses_adam_with_coupled_weight_decay(store: Path) -> None:

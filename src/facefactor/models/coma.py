@@ -26,6 +26,14 @@ with ``B`` (3V, L) the principal directions and ``sd`` (L,) their standard devia
 is ``z = B^T (x - mean) / sd + enc(x)`` and the face ``x = mean + B (sd z) + std * dec(z)``, where
 the networks' last layers start at zero. The untrained model is then exactly PCA-L, and training
 (with early stopping on held-out identities, ``val_by="identity"``) learns only what PCA misses.
+``residual_head="mlp"`` (not in the paper either; ``"conv"``, the default, leaves the decoder
+alone) adds a head beside the decoder: an MLP from the code to per-vertex offsets (normalised
+coordinates; latent -> ``head_hidden`` -> ``head_hidden`` -> 3V, SiLU), its last layer zero, so
+the untrained model is still PCA-L. The decoder starts from a fully connected layer at the
+coarsest level (a few vertices) and reaches the full mesh through four up-samplings: on
+``corrective`` expressions it learnt the residual slowly (held-out 0.170 -> 0.155 mm in 24 epochs);
+the head maps the code to every vertex directly, as the decoder-only bound of
+``bench/bench_residual.py`` does.
 Inputs are normalised per vertex coordinate by the training mean and standard deviation
 (buffers ``mean``, ``std``; ``std`` floored at 1% of its average so a vertex that never moves
 in training does not blow up), and the loss is, as in the paper, the L1 error of the normalised
@@ -54,14 +62,16 @@ from torch import Tensor, nn
 
 from facefactor.models.base import Codes, FaceModel, register_model
 from facefactor.models._checks import check_vertex_batch
-from facefactor.models.residual import RESIDUALS, RecipeConfig
+from facefactor.models.residual import RESIDUALS, RecipeConfig, zero_last_layer
 from facefactor.nn import BACKBONES, FixedSparseMatrix, MeshConvFactory
 from facefactor.train.trainer import OptimizerConfig
 
 __all__ = ["ComaConfig", "Coma"]
 
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU}
-_LOSSES = ("l1", "l2")
+_LOSSES = ("l1", "l2", "v2v")
+#: The values of ``residual_head``: the paper's decoder alone, or it plus an MLP head.
+RESIDUAL_HEADS = ("conv", "mlp")
 
 
 def _coma_optimizer() -> OptimizerConfig:
@@ -87,7 +97,12 @@ class ComaConfig(RecipeConfig):
         spiral_dilation: dilation of the spirals (1 = none; SpiralNet++ uses 1 on CoMA data).
         residual: ``"none"`` (the paper's autoencoder) or ``"linear"`` (PCA-L plus the networks'
             residual; see the module docstring).
-        loss: ``"l1"`` (paper) or ``"l2"`` (mean squared error), on normalised coordinates.
+        residual_head: ``"conv"`` (the paper's decoder is the whole residual) or ``"mlp"`` (not
+            in the paper: plus an MLP from the latent to per-vertex offsets, its last layer zero;
+            needs ``residual="linear"``; see the module docstring).
+        head_hidden: width of the two hidden layers of the MLP head (``residual_head="mlp"``).
+        loss: ``"l1"`` (paper) or ``"l2"`` (mean squared error), on normalised coordinates, or
+            ``"v2v"`` (not in the paper: the mean vertex distance in mm).
         optimizer: optimizer and learning-rate schedule.
     """
 
@@ -101,6 +116,8 @@ class ComaConfig(RecipeConfig):
     backbone: str = "cheb"
     spiral_length: int = 9
     spiral_dilation: int = 1
+    residual_head: str = "conv"
+    head_hidden: int = 512
     loss: str = "l1"
     optimizer: OptimizerConfig = field(default_factory=_coma_optimizer)
 
@@ -122,6 +139,14 @@ class ComaConfig(RecipeConfig):
         if self.spiral_length < 1 or self.spiral_dilation < 1:
             raise ValueError(f"config spiral_length / spiral_dilation: expected >= 1, got "
                              f"{self.spiral_length} / {self.spiral_dilation}")
+        if self.residual_head not in RESIDUAL_HEADS:
+            raise ValueError(f"config residual_head: expected one of {list(RESIDUAL_HEADS)}, got "
+                             f"{self.residual_head!r}")
+        if self.residual_head == "mlp" and self.residual != "linear":
+            raise ValueError(f"config residual_head: 'mlp' is a head of residual=linear, got residual="
+                             f"{self.residual!r}")
+        if self.head_hidden < 1:
+            raise ValueError(f"config head_hidden: expected >= 1, got {self.head_hidden}")
         if self.loss not in _LOSSES:
             raise ValueError(f"config loss: expected one of {list(_LOSSES)}, got {self.loss!r}")
         self.optimizer.validate()
@@ -138,8 +163,9 @@ class Coma(FaceModel):
     Config keys (``model.json``): num_vertices, num_faces, latent, channels, K, activation,
     level_vertices (V_0..V_n), laplacian_nnz (levels 0..n-1), down_nnz, up_nnz (levels 1..n),
     backbone ("cheb" when absent: checkpoints from before the switch), spiral_length, residual
-    ("none" when absent). With ``residual="linear"`` also the buffers ``lin_basis`` (3V, L) and
-    ``lin_sd`` (L,) float32, the PCA the networks correct.
+    ("none" when absent), residual_head and head_hidden ("conv" when absent). With
+    ``residual="linear"`` also the buffers ``lin_basis`` (3V, L) and ``lin_sd`` (L,) float32, the
+    PCA the networks correct; with ``residual_head="mlp"`` the parameters ``head.*``.
     """
 
     capabilities = frozenset({"reconstruct"})
@@ -195,6 +221,17 @@ class Coma(FaceModel):
             for layer in (self.enc_fc, self.out_conv):  # the untrained model is the linear one
                 for p in layer.parameters():
                     nn.init.zeros_(p)
+        self.residual_head = cfg.get("residual_head", "conv")
+        if self.residual_head not in RESIDUAL_HEADS:
+            raise ValueError(f"coma config: residual_head expected one of {list(RESIDUAL_HEADS)}, got "
+                             f"{self.residual_head!r}")
+        if self.residual_head == "mlp":
+            if self.residual != "linear":
+                raise ValueError("coma config: residual_head='mlp' needs residual='linear'")
+            hidden = int(cfg["head_hidden"])
+            self.head = nn.Sequential(nn.Linear(latent, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(),
+                                      nn.Linear(hidden, 3 * sizes[0]))
+            zero_last_layer(self.head)  # still exactly PCA-L untrained
 
     # -- construction from data ---------------------------------------------------------------
     @classmethod
@@ -246,6 +283,8 @@ class Coma(FaceModel):
             "backbone": config.backbone, "spiral_length": int(config.spiral_length),
             "residual": config.residual,
         }
+        if config.residual_head != "conv":  # absent: the paper's decoder alone (older checkpoints)
+            model_config.update(residual_head=config.residual_head, head_hidden=int(config.head_hidden))
         matrices = {"down": downs, "up": ups, "spirals": spirals}
         if laps:
             matrices["laplacians"] = laps
@@ -287,6 +326,8 @@ class Coma(FaceModel):
         for up, conv in zip(reversed(self.ups), self.dec_convs):
             h = self.act(conv(up(h)))
         out = self.out_conv(h)
+        if self.residual_head == "mlp":
+            out = out + self.head(z).view(z.shape[0], -1, 3)
         if self.residual == "linear":
             lin = ((z * self.lin_sd) @ self.lin_basis.T).view(z.shape[0], -1, 3)  # (B, V, 3) mm from mean
             out = out + lin / self.std
