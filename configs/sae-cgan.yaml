@@ -32,6 +32,10 @@ dis_optimizer:
 # residual: none (the paper's SAE) or linear (the linear identity + expression model of the
 # training faces plus the networks' zero-initialised residual; needs a neutral per identity)
 residual: none
+# class_grad: codes (the paper: the identity / expression cross-entropies train the heads and the
+# encoders) or heads (the heads alone on detached codes; for residual=linear, whose prior's codes
+# the untrained heads' cross-entropies would otherwise push off in the first epoch)
+class_grad: codes
 # val_fraction / val_by: faces held out from the SAE for early stopping (val/v2v_mm), by sample or
 # by identity; the cGAN then learns the best SAE's codes
 val_fraction: 0.0

@@ -459,6 +459,34 @@ def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the
         resolve_config(SaeCganConfig, TINY, ["residual=pca"])
 
 
+def test_class_grad_heads_trains_the_heads_and_leaves_the_codes_to_the_reconstruction(store_path, tmp_path):
+    # class_grad=heads (not in the paper): the class terms reach the heads only, so the encoders and
+    # the decoder train exactly as with id_weight=exp_weight=0 while the heads still learn
+    from facefactor.config import resolve_config
+
+    with pytest.raises(ValueError, match="config class_grad: expected one of"):
+        resolve_config(SaeCganConfig, TINY, ["class_grad=encoders"])
+    store = Store.open(store_path)
+    train = np.sort(store.split("default").train)
+    base = ["residual=linear", "epochs=2", "gan_epochs=1"]
+    # the networks' initial weights come from the global RNG at build time: the same for both
+    torch.manual_seed(0)
+    heads = SaeCgan.train_model(store, train, resolve_config(SaeCganConfig, TINY, base + ["class_grad=heads"]),
+                                tmp_path / "heads")
+    torch.manual_seed(0)
+    plain = SaeCgan.train_model(store, train, resolve_config(SaeCganConfig, TINY, base + ["id_weight=0",
+                                                                                          "exp_weight=0"]),
+                                tmp_path / "plain")
+    x = torch.as_tensor(np.asarray(store.vertices[train]), dtype=torch.float32)
+    with torch.no_grad():
+        same = heads.decode(heads.encode(x))
+        assert torch.equal(same, plain.decode(plain.encode(x)))
+        for name, p in heads.id_head.named_parameters():
+            assert not torch.equal(p, dict(plain.id_head.named_parameters())[name])  # the heads learnt
+    acc = [float(r["train/id_acc"]) for r in _log(tmp_path / "heads" / "sae" / "log.csv")]
+    assert acc[-1] > acc[0], acc
+
+
 def test_part_swap_composites_are_left_out_of_the_identity_term(store_path, tmp_path):
     from facefactor.workflow import train_run
 

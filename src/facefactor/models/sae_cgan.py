@@ -42,6 +42,11 @@ top of the closed-form linear identity + expression model fitted on the same tra
 where the last layers of E_i, E_e and D_res start at zero, so the untrained SAE is the linear
 model (the residuals output in ``offset_scale`` units, the data's RMS spread, like the offsets).
 The classification heads, the code statistics and the cGAN work on these codes unchanged.
+``class_grad="heads"`` (not in the paper) detaches the codes from the class terms of eq. 1: the
+heads still learn to classify them, the encoders learn from the reconstruction alone. With
+``residual="linear"`` and the paper's ``"codes"`` the untrained heads' cross-entropies (about
+log 130 against a reconstruction term of 0.02) move the codes off the prior's within the first
+epoch, and early stopping keeps the untrained model.
 
 With ``condition=au`` the AU vectors are standardised per column by the training samples' mean
 and std (buffers ``au_mean``/``au_std``; a column constant in training gets std 1) wherever they
@@ -88,10 +93,13 @@ __all__ = [
     "SaeCgan",
     "Z_ID_MODES",
     "CONDITIONS",
+    "CLASS_GRADS",
 ]
 
 Z_ID_MODES = ("onehot", "gaussian")
 CONDITIONS = ("class", "au")
+#: Where the class terms of the SAE loss send their gradient (``SaeCganConfig.class_grad``).
+CLASS_GRADS = ("codes", "heads")
 _ACTIVATIONS = {"relu": nn.ReLU, "leaky_relu": lambda: nn.LeakyReLU(0.2), "elu": nn.ELU}
 
 
@@ -112,6 +120,13 @@ class SaeCganConfig(RecipeConfig):
         decoder_hidden: hidden widths of the shared decoder.
         activation: "relu", "leaky_relu" or "elu".
         recon_weight, id_weight, exp_weight: weights of the three terms of eq. 1 (paper: 1 each).
+        class_grad: where the identity and expression terms of eq. 1 send their gradient:
+            ``"codes"`` (the paper: the heads and, through the codes, the encoders) or ``"heads"``
+            (not in the paper: the heads alone, on detached codes; the encoders learn from the
+            reconstruction only). For ``residual="linear"``: the prior's codes already separate
+            identity from expression, and with ``"codes"`` the untrained heads' cross-entropies
+            (log of the class counts, ~300x the prior's reconstruction term) move the codes off
+            the prior in the first epoch (held-out E_avd 0.198 -> 2.5 mm on ``corrective``).
         z_id: "onehot" or "gaussian" identity condition (Table 1's two variants).
         id_code_dim: size of the Gaussian identity condition (``z_id=gaussian``).
         condition: "class" (expression class one-hot) or "au" (the store's "au" label vector).
@@ -156,6 +171,7 @@ class SaeCganConfig(RecipeConfig):
     recon_weight: float = 1.0
     id_weight: float = 1.0
     exp_weight: float = 1.0
+    class_grad: str = "codes"
     z_id: str = "onehot"
     id_code_dim: int = 64
     condition: str = "class"
@@ -184,6 +200,8 @@ class SaeCganConfig(RecipeConfig):
             raise ValueError(f"config z_id: expected one of {list(Z_ID_MODES)}, got {self.z_id!r}")
         if self.condition not in CONDITIONS:
             raise ValueError(f"config condition: expected one of {list(CONDITIONS)}, got {self.condition!r}")
+        if self.class_grad not in CLASS_GRADS:
+            raise ValueError(f"config class_grad: expected one of {list(CLASS_GRADS)}, got {self.class_grad!r}")
         for name in ("recon_weight", "id_weight", "exp_weight", "gan_class_weight", "au_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")

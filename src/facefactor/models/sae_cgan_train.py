@@ -75,6 +75,7 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
     use_au = config.condition == "au"
     data = _SaeDataset(store.torch_dataset(idx), id_class, exp_class, au if use_au else None)
     weights = (config.recon_weight, config.id_weight, config.exp_weight)
+    heads_only = config.class_grad == "heads"
 
     def sae_step(m: SaeCgan, batch: dict[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
         x = m.offsets(batch["vertices"])
@@ -83,7 +84,8 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
         id_class = batch["id_class"]
         if "part_donor" in batch:  # a composite is a new identity, of no training class
             id_class = torch.where(batch["part_donor"] >= 0, torch.full_like(id_class, NO_CLASS), id_class)
-        loss, logs = sae_loss(m.decode_offsets(zi, ze), x, m.id_head(zi), id_class, m.exp_head(ze),
+        ci, ce = (zi.detach(), ze.detach()) if heads_only else (zi, ze)  # class_grad=heads: the heads alone
+        loss, logs = sae_loss(m.decode_offsets(zi, ze), x, m.id_head(ci), id_class, m.exp_head(ce),
                               target, weights)
         with torch.no_grad():
             known = id_class != NO_CLASS
