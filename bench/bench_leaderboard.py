@@ -91,6 +91,9 @@ def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool) -> list[t
         ("sae-cgan", "full", cfg("sae-cgan"), epochs["sae-cgan"]),
         ("sae-cgan", "residual=linear", cfg("sae-cgan"),
          epochs["sae-cgan"] + ["residual=linear", "val_fraction=0.1", "val_by=identity"]),
+        # not in the paper: the class terms train the heads only (models/sae_cgan.py, class_grad)
+        ("sae-cgan", "residual=linear heads", cfg("sae-cgan"),
+         epochs["sae-cgan"] + ["residual=linear", "val_fraction=0.1", "val_by=identity", "class_grad=heads"]),
     ]
 
 
@@ -362,7 +365,8 @@ def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
                 if method == "pca" or (method, variant) in (("dr-vae", "w/o DR"), ("vae-gan", "-ne-gt -id-dis"),
                                                             ("vae-gan", "residual=linear"),
                                                             ("sae-cgan", "residual=linear"),
-                                                            ("coma", "residual=linear mlp")):
+                                                            ("coma", "residual=linear mlp"),
+                                                            ("sae-cgan", "residual=linear heads")):
                     continue
                 if args.methods and method not in args.methods:
                     continue
