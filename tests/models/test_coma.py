@@ -248,7 +248,7 @@ def test_mlp_residual_head_starts_as_pca_trains_and_reloads(store: Path, tmp_pat
     assert float(fresh.head[-1].weight.grad.abs().sum()) > 0
     trained = Coma.train_model(st, train, _tiny(epochs=12, residual="linear", latent=4, residual_head="mlp",
                                                 head_hidden=32), tmp_path / "run")
-    assert float(trained.head[-1].weight.abs().sum()) > 0
+    assert float(trained.head[-1].weight.detach().abs().sum()) > 0
     with torch.no_grad():
         err = float((trained.reconstruct(x) - x).norm(dim=-1).mean())
     pca_err = float((ref.reconstruct(x).float() - x).norm(dim=-1).mean())
