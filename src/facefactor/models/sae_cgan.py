@@ -45,7 +45,7 @@ The classification heads, the code statistics and the cGAN work on these codes u
 ``class_grad="heads"`` (not in the paper) detaches the codes from the class terms of eq. 1: the
 heads still learn to classify them, the encoders learn from the reconstruction alone. With
 ``residual="linear"`` and the paper's ``"codes"`` the untrained heads' cross-entropies (about
-log 130 against a reconstruction term of 0.02) move the codes off the prior's within the first
+log of the class counts, 4-5, against a reconstruction term of 0.02) move the codes off the prior's within the first
 epoch, and early stopping keeps the untrained model.
 
 With ``condition=au`` the AU vectors are standardised per column by the training samples' mean
@@ -126,7 +126,7 @@ class SaeCganConfig(RecipeConfig):
             reconstruction only). For ``residual="linear"``: the prior's codes already separate
             identity from expression, and with ``"codes"`` the untrained heads' cross-entropies
             (log of the class counts, ~300x the prior's reconstruction term) move the codes off
-            the prior in the first epoch (held-out E_avd 0.198 -> 2.5 mm on ``corrective``).
+            the prior in the first epoch (held-out E_avd 0.19 -> 2.6 mm on ``corrective``).
         z_id: "onehot" or "gaussian" identity condition (Table 1's two variants).
         id_code_dim: size of the Gaussian identity condition (``z_id=gaussian``).
         condition: "class" (expression class one-hot) or "au" (the store's "au" label vector).
