@@ -77,6 +77,10 @@ def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool) -> list[t
          # its own budget where the profile gives one: the residual learns slowly (docs/benchmarks.md)
          epochs.get("coma-residual", epochs["coma"])
          + ["residual=linear", "val_fraction=0.1", "val_by=identity", "optimizer.name=adamw"]),
+        # not in the paper: an MLP head from the code to every vertex beside the decoder (models/coma.py)
+        ("coma", "residual=linear mlp", cfg("coma"),
+         epochs.get("coma-residual-mlp", epochs.get("coma-residual", epochs["coma"]))
+         + ["residual=linear", "val_fraction=0.1", "val_by=identity", "optimizer.name=adamw", "residual_head=mlp"]),
         ("dr-vae", "full", dr_cfg, epochs["dr-vae"]),
         ("dr-vae", "w/o DR", dr_cfg, epochs["dr-vae"] + ["representation=euclidean"]),
         ("dr-vae", "residual=linear", dr_cfg,
@@ -90,6 +94,9 @@ def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool) -> list[t
         ("sae-cgan", "full", cfg("sae-cgan"), epochs["sae-cgan"]),
         ("sae-cgan", "residual=linear", cfg("sae-cgan"),
          epochs["sae-cgan"] + ["residual=linear", "val_fraction=0.1", "val_by=identity"]),
+        # not in the paper: the class terms train the heads only (models/sae_cgan.py, class_grad)
+        ("sae-cgan", "residual=linear heads", cfg("sae-cgan"),
+         epochs["sae-cgan"] + ["residual=linear", "val_fraction=0.1", "val_by=identity", "class_grad=heads"]),
     ]
 
 
@@ -111,6 +118,7 @@ PROFILES: dict[str, dict[str, Any]] = {
     # CoMA (``sizes_methods``).
     "cpu": {"store": {"ids": 150, "decimate": 600}, "tiny": False, "train_sample": 500, "refine": 100,
             "epochs": {"coma": ["epochs=8"] + _ADAM, "coma-residual": ["epochs=24"] + _ADAM,
+                       "coma-residual-mlp": ["epochs=24"] + _ADAM + ["optimizer.schedule=cosine", "loss=v2v"],
                        "dr-vae": ["epochs=1", "augment=0"],
                        "vae-gan": ["epochs=6", "dis_pretrain_epochs=2"], "sae-cgan": ["epochs=20", "gan_epochs=40"]},
             "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600, "decimate": 600},
@@ -374,7 +382,9 @@ def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
             for method, variant, config, overrides in _methods(prof["epochs"], latent_id, prof["tiny"]):
                 if method == "pca" or (method, variant) in (("dr-vae", "w/o DR"), ("vae-gan", "-ne-gt -id-dis"),
                                                             ("vae-gan", "residual=linear"),
-                                                            ("sae-cgan", "residual=linear")):
+                                                            ("sae-cgan", "residual=linear"),
+                                                            ("coma", "residual=linear mlp"),
+                                                            ("sae-cgan", "residual=linear heads")):
                     continue
                 if args.methods and method not in args.methods:
                     continue

@@ -14,6 +14,10 @@ spiral_length: 9
 spiral_dilation: 1
 # residual: none (the paper's autoencoder) or linear (PCA of the same latent size plus the networks' residual)
 residual: none
+# residual_head (residual=linear only): conv (the paper's decoder is the residual) or mlp (not in
+# the paper: plus an MLP latent -> per-vertex offsets, head_hidden wide, its last layer zero)
+residual_head: conv
+head_hidden: 512
 # val_by: what val_fraction holds out, sample or identity (early stopping on new identities)
 val_by: sample
 # part_swap: probability of a part-swapped composite per training face (needs part labels)
@@ -22,6 +26,7 @@ part_swap: 0.0
 # new_ids_kind: linear (samples of the linear identity model) or interpolate (between two training neutrals)
 new_ids: 0.0
 new_ids_kind: linear
+# loss: l1 (paper) or l2 of the normalised coordinates, or v2v (not in the paper: mean vertex distance, mm)
 loss: l1
 val_fraction: 0.0
 epochs: 300

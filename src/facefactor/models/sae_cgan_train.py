@@ -79,6 +79,7 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
     use_au = config.condition == "au"
     data = _SaeDataset(store.torch_dataset(idx), id_class, exp_class, au if use_au else None)
     weights = (config.recon_weight, config.id_weight, config.exp_weight)
+    heads_only = config.class_grad == "heads"
 
     def sae_step(m: SaeCgan, batch: dict[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
         x = m.offsets(batch["vertices"])
@@ -88,7 +89,8 @@ def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConf
         for key in ("part_donor", "new_identity"):  # a composite or a new identity: of no training class
             if key in batch:
                 id_class = torch.where(batch[key] >= 0, torch.full_like(id_class, NO_CLASS), id_class)
-        loss, logs = sae_loss(m.decode_offsets(zi, ze), x, m.id_head(zi), id_class, m.exp_head(ze),
+        ci, ce = (zi.detach(), ze.detach()) if heads_only else (zi, ze)  # class_grad=heads: the heads alone
+        loss, logs = sae_loss(m.decode_offsets(zi, ze), x, m.id_head(ci), id_class, m.exp_head(ce),
                               target, weights)
         with torch.no_grad():
             known = id_class != NO_CLASS
