@@ -512,3 +512,19 @@ def test_new_identities_are_left_out_of_the_identity_term(store_path, tmp_path):
     rows = _log(run / "sae" / "log.csv")
     assert all(float(r["train/id_ce"]) == 0.0 and float(r["train/id_acc"]) == 0.0 for r in rows)
     assert all(math.isfinite(float(r["train/l1"])) and float(r["train/exp"]) > 0 for r in rows)
+
+
+def test_initial_weights_are_a_function_of_the_seed_alone(store_path, tmp_path):
+    import torch
+
+    from facefactor.config import resolve_config
+
+    # two trainings in one process, the global stream moved in between: the same model
+    store = Store.open(store_path)
+    cfg = resolve_config(SaeCganConfig, TINY, ["epochs=1", "gan_epochs=1"])
+    runs = []
+    for k in range(2):
+        torch.rand(17 + k)
+        runs.append(SaeCgan.train_model(store, store.split("default").train, cfg, tmp_path / f"r{k}"))
+    a, b = (r.state_dict() for r in runs)
+    assert all(torch.equal(a[k], b[k]) for k in a)

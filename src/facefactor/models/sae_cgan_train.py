@@ -28,8 +28,10 @@ _HOLDOUT_STREAM = 0x5AE
 def train_sae_cgan(cls: Any, store: Any, train_indices: Any, config: SaeCganConfig, run_dir: Path) -> "SaeCgan":
     """The training of :meth:`facefactor.models.sae_cgan.SaeCgan.train_model` (``cls`` the model class)."""
     from facefactor.models._checks import as_index_array
+    from facefactor.train import seed_everything
 
     config.validate()
+    seed_everything(config.seed)  # the initial weights are a function of the seed alone
     run_dir = Path(run_dir)
     idx = np.sort(as_index_array(train_indices, len(store), "train_indices"))
     if idx.size < 1:
