@@ -59,9 +59,12 @@ NEURAL = ("coma", "dr-vae", "vae-gan", "sae-cgan")
 _ADAM = ["optimizer.name=adam", "optimizer.lr=1e-3", "optimizer.schedule=constant"]
 
 
-def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool) -> list[tuple[str, str, str | None, list[str]]]:
-    """(method, variant, config file, overrides) of a profile. ``latent_id`` is filled in per store."""
-    cfg = (lambda name: f"configs/{name}-tiny.yaml") if tiny else (lambda name: None)
+def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool, configs: dict[str, str] | None = None
+             ) -> list[tuple[str, str, str | None, list[str]]]:
+    """(method, variant, config file, overrides) of a profile. ``latent_id`` is filled in per store;
+    ``configs`` names a profile's own config file of a method (else its tiny one, or the defaults)."""
+    configs = configs or {}
+    cfg = (lambda name: configs.get(name, f"configs/{name}-tiny.yaml")) if tiny else (lambda name: configs.get(name))
     dr_cfg = "configs/dr-vae-quick.yaml" if tiny else "configs/dr-vae-cpu.yaml"
     return [
         ("pca", "75", None, ["latent=75"]),
@@ -79,6 +82,10 @@ def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool) -> list[t
         ("dr-vae", "residual=linear", dr_cfg,
          epochs["dr-vae"] + ["residual=linear", "val_fraction=0.1", "val_by=identity"]),
         ("dr-vae", "part_swap=0.5", dr_cfg, epochs["dr-vae"] + ["part_swap=0.5"]),
+        # the thesis's model ("Ours", Gu 2024 Tables 3.1-3.3): no neutral ground truth, D_ID makes the
+        # identity branch neutral; "-ne-gt -id-dis" is its D_ID ablation (Table 3.5), "+ne-gt +id-dis"
+        # the variant trained on each identity's neutral ("Ours+ne-gt")
+        ("vae-gan", "full", cfg("vae-gan"), epochs["vae-gan"] + ["neutral_gt=false", "id_dis=true"]),
         ("vae-gan", "+ne-gt +id-dis", cfg("vae-gan"), epochs["vae-gan"] + ["neutral_gt=true", "id_dis=true"]),
         ("vae-gan", "-ne-gt -id-dis", cfg("vae-gan"), epochs["vae-gan"] + ["neutral_gt=false", "id_dis=false"]),
         ("vae-gan", "residual=linear", cfg("vae-gan"),
@@ -106,10 +113,16 @@ PROFILES: dict[str, dict[str, Any]] = {
     # CoMA ~5 min, VAE-GAN 2 x ~5 min, SAE-cGAN ~5 min: ~45 min, 4 regimes ~3 h. An estimate, not
     # a measurement: the data-size curve (``sizes``) runs beside it only for the linear models and
     # CoMA (``sizes_methods``).
+    # VAE-GAN: configs/vae-gan-cpu.yaml (960 faces of joint training after 640 of D_ID pretraining,
+    # ~12 min per run with D_ID under load: its measured costs are in that file); the D_ID ablation
+    # runs on ``corrective`` only (``only_regimes``), where the mean-face expression targets are
+    # wrong by construction, and "+ne-gt +id-dis" not at all (the residual row has its neutrals).
     "cpu": {"store": {"ids": 150, "decimate": 600}, "tiny": False, "train_sample": 500, "refine": 100,
             "epochs": {"coma": ["epochs=8"] + _ADAM, "coma-residual": ["epochs=24"] + _ADAM,
                        "dr-vae": ["epochs=1", "augment=0"],
-                       "vae-gan": ["epochs=6", "dis_pretrain_epochs=2"], "sae-cgan": ["epochs=20", "gan_epochs=40"]},
+                       "vae-gan": [], "sae-cgan": ["epochs=20", "gan_epochs=40"]},
+            "configs": {"vae-gan": "configs/vae-gan-cpu.yaml"},
+            "only_regimes": {("vae-gan", "-ne-gt -id-dis"): ("corrective",), ("vae-gan", "+ne-gt +id-dis"): ()},
             "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600, "decimate": 600},
             "sizes_methods": ["linear", "bilinear", "coma"]},
     # the papers' sizes: the full narrow ICT face, default epochs of every method.
@@ -264,7 +277,7 @@ def _refined_row(plain: dict[str, Any], run: Path, store: Any, n_train: int, ste
 
 def _plan(store: Any, prof: dict[str, Any]) -> list[tuple[str, str, str | None, list[str]]]:
     n_ids = _n_train_ids(store)
-    rows = _methods(prof["epochs"], str(min(50, n_ids - 1)), prof["tiny"])
+    rows = _methods(prof["epochs"], str(min(50, n_ids - 1)), prof["tiny"], prof.get("configs"))
     if not prof["tiny"]:
         # the closed forms at the code size of SAE-cGAN's (100 + 30) and VAE-GAN's (64 + 64) models,
         # so that each neural row has a linear baseline of its own latent size
@@ -285,6 +298,8 @@ def table(args: argparse.Namespace, runs: Path) -> tuple[list[dict[str, Any]], l
         store = Store.open(store_path)
         for method, variant, config, overrides in _plan(store, prof):
             if method not in available_models() or (args.methods and method not in args.methods):
+                continue
+            if regime not in prof.get("only_regimes", {}).get((method, variant), (regime,)):
                 continue
             run = runs / regime / f"{method}-{variant.replace(' ', '_').replace('/', '')}"
             t0 = time.perf_counter()
@@ -351,8 +366,10 @@ def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
         store = Store.open(store_path)
         for n, split in zip(prof["sizes"], names):
             latent_id = str(min(50, n - 1))
-            for method, variant, config, overrides in _methods(prof["epochs"], latent_id, prof["tiny"]):
+            for method, variant, config, overrides in _methods(prof["epochs"], latent_id, prof["tiny"],
+                                                               prof.get("configs")):
                 if method == "pca" or (method, variant) in (("dr-vae", "w/o DR"), ("vae-gan", "-ne-gt -id-dis"),
+                                                            ("vae-gan", "+ne-gt +id-dis"),
                                                             ("vae-gan", "residual=linear"),
                                                             ("sae-cgan", "residual=linear")):
                     continue

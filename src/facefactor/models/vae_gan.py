@@ -135,6 +135,12 @@ class VaeGanConfig(RecipeConfig):
         dis_pretrain_epochs: epochs of D_ID pretraining before the joint training (Gu: 50 CoMA,
             100 BU-3DFE and FaceScape); 0 for none.
         dis_pretrain_batch_size: its batch (Gu: 32).
+        faces_per_epoch: faces in an epoch of the joint training, each drawn uniformly (with
+            replacement, by the run's seeded generator) from the training faces; 0 (default) for
+            Gu's epochs, every training face once. A budget switch (configs/vae-gan-cpu.yaml): the
+            networks and losses are unchanged, an epoch is shorter, so that the learning curve
+            and early stopping see the model more often than once per full pass.
+        dis_pretrain_faces_per_epoch: the same for D_ID's pretraining epochs; 0 for full epochs.
         residual: ``"none"`` (the thesis's networks) or ``"linear"`` (the linear identity +
             expression model of the training faces plus the networks' residual; see the module
             docstring). Needs a neutral face of every training identity.
@@ -179,6 +185,8 @@ class VaeGanConfig(RecipeConfig):
     lap_only_without_neutral_gt: bool = True
     dis_pretrain_epochs: int = 100
     dis_pretrain_batch_size: int = 32
+    faces_per_epoch: int = 0
+    dis_pretrain_faces_per_epoch: int = 0
     optimizer: OptimizerConfig = field(default_factory=_gu_optimizer)
     dis_optimizer: OptimizerConfig = field(default_factory=_gu_optimizer)
 
@@ -212,8 +220,14 @@ class VaeGanConfig(RecipeConfig):
         for name in ("lambda1", "lambda2", "lambda3", "lambda4", "lambda5", "alpha1", "alpha2"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
-        if self.dis_pretrain_epochs < 0:
-            raise ValueError(f"config dis_pretrain_epochs: expected >= 0, got {self.dis_pretrain_epochs}")
+        for name in ("dis_pretrain_epochs", "faces_per_epoch", "dis_pretrain_faces_per_epoch"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
+        for name, batch in (("faces_per_epoch", "batch_size"), ("dis_pretrain_faces_per_epoch",
+                                                                "dis_pretrain_batch_size")):
+            if 0 < getattr(self, name) < getattr(self, batch) and self.drop_last:
+                raise ValueError(f"config {name}: {getattr(self, name)} faces make no batch of {batch}="
+                                 f"{getattr(self, batch)} with drop_last=true (expected 0 or >= {getattr(self, batch)})")
         self.optimizer.validate()
         self.dis_optimizer.validate()
 

@@ -22,7 +22,7 @@ from facefactor.train.trainer import StepContext
 if TYPE_CHECKING:
     from facefactor.models.vae_gan import GeneratorOutput, VaeGan, VaeGanConfig
 
-__all__ = ["DiscriminatorPretrainStep", "PairDataset", "PairSwapCollate", "VaeGanStep", "train_vae_gan"]
+__all__ = ["DiscriminatorPretrainStep", "EpochSample", "PairDataset", "PairSwapCollate", "VaeGanStep", "train_vae_gan"]
 
 #: VAE-GAN's random stream of the validation hold-out (facefactor.train.holdout).
 _HOLDOUT_STREAM = 0x6A9
@@ -46,14 +46,19 @@ def train_vae_gan(cls: Any, store: Any, train_indices: Any, config: VaeGanConfig
     if config.id_dis and np.unique(identity[fit_idx]).size < 2:
         raise ValueError("vae-gan: the identity discriminator (id_dis=true) needs at least two training "
                          f"identities, got {np.unique(identity[fit_idx]).size}")
-    mean_face = store.mean_face(fit_idx)
+    # residual="linear": the linear model (and the normalisation it is expressed in) of ALL the
+    # training faces, as facefactor's linear model of the same split; the networks learn on fit_idx
+    # and are stopped on val_idx. The held-out identities are then in-sample for the prior, so a
+    # trained epoch is chosen only where it beats the prior on them (conservative).
+    prior_idx = idx if config.residual == "linear" else fit_idx
+    mean_face = store.mean_face(prior_idx)
     model = cls.build(mean_face, store.faces, config)
     if config.residual == "linear":
         from facefactor.models.residual import LinearPrior, offset_rms
 
-        model.set_prior(LinearPrior.fit(store.vertices, identity, samples.is_neutral, fit_idx, config.latent_id,
+        model.set_prior(LinearPrior.fit(store.vertices, identity, samples.is_neutral, prior_idx, config.latent_id,
                                         config.latent_exp, seed=config.seed),
-                        offset_rms(store.vertices, fit_idx, mean_face) or 1.0)
+                        offset_rms(store.vertices, prior_idx, mean_face) or 1.0)
     targets = _expression_targets(store, fit_idx, config)
     joint_kwargs: dict[str, Any] = {}
     if config.part_swap > 0:
@@ -62,12 +67,13 @@ def train_vae_gan(cls: Any, store: Any, train_indices: Any, config: VaeGanConfig
         joint_kwargs["collate_fn"] = PairSwapCollate(store, fit_idx, targets, config.part_swap, config.seed)
     val_targets = _expression_targets(store, val_idx, config, like=(fit_idx, targets)) if n_val else None
 
-    def dataset(indices: np.ndarray, tg: dict[str, Any], same: bool, other: bool) -> PairDataset:
-        return PairDataset(store.path, indices, identity, tg, same=same, other=other)
+    def dataset(indices: np.ndarray, tg: dict[str, Any], same: bool, other: bool, per_epoch: int = 0) -> Any:
+        data = PairDataset(store.path, indices, identity, tg, same=same, other=other)
+        return EpochSample(data, per_epoch) if per_epoch else data
 
     stages = []
     if config.id_dis:  # Gu §3.2: D_ID is pre-trained on real pairs before the joint training
-        stages.append(Stage("pretrain_dis", dataset(fit_idx, targets, True, True),
+        stages.append(Stage("pretrain_dis", dataset(fit_idx, targets, True, True, config.dis_pretrain_faces_per_epoch),
                             {"dis": (model.discriminator.parameters, config.dis_optimizer)},
                             step=DiscriminatorPretrainStep(),
                             config={"epochs": config.dis_pretrain_epochs,
@@ -78,7 +84,8 @@ def train_vae_gan(cls: Any, store: Any, train_indices: Any, config: VaeGanConfig
         optimizers["dis"] = (model.discriminator.parameters, config.dis_optimizer)
     lap = FixedSparseMatrix(smoothness_laplacian(store.faces, store.num_vertices), dtype=torch.float32)
     step = VaeGanStep(config.loss_weights(), lap, id_dis=config.id_dis)
-    stages.append(Stage("", dataset(fit_idx, targets, config.id_dis, False), optimizers, step=step,
+    stages.append(Stage("", dataset(fit_idx, targets, config.id_dis, False, config.faces_per_epoch), optimizers,
+                        step=step,
                         trainer_kwargs={"val_data": dataset(val_idx, val_targets, False, False) if n_val else None,
                                         "val_fn": step.validate if n_val else None,
                                         "best_metric": "val/v2v_mm" if n_val else "train/gen/v2v_mm",
@@ -208,6 +215,30 @@ class PairDataset(torch.utils.data.Dataset):
         return item
 
 
+class EpochSample(torch.utils.data.Dataset):
+    """``n`` items per epoch, each an item of ``data`` drawn uniformly with replacement by torch's
+    global generator (seeded and checkpointed by the Trainer, as :class:`PairDataset`'s partners):
+    shorter epochs of the same distribution of faces (``faces_per_epoch``).
+
+    Args:
+        data: a map-style dataset.
+        n: items per epoch (>= 1).
+    """
+
+    def __init__(self, data: Any, n: int):
+        if n < 1 or len(data) < 1:
+            raise ValueError(f"EpochSample: expected n >= 1 items of a non-empty dataset, got n={n} of {len(data)}")
+        self.data, self.n = data, int(n)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, k: int) -> Any:
+        if not 0 <= k < self.n:
+            raise IndexError(f"EpochSample: item {k} of {self.n}")
+        return self.data[int(torch.randint(len(self.data), ()))]
+
+
 class PairSwapCollate:
     """``part_swap`` for the VAE-GAN's pairs: a DataLoader collate function of :class:`PairDataset`
     items that replaces faces by part-swapped composites (:class:`facefactor.data.PartSwapAugment`,
@@ -295,6 +326,20 @@ def _eval_mode(module: nn.Module) -> Iterator[None]:
         module.train(was)
 
 
+@contextlib.contextmanager
+def _frozen(module: nn.Module) -> Iterator[None]:
+    """Build the graph of ``module``'s forward without its parameters (no gradient for them),
+    then restore their ``requires_grad``."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+
+
 class DiscriminatorPretrainStep:
     """D_ID pretraining (§3.2.2): real (same identity, input) vs fake (other identity, input), 1:1."""
 
@@ -372,7 +417,10 @@ class VaeGanStep:
             ctx.optimize("dis", d_loss)
             logs["dis/loss"] = d_loss.detach()
             logs.update({f"dis/{k}": v for k, v in discriminator_accuracy(real, fake).items()})
-            with _eval_mode(model.discriminator):
+            # D_ID's parameters out of the graph: the generator's update needs the gradient through
+            # D_ID to X_hat_id, not D_ID's own (its optimizer zeroes them before its next step), so
+            # the weight gradients of its backward are not computed at all (the same update)
+            with _eval_mode(model.discriminator), _frozen(model.discriminator):
                 terms["adv"] = generator_adversarial_loss(model.discriminate_normalized(out.identity, x))
         loss = self.total(terms)
         ctx.optimize("gen", loss)
