@@ -365,23 +365,35 @@ def test_residual_linear_starts_as_the_linear_model_and_early_stopping_keeps_the
     # val_by=identity: the training's hold-out is one whole identity of the five
     fit, val = holdout(train, 0.2, cfg.seed, _HOLDOUT_STREAM, "vae-gan", groups=identity[train])
     assert set(identity[val]).isdisjoint(identity[fit]) and len(val) == 5
-    # the untrained model (posterior means) reconstructs as the linear model of the same faces: 4
-    # training neutrals give an identity rank of 3, the expressions a rank of 3 (of latent 4)
+    # the untrained model (posterior means) reconstructs as the linear model of ALL the training
+    # faces (facefactor's linear model of the split, not of the four identities left after the
+    # hold-out): 5 training neutrals give an identity rank of 4, the expressions a rank of 3
     lin = LinearModel.fit(store.vertices, store.faces, identity, store.samples.is_neutral,
-                          LinearConfig(latent_id=3, latent_exp=4), fit, truncate_exp=True)
-    fresh = VaeGan.build(store.mean_face(fit), store.faces, cfg)
-    fresh.set_prior(LinearPrior.fit(store.vertices, identity, store.samples.is_neutral, fit, 4, 4),
-                    offset_rms(store.vertices, fit, store.mean_face(fit)))
+                          LinearConfig(latent_id=4, latent_exp=4), train, truncate_exp=True)
+    fresh = VaeGan.build(store.mean_face(train), store.faces, cfg)
+    fresh.set_prior(LinearPrior.fit(store.vertices, identity, store.samples.is_neutral, train, 4, 4),
+                    offset_rms(store.vertices, train, store.mean_face(train)))
     fresh.eval()
     # measured: at most 9e-6 mm apart, float32 rounding (coordinates up to 60 mm: an ulp is
     # 4e-6 mm) of one least-squares projection computed in two orders; 1e-4 mm is ten times
     # that and a thousandth of the smallest error a wrong unit or normalisation would make
     assert_starts_as_linear(fresh, lin, store, (fit, val, test))
+    # the held-out identity is in-sample for that prior (its neutral and expressions lie in the
+    # spans fitted): reconstructed to float rounding, where the prior of the four identities left
+    # after the hold-out (rank 3, the old fit) misses it
     untrained = avd_of(fresh, store, val)
-    assert untrained > 0.1  # the held-out identity lies partly outside the span of four neutrals
+    old = VaeGan.build(store.mean_face(fit), store.faces, cfg)
+    old.set_prior(LinearPrior.fit(store.vertices, identity, store.samples.is_neutral, fit, 4, 4),
+                  offset_rms(store.vertices, fit, store.mean_face(fit)))
+    assert untrained < 1e-3 and avd_of(old.eval(), store, val) > 0.1
     # training with early stopping on the held-out identity: the best epoch, the untrained one
-    # (epoch 0) a candidate, so never worse than the linear model there
+    # (epoch 0) a candidate, so never worse than the prior there (conservative: a trained epoch is
+    # kept only where it beats a prior that has seen these faces)
     model = VaeGan.train_model(store, train, cfg, tmp_path / "run")
+    # train_model's prior is that one
+    for key, value in fresh.prior.state_dict().items():
+        torch.testing.assert_close(model.prior.state_dict()[key], value, rtol=0, atol=1e-9, msg=key)
+    torch.testing.assert_close(model.mean_face, fresh.mean_face, rtol=0, atol=0)
     rows = _log(tmp_path / "run" / "log.csv")
     candidates = [untrained] + [r["val/v2v_mm"] for r in rows]
     final = avd_of(model, store, val)
@@ -466,3 +478,84 @@ def test_part_swap_composites_get_the_labels_of_a_new_identity(parts_store, stor
     with pytest.raises(ValueError, match=r"part_swap=0.5 needs part labels \(regions.npy\)"):
         train_run("vae-gan", store_path, tmp_path / "no", config_yaml=TINY,
                   overrides=["epochs=1", "dis_pretrain_epochs=1", "part_swap=0.5"])
+
+
+# -- budgets: shorter epochs, the cpu profile's config, the adversarial term's graph -----------------
+def test_epoch_sample_draws_uniformly_with_the_seeded_generator() -> None:
+    from facefactor.models.vae_gan_train import EpochSample
+
+    data = list(range(5))
+    sample = EpochSample(data, 3)
+    assert len(sample) == 3
+    torch.manual_seed(7)
+    first = [sample[k] for k in range(3)]
+    torch.manual_seed(7)
+    assert [sample[k] for k in range(3)] == first  # the Trainer's seeded stream decides the draws
+    counts = np.bincount([EpochSample(data, 1)[0] for _ in range(5000)], minlength=5)
+    # uniform: each item 1000 +- 4 sd (sd = sqrt(5000 * 0.2 * 0.8) ~ 28)
+    assert counts.sum() == 5000 and np.all(np.abs(counts - 1000) < 4 * 28.3), counts
+    with pytest.raises(IndexError, match="item 3 of 3"):
+        sample[3]
+    with pytest.raises(ValueError, match="EpochSample: expected n >= 1"):
+        EpochSample(data, 0)
+
+
+def test_faces_per_epoch_sets_the_steps_of_each_stage(store_path, tmp_path) -> None:
+    from facefactor.workflow import train_run
+
+    # 25 training faces: full epochs of batch 8 (drop_last) have 3 steps; 16 faces per epoch make 2
+    run = train_run("vae-gan", store_path, tmp_path / "run", config_yaml=TINY,
+                    overrides=["epochs=2", "dis_pretrain_epochs=2", "faces_per_epoch=16",
+                               "dis_pretrain_faces_per_epoch=8"])
+    assert [r["step"] for r in _log(run / "log.csv")] == [2, 4]
+    assert [r["step"] for r in _log(run / "pretrain_dis" / "log.csv")] == [1, 2]
+    with pytest.raises(ValueError, match="config faces_per_epoch: 4 faces make no batch of batch_size=8"):
+        resolve_config(VaeGanConfig, TINY, ["faces_per_epoch=4"])
+    with pytest.raises(ValueError, match="config dis_pretrain_faces_per_epoch: expected >= 0"):
+        resolve_config(VaeGanConfig, TINY, ["dis_pretrain_faces_per_epoch=-1"])
+
+
+def test_cpu_config_is_the_thesis_model_on_a_budget() -> None:
+    cpu = resolve_config(VaeGanConfig, TINY.parent / "vae-gan-cpu.yaml")
+    gu = VaeGanConfig()
+    for name in ("latent_id", "latent_exp", "encoder_point_channels", "encoder_head_channels", "decoder_hidden",
+                 "dis_point_channels", "dis_head_channels", "norm", "lambda1", "lambda2", "lambda3", "lambda4",
+                 "lambda5", "neutral_gt", "id_dis"):
+        assert getattr(cpu, name) == getattr(gu, name), name
+    # the budget docs/benchmarks.md states: 3 x 320 faces of joint training, 640 of D_ID pretraining
+    assert (cpu.epochs * cpu.faces_per_epoch, cpu.batch_size) == (960, 16)
+    assert (cpu.dis_pretrain_epochs * cpu.dis_pretrain_faces_per_epoch, cpu.dis_pretrain_batch_size) == (640, 32)
+    assert (cpu.optimizer.name, cpu.optimizer.lr, cpu.optimizer.schedule) == ("adam", 1e-3, "constant")
+
+
+def test_adversarial_term_without_discriminator_weights_gives_the_same_update(store_path, monkeypatch) -> None:
+    import contextlib
+    import copy
+
+    import facefactor.models.vae_gan_train as vgt
+    from facefactor.train.trainer import StepContext, StepInfo
+
+    store = Store.open(store_path)
+    train = store.split("default").train
+    cfg = resolve_config(VaeGanConfig, TINY, ["neutral_gt=false"])
+    torch.manual_seed(0)
+    model = VaeGan.build(store.mean_face(train), store.faces, cfg)
+    ds = PairDataset(store.path, train, np.asarray(store.samples.identity),
+                     _expression_targets(store, train, cfg), same=True, other=False)
+    batch = torch.utils.data.default_collate([ds[k] for k in range(6)])
+    info = StepInfo(epoch=0, epochs=1, batch_index=0, num_batches=1, step=0, batch_size=6, global_batch_size=6)
+    step = VaeGanStep(cfg.loss_weights(), FixedSparseMatrix(smoothness_laplacian(store.faces, 64)), id_dis=True)
+
+    def after_one_step(frozen: bool) -> list[torch.Tensor]:
+        monkeypatch.setattr(vgt, "_frozen", vgt._frozen if frozen else (lambda module: contextlib.nullcontext()))
+        m = copy.deepcopy(model)
+        opts = {"gen": torch.optim.SGD(m.generator_parameters(), lr=0.1),
+                "dis": torch.optim.SGD(m.discriminator.parameters(), lr=0.1)}
+        torch.manual_seed(1)  # the posterior samples
+        step(StepContext(m, opts, info), batch)
+        assert all(p.requires_grad for p in m.discriminator.parameters())  # restored
+        return [p.detach().clone() for p in m.parameters()]
+
+    # D_ID's weight gradients of the generator's backward were discarded (its optimizer zeroes them)
+    for a, b in zip(after_one_step(True), after_one_step(False)):
+        assert torch.equal(a, b)
