@@ -114,15 +114,15 @@ PROFILES: dict[str, dict[str, Any]] = {
     # a measurement: the data-size curve (``sizes``) runs beside it only for the linear models and
     # CoMA (``sizes_methods``).
     # VAE-GAN: configs/vae-gan-cpu.yaml (960 faces of joint training after 640 of D_ID pretraining,
-    # ~12 min per run with D_ID under load: its measured costs are in that file); the D_ID ablation
-    # runs on ``corrective`` only (``only_regimes``), where the mean-face expression targets are
-    # wrong by construction, and "+ne-gt +id-dis" not at all (the residual row has its neutrals).
+    # ~11 min per run with D_ID under load: its measured costs are in that file); the D_ID ablation
+    # runs on ``corrective`` only (``only_regimes``: "method variant" -> its regimes), where the
+    # mean-face expression targets are wrong by construction, and "+ne-gt +id-dis" not at all.
     "cpu": {"store": {"ids": 150, "decimate": 600}, "tiny": False, "train_sample": 500, "refine": 100,
             "epochs": {"coma": ["epochs=8"] + _ADAM, "coma-residual": ["epochs=24"] + _ADAM,
                        "dr-vae": ["epochs=1", "augment=0"],
                        "vae-gan": [], "sae-cgan": ["epochs=20", "gan_epochs=40"]},
             "configs": {"vae-gan": "configs/vae-gan-cpu.yaml"},
-            "only_regimes": {("vae-gan", "-ne-gt -id-dis"): ("corrective",), ("vae-gan", "+ne-gt +id-dis"): ()},
+            "only_regimes": {"vae-gan -ne-gt -id-dis": ["corrective"], "vae-gan +ne-gt +id-dis": []},
             "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600, "decimate": 600},
             "sizes_methods": ["linear", "bilinear", "coma"]},
     # the papers' sizes: the full narrow ICT face, default epochs of every method.
@@ -299,7 +299,7 @@ def table(args: argparse.Namespace, runs: Path) -> tuple[list[dict[str, Any]], l
         for method, variant, config, overrides in _plan(store, prof):
             if method not in available_models() or (args.methods and method not in args.methods):
                 continue
-            if regime not in prof.get("only_regimes", {}).get((method, variant), (regime,)):
+            if regime not in prof.get("only_regimes", {}).get(f"{method} {variant}", [regime]):
                 continue
             run = runs / regime / f"{method}-{variant.replace(' ', '_').replace('/', '')}"
             t0 = time.perf_counter()

@@ -143,7 +143,11 @@ class VaeGanConfig(RecipeConfig):
         dis_pretrain_faces_per_epoch: the same for D_ID's pretraining epochs; 0 for full epochs.
         residual: ``"none"`` (the thesis's networks) or ``"linear"`` (the linear identity +
             expression model of the training faces plus the networks' residual; see the module
-            docstring). Needs a neutral face of every training identity.
+            docstring). Needs a neutral face of every training identity. The linear model, and the
+            normalisation, are fitted on ALL the training faces (those of ``val_fraction`` too), the
+            networks on the faces left after the hold-out: the held-out identities are in-sample
+            for the prior, so early stopping keeps a trained epoch only where it beats the prior
+            there (conservative).
         val_fraction: share of the training samples held out for validation (by ``seed``); with
             it the returned model is the best one on the held-out faces' E_avd (``keep_best``).
         val_by: what ``val_fraction`` holds out: ``"sample"`` (random faces) or ``"identity"``
