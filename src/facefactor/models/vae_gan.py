@@ -227,11 +227,12 @@ class VaeGanConfig(RecipeConfig):
         for name in ("dis_pretrain_epochs", "faces_per_epoch", "dis_pretrain_faces_per_epoch"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
-        for name, batch in (("faces_per_epoch", "batch_size"), ("dis_pretrain_faces_per_epoch",
-                                                                "dis_pretrain_batch_size")):
-            if 0 < getattr(self, name) < getattr(self, batch) and self.drop_last:
-                raise ValueError(f"config {name}: {getattr(self, name)} faces make no batch of {batch}="
-                                 f"{getattr(self, batch)} with drop_last=true (expected 0 or >= {getattr(self, batch)})")
+        for name, batch in (("faces_per_epoch", "batch_size"),
+                            ("dis_pretrain_faces_per_epoch", "dis_pretrain_batch_size")):
+            n, b = getattr(self, name), getattr(self, batch)
+            if 0 < n < b and self.drop_last:
+                raise ValueError(f"config {name}: {n} faces make no batch of {batch}={b} with drop_last=true "
+                                 f"(expected 0 or >= {b})")
         self.optimizer.validate()
         self.dis_optimizer.validate()
 
