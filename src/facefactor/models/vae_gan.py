@@ -107,7 +107,8 @@ class VaeGanConfig(RecipeConfig):
     (:class:`facefactor.models.residual.RecipeConfig`) plus these.
 
     Defaults are Gu's FaceScape settings (§3.2.2); ``configs/vae-gan-{coma,bu,scape}.yaml`` hold
-    the three datasets' presets.
+    the three datasets' presets, ``configs/vae-gan-cpu.yaml`` these networks on the leaderboard's
+    cpu budget (shorter epochs, ``faces_per_epoch``).
 
     Attributes:
         latent_id: size of z_id (Gu: 4 CoMA, 40 BU-3DFE, 64 FaceScape).
