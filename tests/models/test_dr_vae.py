@@ -186,13 +186,15 @@ class _IdentityBranches(torch.nn.Module):
         super().__init__()
         self.register_buffer("mean_feature", mean)
 
-    def id_branch(self, x):
-        return x, torch.zeros(x.shape[0], 2), torch.zeros(x.shape[0], 2)
+    def branch(self, name, x, verts=None):
+        zero = torch.zeros(x.shape[0], 2)
+        return x, zero, zero, zero, None
 
-    exp_branch = id_branch
+    def branch_vertices(self, name, out):
+        return None
 
-    def fuse(self, a, b):
-        return 0.5 * (a + b)
+    def fuse_outputs(self, a, b):
+        return 0.5 * (a[0] + b[0])
 
 
 def test_disentangling_and_total_loss_by_hand() -> None:
@@ -201,7 +203,7 @@ def test_disentangling_and_total_loss_by_hand() -> None:
     model = _IdentityBranches(mean)
     gi, ge = torch.randn(2, 6, 9, generator=g), torch.randn(2, 6, 9, generator=g)
     want = (gi - mean).abs().mean() + (ge - mean).abs().mean()
-    assert torch.allclose(disentangling_loss(model, gi, ge, mean), want)
+    assert torch.allclose(disentangling_loss(model, model.branch("id", gi), model.branch("exp", ge), mean), want)
     x, ti, te = torch.randn(3, 2, 6, 9, generator=g)
     w = LossWeights(rec=2.0, dis=0.5, id=3.0, exp=0.25)
     loss, logs = total_loss(model, x, ti, te, w)

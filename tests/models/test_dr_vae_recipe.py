@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from facefactor.geometry.dr import dr_to_vertices_torch
 from facefactor.models import load_model
 from facefactor.models.dr_vae import DRVAE
 from facefactor.models.dr_vae_train import PartSwapFeatures, prepare_training_data
@@ -22,69 +21,61 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 _UNTRAINED = dict(epochs_id=0, epochs_exp=0, epochs_fusion=0, epochs_joint=0)
 
 
-def _linear_in_dr_space(store, rows, solver, latent_id, latent_exp):  # noqa: F811
-    """facefactor's linear model fitted on the DR features of ``rows`` (features as (N, 3V, 3))."""
-    verts = np.asarray(store.vertices[rows], dtype=np.float64)
-    feats = solver.features(verts)
-    return LinearModel.fit(feats.reshape(len(rows), -1, 3), np.zeros((1, 3), dtype=np.int64),
-                           store.samples.identity[rows], store.samples.is_neutral[rows],
-                           LinearConfig(latent_id=latent_id, latent_exp=latent_exp), truncate_exp=True)
-
-
 def _fused(model, x):
     """The model's (normalised) face features of faces x, posterior means."""
     f = model.features(x)
-    g_id = model.id_branch.decode(model.id_branch.encode(f)[0])
-    g_exp = model.exp_branch.decode(model.exp_branch.encode(f)[0])
-    return model.fuse(g_id, g_exp)
+    o_id, o_exp = model.branch("id", f, x), model.branch("exp", f, x)
+    return model.fuse_outputs(o_id, o_exp)
 
 
-def test_untrained_linear_residual_is_the_linear_model_in_dr_space(store, tmp_path) -> None:  # noqa: F811
+def _euclidean_linear(store, rows, latent_id, latent_exp):
+    """facefactor's Euclidean linear id + exp model fitted on the vertices of ``rows``."""
+    return LinearModel.train_model(store, rows, LinearConfig(latent_id=latent_id, latent_exp=latent_exp), None)
+
+
+def test_untrained_linear_residual_is_the_euclidean_linear_model(store, tmp_path,  # noqa: F811
+                                                                 assert_starts_as_linear) -> None:
     split = store.split("default")
     train, test = np.asarray(split.train), np.asarray(split.test)
-    model = DRVAE.train_model(store, train, _tiny(residual="linear", **_UNTRAINED), tmp_path / "run").eval()
-    solver = model.solver
+    # a validation hold-out of whole identities: the prior is still fitted on every training identity
+    over = dict(residual="linear", val_fraction=0.25, val_by="identity", dr_gao_weight=1.0)
+    model = DRVAE.train_model(store, train, _tiny(**over, **_UNTRAINED), tmp_path / "run").eval()
     n_ids = len(np.unique(store.samples.identity[train]))
-    lin = _linear_in_dr_space(store, train, solver, n_ids - 1, 3)  # latent_id 4 = the rank of 5 identities
-    x = torch.from_numpy(np.asarray(store.vertices[test], dtype=np.float64))
-    feats = torch.from_numpy(solver.features(x.numpy()))
-    v = x.shape[1]
+    lin = _euclidean_linear(store, train, n_ids - 1, 3)  # latent_id 4 = the rank of 5 identities
+    fit, val = holdout(train, 0.25, 0, 0xD7AE, "dr-vae", groups=store.samples.identity[train])
+    # faces, identity meshes and expression meshes of training, held-out and test identities
+    assert_starts_as_linear(model, lin, store, [fit, val, test], atol=1e-4)
+    x = torch.from_numpy(np.asarray(store.vertices[np.r_[val, test]], dtype=np.float32))
     with torch.no_grad():
-        want = lin.decode(lin.encode(feats.reshape(len(test), -1, 3))).reshape(len(test), v, 9)
-        got = model.denormalize(_fused(model, x.float()).double())
-        # the features: float32 rounding of the same linear reconstruction (measured 2e-7)
-        assert float((got - want).abs().max()) < 5e-6
-        # the faces, both through the same DR inverse with each face's centroid (measured 3e-6 mm)
-        c = x.mean(dim=1)
-        v_model = model.vertices_from_features(_fused(model, x.float()).double(), c)
-        v_lin = dr_to_vertices_torch(solver, want, c)
-        assert float((v_model - v_lin).norm(dim=-1).max()) < 1e-4
-        e_lin = float((v_lin - x).norm(dim=-1).mean())
-        assert float((v_model - x).norm(dim=-1).mean()) == pytest.approx(e_lin, rel=1e-4)
-        # the model's own reconstruction (centroid regressed from its codes) equals the linear
-        # model's with its centroid least-squares fitted from the linear codes of the training faces
-        tr = torch.from_numpy(np.asarray(store.vertices[train], dtype=np.float64))
-        def design(y):  # [z_id, z_exp, 1] of the linear model
-            c = lin.encode(torch.from_numpy(solver.features(y.numpy())).reshape(len(y), -1, 3))
-            return torch.cat([c.identity, c.expression, torch.ones(len(y), 1, dtype=torch.float64)], 1)
-
-        w = torch.linalg.lstsq(design(tr), tr.mean(dim=1)).solution
-        ref_rec = dr_to_vertices_torch(solver, want, design(x) @ w)
-        rec = model.reconstruct(x.float()).double()
-        e_ref = float((ref_rec - x).norm(dim=-1).mean())
-        assert float((rec - x).norm(dim=-1).mean()) == pytest.approx(e_ref, rel=1e-3)
+        codes, want = model.encode(x), lin.encode(x)
+        for part in ("identity_mesh", "expression_mesh"):
+            torch.testing.assert_close(getattr(model, part)(codes), getattr(lin, part)(want).float(), rtol=0, atol=1e-4)
+        # the DR round trip of a linear face is not exact at this weight of Gao's regulariser
+        # (what zero residual would lose without the bypass of the inverse): measured 0.09 mm
+        face = model.linear_mesh("face", codes.identity, codes.expression)
+        trip = model.vertices_from_features(model._linear_features(face).double(), face.mean(dim=1))
+        assert float((trip - face).norm(dim=-1).mean()) > 1e-2
+        # a fit on the fitting identities alone would differ on the held-out ones
+        part = _euclidean_linear(store, fit, len(np.unique(store.samples.identity[fit])) - 1, 3)
+        v = torch.from_numpy(np.asarray(store.vertices[val], dtype=np.float32))
+        assert float((model.reconstruct(v) - part.reconstruct(v).float()).norm(dim=-1).max()) > 1e-2
     # the paper's model is not the linear one (its networks start at random)
     paper = DRVAE.train_model(store, train, _tiny(**_UNTRAINED), tmp_path / "paper").eval()
     with torch.no_grad():
-        assert float((paper.denormalize(_fused(paper, x.float()).double()) - want).abs().max()) > 1e-2
+        assert float((paper.reconstruct(x) - lin.reconstruct(x).float()).norm(dim=-1).max()) > 1e-1
     # the prior is part of the checkpoint: a reload (from model.json + safetensors) is the same model
     model.save(tmp_path / "saved")
     loaded = load_model(tmp_path / "saved")
     assert loaded.config["residual"] == "linear" and loaded.linear_prior is not None
     with torch.no_grad():
-        assert torch.equal(loaded.reconstruct(x.float()), model.reconstruct(x.float()))
+        assert torch.equal(loaded.reconstruct(x), model.reconstruct(x))
     with pytest.raises(ValueError, match="config residual: expected one of \\['none', 'linear'\\]"):
         _tiny(residual="pca")
+    # a checkpoint of the former DR-space prior is refused by name
+    old = dict(loaded.config)
+    old.pop("residual_space")
+    with pytest.raises(ValueError, match="residual=linear with a linear model of DR features"):
+        DRVAE(old)
 
 
 def test_identity_early_stopping_keeps_the_untrained_model_as_a_candidate(store, tmp_path) -> None:  # noqa: F811
@@ -96,9 +87,9 @@ def test_identity_early_stopping_keeps_the_untrained_model_as_a_candidate(store,
     trained = DRVAE.train_model(store, train, _tiny(**over, epochs=2), tmp_path / "t").eval()
     x = torch.from_numpy(np.asarray(store.vertices[val], dtype=np.float32))
 
-    def held_out_error(model):  # E_avd of the held-out identity's faces, each with its own centroid
+    def held_out_error(model):  # E_avd of the held-out identity's faces (the model's own centroid)
         with torch.no_grad():
-            return float((model.vertices_from_features(_fused(model, x), x.mean(1)) - x).norm(dim=-1).mean())
+            return float((model.reconstruct(x) - x).norm(dim=-1).mean())
 
     e0, e1 = held_out_error(untrained), held_out_error(trained)
     assert e1 <= e0 + 1e-6, (e1, e0)
@@ -167,15 +158,19 @@ def test_augmentation_keeps_working_with_the_linear_residual(store, tmp_path) ->
     info = json.loads((tmp_path / "run" / "dr_vae_data.json").read_text())
     assert info["num_augmented"] == 6
     data = prepare_training_data(store, train, _tiny(**over))
-    aug = torch.from_numpy(data.features[data.num_real:])
-    batch = {"x": aug, "id": aug}  # an augmented neutral is its own identity mesh
+    rows = np.arange(data.num_real, data.num_real + data.num_augmented)
+    aug, aug_verts = torch.from_numpy(data.features[rows]), torch.from_numpy(data.verts[rows])
+    batch = {"x": aug, "id": aug, "verts": aug_verts}  # an augmented neutral is its own identity mesh
     loss = phase_loss("id", _tiny().loss_weights())
     with torch.no_grad():
-        # untrained, the identity branch gives the linear identity mesh of an augmented neutral
-        # (its projection on the identity basis); the identity phase, over the real and the
-        # augmented rows, learnt some of what that projection misses
-        lin = untrained._linear_id_features(untrained._linear_id_codes(aug))
-        assert torch.allclose(untrained.id_branch.decode(untrained.id_branch.encode(aug)[0]), lin, atol=1e-6)
+        # the rows keep each augmented neutral's vertices (the linear codes are of vertices)
+        np.testing.assert_allclose(untrained.features(aug_verts).numpy(), aug.numpy(), atol=2e-4)
+        # untrained, the identity branch gives the DR features of the linear identity mesh of an
+        # augmented neutral (its projection on the identity basis); the identity phase, over the
+        # real and the augmented rows, learnt some of what that projection misses
+        z = untrained.linear_codes(aug_verts)[0]
+        lin = untrained.features(untrained.linear_mesh("id", z_id=z).float())
+        assert torch.allclose(untrained.branch("id", aug, aug_verts).g, lin, atol=1e-4)
         before, after = loss(untrained, batch, None)[1]["l1"], loss(model, batch, None)[1]["l1"]
     assert after < 0.9 * before, (after, before)
 

@@ -96,7 +96,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -116,6 +116,7 @@ if TYPE_CHECKING:
 __all__ = [
     "DRVAEConfig",
     "DRVAE",
+    "BranchOutput",
     "BranchVAE",
     "FusionNet",
 ]
@@ -318,10 +319,11 @@ class BranchVAE(nn.Module):
             :class:`facefactor.nn.MeshConvFactory` for SpiralConv); None for ChebConv with
             ``laplacian``, ``nnz`` and ``K``.
 
-    ``residual="linear"`` (:meth:`set_linear`): the branch adds the networks to a linear code and
-    decoder, ``mu = codes(x) + fc_mu(h)`` and ``decode(z) = features(z) + net(z)`` (tanh on the
-    network's part only); :meth:`set_linear` zeroes ``fc_mu`` and the decoder's last layer and
-    starts the log-variance head at a small constant, so the untrained branch is the linear one.
+    ``residual="linear"`` (:meth:`set_linear`): the branch adds its networks to a linear code and
+    decoder, ``mu = base + fc_mu(h)`` with ``base`` the linear model's code of the input face
+    (given by the owner, who has the face's vertices) and ``decode(z) = linear(z) + net(z)`` (tanh
+    on the network's part only); :meth:`set_linear` zeroes ``fc_mu`` and the decoder's last layer
+    and starts the log-variance head at a small constant, so the untrained branch is the linear one.
     """
 
     def __init__(self, num_vertices: int, in_channels: int, latent: int, laplacian: Any = None, *,
@@ -340,40 +342,59 @@ class BranchVAE(nn.Module):
         self.dec_fc1 = nn.Linear(latent, hidden)
         self.dec_fc2 = nn.Linear(hidden, num_vertices * in_channels)
         self.tanh_output = tanh_output
-        self.linear: tuple[Callable[[Tensor], Tensor], Callable[[Tensor], Tensor]] | None = None
+        self.linear: Callable[[Tensor], Tensor] | None = None
 
-    def set_linear(self, codes: Callable[[Tensor], Tensor], features: Callable[[Tensor], Tensor],
-                   logvar: float = _RESIDUAL_LOGVAR) -> None:
-        """Make the networks residuals of a linear branch: ``codes(x (B, V, C)) -> (B, L)`` and
-        ``features(z (B, L)) -> (B, V, C)``, both in normalised units (functions of the owner's
-        buffers; not part of the state dict)."""
-        self.linear = (codes, features)
+    def set_linear(self, features: Callable[[Tensor], Tensor], logvar: float = _RESIDUAL_LOGVAR) -> None:
+        """Make the networks residuals of a linear branch: ``features(z (B, L)) -> (B, V, C)``, the
+        linear model's mesh of the codes as normalised features (a function of the owner's
+        buffers; not part of the state dict); :meth:`encode` then needs the linear codes ``base``."""
+        self.linear = features
         for layer in (self.fc_mu, self.dec_fc2):
             zero_last_layer(layer)
         nn.init.zeros_(self.fc_logvar.weight)
         nn.init.constant_(self.fc_logvar.bias, logvar)
 
-    def encode(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """``(mu, logvar)``, each (B, L), of features x (B, V, C)."""
+    def encode(self, x: Tensor, base: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(mu, logvar)``, each (B, L), of features x (B, V, C); ``base`` (B, L): the linear
+        model's codes of the same faces (required with :meth:`set_linear`, else unused)."""
+        if self.linear is not None and base is None:
+            raise ValueError("dr-vae: a residual=linear branch encodes from the linear model's codes of the faces "
+                             "(base); none were given")
         h = x
         for conv in self.convs:
             h = self.act(conv(h))
         h = self.act(self.enc_fc(h.reshape(h.shape[0], -1)))
         mu = self.fc_mu(h)
         if self.linear is not None:
-            mu = mu + self.linear[0](x)
+            mu = mu + base.to(mu.dtype)
         return mu, self.fc_logvar(h)
 
-    def decode(self, z: Tensor) -> Tensor:
-        """Features (B, V, C) of codes z (B, L)."""
+    def decode(self, z: Tensor, linear: Tensor | None = None) -> Tensor:
+        """Features (B, V, C) of codes z (B, L); ``linear``: the linear part ``features(z)`` when
+        the caller has it already (residual branches only)."""
         out = self.dec_fc2(self.act(self.dec_fc1(z))).view(z.shape[0], self.num_vertices, self.in_channels)
         out = torch.tanh(out) if self.tanh_output else out
-        return out if self.linear is None else out + self.linear[1](z)
+        if self.linear is None:
+            return out
+        return out + (self.linear(z) if linear is None else linear)
 
-    def forward(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        mu, logvar = self.encode(x)
+    def forward(self, x: Tensor, base: Tensor | None = None) -> "BranchOutput":
+        mu, logvar = self.encode(x, base)
         z = mu + torch.randn_like(mu) * (0.5 * logvar).exp() if self.training else mu
-        return self.decode(z), mu, logvar
+        lin = None if self.linear is None else self.linear(z)
+        return BranchOutput(self.decode(z, lin), mu, logvar, z, lin)
+
+
+class BranchOutput(NamedTuple):
+    """A branch's pass over a batch: ``g`` (B, V, C) the decoded features, ``mu`` and ``logvar``
+    (B, L) the posterior, ``z`` (B, L) the decoded code (a sample in training mode, ``mu`` in eval
+    mode) and ``lin`` (B, V, C) the linear part of ``g`` (``residual="linear"``; else None)."""
+
+    g: Tensor
+    mu: Tensor
+    logvar: Tensor
+    z: Tensor
+    lin: Tensor | None = None
 
 
 class FusionNet(nn.Module):
@@ -416,6 +437,10 @@ class FusionNet(nn.Module):
         self.act = nn.LeakyReLU(negative_slope)
 
     def forward(self, g_id: Tensor, g_exp: Tensor, mean_feature: Tensor) -> Tensor:
+        return g_id + g_exp - mean_feature + self.correction(g_id, g_exp)
+
+    def correction(self, g_id: Tensor, g_exp: Tensor) -> Tensor:
+        """The network's part (B, V, C) of the fused features (what it adds to a composition)."""
         h = torch.cat([g_id, g_exp], dim=-1)
         for layer in self.head:
             h = self.act(layer(h))
@@ -423,7 +448,7 @@ class FusionNet(nn.Module):
             h = h + self.act(layer(h))
         for layer in self.tail:
             h = self.act(layer(h))
-        return g_id + g_exp - mean_feature + self.out(h)
+        return self.out(h)
 
 
 def _prior_supported_affine_fit(z: Tensor, target: Tensor, prior_mean: Tensor, prior_factor: Tensor,
@@ -529,15 +554,24 @@ class DRVAE(FaceModel):
             raise ValueError(f"dr-vae config: residual expected one of {list(RESIDUALS)}, got {self.residual!r}")
         self.linear_prior: LinearPrior | None = None
         if self.residual == "linear":
-            self.linear_prior = LinearPrior(v * c, li, le)
-            self.id_branch.set_linear(self._linear_id_codes, self._linear_id_features)
-            self.exp_branch.set_linear(self._linear_exp_codes, self._linear_exp_features)
+            if cfg.get("residual_space") != "vertices":
+                raise ValueError("dr-vae checkpoint: residual=linear with a linear model of DR features (from before "
+                                 "the linear model moved to vertex space) is no longer supported; retrain it")
+            self.linear_prior = LinearPrior(v * 3, li, le)
+            # bound methods, not closures: a deep copy of the model rebinds them to the copy
+            self.id_branch.set_linear(self._linear_id_features)
+            self.exp_branch.set_linear(self._linear_exp_features)
             if self.fusion_net is not None:
                 zero_last_layer(self.fusion_net.out)
 
-    # -- residual="linear": the linear model in normalised feature units -----------------------
+    # -- residual="linear": the Euclidean linear model under the networks ----------------------
     def set_linear_prior(self, prior: LinearPrior) -> None:
-        """The linear model of ``residual="linear"``, fitted on raw (not normalised) features."""
+        """The linear model of ``residual="linear"``: a :class:`LinearPrior` of vertices (3V, mm).
+
+        Also sets ``mean_feature`` to the linear model's mean neutral face's features (the
+        target of eq. 5 for this model: what each branch returns for the other branch's output
+        when the residuals are zero).
+        """
         if self.linear_prior is None:
             raise ValueError("dr-vae: set_linear_prior needs residual='linear'")
         want = (self.linear_prior.dim, self.latent_id, self.latent_exp)
@@ -545,28 +579,81 @@ class DRVAE(FaceModel):
             raise ValueError(f"dr-vae: expected a prior of (dim, latent_id, latent_exp) = {want}, got "
                              f"({prior.dim}, {prior.latent_id}, {prior.latent_exp})")
         self.linear_prior.load_state_dict(prior.state_dict())
+        mean = self.linear_prior.mean.double().view(1, self.num_vertices, 3)
+        with torch.no_grad():
+            self.mean_feature.copy_(self._linear_features(mean)[0])
 
-    def _linear_codes(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        raw = x * self.feat_scale.to(x.dtype) + self.feat_center.to(x.dtype)
-        return self.linear_prior.codes(raw.reshape(x.shape[0], -1))
+    def linear_codes(self, verts: Tensor) -> tuple[Tensor, Tensor] | None:
+        """The linear model's standardised least-squares codes ``(z_id (B, L_id), z_exp (B, L_exp))``
+        of faces (B, V, 3) in the parameters' dtype (the encoders' base); None for ``residual="none"``."""
+        if self.linear_prior is None:
+            return None
+        zi, ze = self.linear_prior.codes(verts.to(self.feat_scale.dtype))
+        return zi, ze
 
-    def _linear_id_codes(self, x: Tensor) -> Tensor:
-        return self._linear_codes(x)[0]
+    def linear_mesh(self, kind: str, z_id: Tensor | None = None, z_exp: Tensor | None = None) -> Tensor:
+        """The linear model's mesh (B, V, 3) float64 of codes: ``kind="face"``
+        ``mean + B_id (sd_id z_id) + B_exp (sd_exp z_exp)``, ``"id"`` the neutral ``mean + B_id (sd_id
+        z_id)``, ``"exp"`` the expression on the mean face ``mean + B_exp (sd_exp z_exp)``."""
+        prior = self.linear_prior
+        if kind == "id":
+            flat = prior.identity(z_id.double())
+        elif kind == "exp":
+            flat = prior.mean.double() + prior.expression(z_exp.double())
+        else:
+            flat = prior(z_id.double(), z_exp.double())
+        return flat.view(flat.shape[0], self.num_vertices, 3)
 
-    def _linear_exp_codes(self, x: Tensor) -> Tensor:
-        return self._linear_codes(x)[1]
+    def _linear_features(self, mesh: Tensor) -> Tensor:
+        """Normalised features (B, V, C) of meshes (B, V, 3) float64, in the parameters' dtype
+        (DR features in float64, differentiable; a constant of the parameters, but not of the codes)."""
+        if self.is_dr:
+            from facefactor.geometry.dr import dr_features_torch
+
+            mesh = dr_features_torch(self.solver, mesh)
+        return self.normalize(mesh).to(self.feat_scale.dtype)
 
     def _linear_id_features(self, z: Tensor) -> Tensor:
-        """The identity mesh of the linear model, ``mean + B_id (sd_id z)``, normalised."""
-        raw = self.linear_prior.identity(z).view(z.shape[0], self.num_vertices, self.channels_per_vertex)
-        return (raw - self.feat_center.to(z.dtype)) / self.feat_scale.to(z.dtype)
+        return self._linear_features(self.linear_mesh("id", z_id=z))
 
     def _linear_exp_features(self, z: Tensor) -> Tensor:
-        """The expression mesh of the linear model, ``G_bar + B_exp (sd_exp z)`` (the expression
-        on the mean face), normalised; so the additive fusion of the two linear meshes,
-        ``G_id + G_exp - G_bar``, is the linear model's face."""
-        off = self.linear_prior.expression(z).view(z.shape[0], self.num_vertices, self.channels_per_vertex)
-        return self.mean_feature.to(z.dtype) + off / self.feat_scale.to(z.dtype)
+        return self._linear_features(self.linear_mesh("exp", z_exp=z))
+
+    def _residual_vertices(self, lin_mesh: Tensor, x: Tensor, lin_x: Tensor) -> Tensor:
+        """``lin_mesh + DR^-1(x) - DR^-1(lin_x)`` (B, V, 3) float64: the linear mesh plus what the
+        features' residual ``x - lin_x`` changes in the DR inverse. Both inverses in one batch with
+        the same centroid, so the change has zero vertex mean and zero residual gives ``lin_mesh``
+        exactly, however far the inverse's round trip is from exact."""
+        b = x.shape[0]
+        both = self.vertices_from_features(torch.cat([x, lin_x]).to(torch.float64))
+        return lin_mesh + (both[:b] - both[b:])
+
+    # -- the model's parts as the losses use them -----------------------------------------------
+    def branch(self, name: str, x: Tensor, verts: Tensor | None = None) -> BranchOutput:
+        """One branch's pass (``"id"`` or ``"exp"``) over features x (B, V, C) of faces ``verts``
+        (B, V, 3), which ``residual="linear"`` needs (the linear codes are the encoder's base)."""
+        net = self.id_branch if name == "id" else self.exp_branch
+        if self.linear_prior is None:
+            return net(x)
+        if verts is None:
+            raise ValueError(f"dr-vae: the residual=linear {name} branch needs the faces' vertices")
+        return net(x, self.linear_codes(verts)[0 if name == "id" else 1])
+
+    def branch_vertices(self, name: str, out: BranchOutput) -> Tensor | None:
+        """The mesh (B, V, 3) of a branch's output (its identity or expression mesh) for
+        ``residual="linear"`` (float64; what the other branch encodes in eq. 5); None otherwise."""
+        if self.linear_prior is None:
+            return None
+        z = out.z
+        lin = self.linear_mesh(name, z_id=z if name == "id" else None, z_exp=None if name == "id" else z)
+        return self._residual_vertices(lin, out.g, out.lin)
+
+    def fuse_outputs(self, o_id: BranchOutput, o_exp: BranchOutput) -> Tensor:
+        """The face's features (B, V, C) from the two branches' passes (see :meth:`fuse`)."""
+        if self.linear_prior is None:
+            return self.fuse(o_id.g, o_exp.g)
+        face = self._linear_features(self.linear_mesh("face", o_id.z, o_exp.z))
+        return self.fuse(o_id.g, o_exp.g, (face, o_id.lin, o_exp.lin))
 
     # -- construction --------------------------------------------------------------------------
     @classmethod
@@ -615,6 +702,7 @@ class DRVAE(FaceModel):
             "dr_gao_weight": float(config.dr_gao_weight), "laplacian_nnz": int(lap.nnz) if lap is not None else 0,
             "backbone": config.backbone, "spiral_length": int(config.spiral_length),
             "residual": config.residual,
+            **({"residual_space": "vertices"} if config.residual == "linear" else {}),
         }
         model = cls(model_config, laplacian=lap, spirals=spirals)
         c = model.channels_per_vertex
@@ -689,12 +777,25 @@ class DRVAE(FaceModel):
         c = None if centroid is None else centroid.to(torch.float64)
         return dr_to_vertices_torch(self.solver, raw, c).to(x.dtype)
 
-    def fuse(self, g_id: Tensor, g_exp: Tensor) -> Tensor:
-        """The face's features (B, V, C) from the branch outputs (fusion network or additive)."""
-        mean = self.mean_feature.to(g_id.dtype)
+    def fuse(self, g_id: Tensor, g_exp: Tensor, linear: tuple[Tensor, Tensor, Tensor] | None = None) -> Tensor:
+        """The face's features (B, V, C) from the branch outputs (fusion network or additive).
+
+        ``residual="none"``: ``g_id + g_exp - G_bar`` (+ the fusion network's correction).
+        ``residual="linear"``: ``linear = (G_lin, G_lin_id, G_lin_exp)``, the features of the
+        linear model's face, identity mesh and expression mesh of the same codes; the result is
+        ``G_lin + (g_id - G_lin_id) + (g_exp - G_lin_exp)`` (+ the correction): the linear face's
+        features plus both branches' residuals.
+        """
+        if self.linear_prior is None:
+            base = g_id + g_exp - self.mean_feature.to(g_id.dtype)
+        else:
+            if linear is None:
+                raise ValueError("dr-vae: a residual=linear fusion needs the linear model's features (linear)")
+            face, lin_id, lin_exp = linear
+            base = face + (g_id - lin_id) + (g_exp - lin_exp)
         if self.fusion_net is None:
-            return g_id + g_exp - mean
-        return self.fusion_net(g_id, g_exp, mean)
+            return base
+        return base + self.fusion_net.correction(g_id, g_exp)
 
     @staticmethod
     def _affine(weights: Tensor, z: Tensor) -> Tensor:
@@ -705,8 +806,9 @@ class DRVAE(FaceModel):
         """Codes of faces: the posterior means. verts: (B, V, 3) float, mm ->
         Codes(identity (B, L_id), expression (B, L_exp))."""
         x = self.features(verts)
-        mu_id, _ = self.id_branch.encode(x)
-        mu_exp, _ = self.exp_branch.encode(x)
+        base = self.linear_codes(verts) or (None, None)
+        mu_id, _ = self.id_branch.encode(x, base[0])
+        mu_exp, _ = self.exp_branch.encode(x, base[1])
         return Codes(identity=mu_id.to(verts.dtype), expression=mu_exp.to(verts.dtype))
 
     def _codes(self, codes: Codes, who: str, need: Sequence[str]) -> dict[str, Tensor]:
@@ -721,25 +823,41 @@ class DRVAE(FaceModel):
         return out
 
     def decode(self, codes: Codes) -> Tensor:
-        """Faces (B, V, 3) in mm: ``DR^-1(F(D_id(z_id), D_exp(z_exp)))``."""
+        """Faces (B, V, 3) in mm: ``DR^-1(F(D_id(z_id), D_exp(z_exp)))``; ``residual="linear"``:
+        the linear model's face plus the change the residual features make in the DR inverse."""
         c = self._codes(codes, "dr-vae.decode", ("identity", "expression"))
         zi, ze = c["identity"], c["expression"]
         dtype = self.feat_scale.dtype
+        if self.linear_prior is not None:
+            meshes = [self.linear_mesh(k, zi, ze) for k in ("face", "id", "exp")]
+            face, lin_id, lin_exp = self._linear_features(torch.cat(meshes)).split(zi.shape[0])
+            x = self.fuse(self.id_branch.decode(zi.to(dtype), lin_id), self.exp_branch.decode(ze.to(dtype), lin_exp),
+                          (face, lin_id, lin_exp))
+            return self._residual_vertices(meshes[0], x, face).to(zi.dtype)
         x = self.fuse(self.id_branch.decode(zi.to(dtype)), self.exp_branch.decode(ze.to(dtype)))
         centroid = self._affine(self.centroid_full, torch.cat([zi, ze], dim=1))
         return self.vertices_from_features(x, centroid).to(zi.dtype)
 
+    def _branch_mesh(self, name: str, z: Tensor) -> Tensor:
+        net = self.id_branch if name == "id" else self.exp_branch
+        dtype = self.feat_scale.dtype
+        if self.linear_prior is not None:
+            lin = self.linear_mesh(name, z_id=z if name == "id" else None, z_exp=None if name == "id" else z)
+            lin_x = self._linear_features(lin)
+            return self._residual_vertices(lin, net.decode(z.to(dtype), lin_x), lin_x).to(z.dtype)
+        x = net.decode(z.to(dtype))
+        weights = self.centroid_id if name == "id" else self.centroid_exp
+        return self.vertices_from_features(x, self._affine(weights, z)).to(z.dtype)
+
     def identity_mesh(self, codes: Codes) -> Tensor:
-        """The subject's neutral face (B, V, 3): ``DR^-1(D_id(z_id))``."""
-        zi = self._codes(codes, "dr-vae.identity_mesh", ("identity",))["identity"]
-        x = self.id_branch.decode(zi.to(self.feat_scale.dtype))
-        return self.vertices_from_features(x, self._affine(self.centroid_id, zi)).to(zi.dtype)
+        """The subject's neutral face (B, V, 3): ``DR^-1(D_id(z_id))`` (``residual="linear"``: the
+        linear neutral plus the residual's change)."""
+        return self._branch_mesh("id", self._codes(codes, "dr-vae.identity_mesh", ("identity",))["identity"])
 
     def expression_mesh(self, codes: Codes) -> Tensor:
-        """The expression on the mean face (B, V, 3): ``DR^-1(D_exp(z_exp))``."""
-        ze = self._codes(codes, "dr-vae.expression_mesh", ("expression",))["expression"]
-        x = self.exp_branch.decode(ze.to(self.feat_scale.dtype))
-        return self.vertices_from_features(x, self._affine(self.centroid_exp, ze)).to(ze.dtype)
+        """The expression on the mean face (B, V, 3): ``DR^-1(D_exp(z_exp))`` (``residual="linear"``:
+        the linear expression on the mean face plus the residual's change)."""
+        return self._branch_mesh("exp", self._codes(codes, "dr-vae.expression_mesh", ("expression",))["expression"])
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Codes:
         """``n`` codes from the prior (N(0, I), or the fitted Gaussians; identity and expression
@@ -772,8 +890,11 @@ class DRVAE(FaceModel):
         with torch.no_grad():
             for block in batches(rows, 64):
                 x = torch.from_numpy(data.features[block]).to(device)
-                mus_id.append(self.id_branch.encode(x)[0].double().cpu())
-                mus_exp.append(self.exp_branch.encode(x)[0].double().cpu())
+                base = (None, None)
+                if self.linear_prior is not None:
+                    base = self.linear_codes(torch.from_numpy(data.verts[block]).to(device))
+                mus_id.append(self.id_branch.encode(x, base[0])[0].double().cpu())
+                mus_exp.append(self.exp_branch.encode(x, base[1])[0].double().cpu())
         self.train(was_training)
         return rows, torch.cat(mus_id), torch.cat(mus_exp)
 

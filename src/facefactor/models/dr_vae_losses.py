@@ -17,9 +17,13 @@ over every entry of the batch (as Keras' mean absolute error, so the loss does n
   (alpha = 1e-5, §4.1); the weights of the other terms are 1 in the paper and configurable here.
 
 The model the phase losses receive (:class:`facefactor.models.dr_vae.DRVAE`) provides
-``id_branch(x)`` and ``exp_branch(x)`` -> ``(output, mu, logvar)``, ``fuse(g_id, g_exp)`` and the
-buffer ``mean_feature`` (V, C). Batches are dicts with ``"x"`` (the input's features, which are also
-the fusion target G_ori), ``"id"`` (the identity mesh's) and ``"exp"`` (the expression mesh's).
+``branch(name, x, verts)`` -> a branch's pass ``(g, mu, logvar, z, lin)`` (``name`` "id" or
+"exp"; ``verts`` the faces whose features ``x`` are, which a ``residual="linear"`` model encodes
+with its linear model, else ignored), ``fuse_outputs(o_id, o_exp)`` -> the fused features,
+``branch_vertices(name, out)`` -> the mesh of a branch's output (None when the model does not
+need it to encode) and the buffer ``mean_feature`` (V, C). Batches are dicts with ``"x"`` (the
+input's features, which are also the fusion target G_ori), ``"id"`` (the identity mesh's),
+``"exp"`` (the expression mesh's) and, for a ``residual="linear"`` model, ``"verts"`` (the faces).
 """
 
 from __future__ import annotations
@@ -101,25 +105,25 @@ def reconstruction_loss(fused: Tensor, original: Tensor) -> Tensor:
     return l1_loss(fused, original)
 
 
-def disentangling_loss(model: nn.Module, g_id: Tensor, g_exp: Tensor, mean_feature: Tensor) -> Tensor:
+def disentangling_loss(model: nn.Module, o_id: Any, o_exp: Any, mean_feature: Tensor) -> Tensor:
     """Eq. 5: each branch applied to the other branch's output returns the mean face's feature.
 
     Args:
-        model: provides ``id_branch`` and ``exp_branch``.
-        g_id: (B, V, C) the identity branch's output.
-        g_exp: (B, V, C) the expression branch's output.
+        model: provides ``branch`` and ``branch_vertices`` (see the module docstring).
+        o_id: the identity branch's pass (its ``g`` (B, V, C), the identity mesh's features).
+        o_exp: the expression branch's pass.
         mean_feature: (V, C) the mean neutral face's feature ``G_bar``.
 
     Returns:
         0-d tensor.
     """
-    exp_of_id = model.exp_branch(g_id)[0]
-    id_of_exp = model.id_branch(g_exp)[0]
+    exp_of_id = model.branch("exp", o_id[0], model.branch_vertices("id", o_id))[0]
+    id_of_exp = model.branch("id", o_exp[0], model.branch_vertices("exp", o_exp))[0]
     return l1_loss(exp_of_id, mean_feature) + l1_loss(id_of_exp, mean_feature)
 
 
 def total_loss(model: nn.Module, x: Tensor, g_id_target: Tensor, g_exp_target: Tensor,
-               weights: LossWeights = LossWeights()) -> tuple[Tensor, dict[str, Tensor]]:
+               weights: LossWeights = LossWeights(), verts: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
     """Eq. 6, the end-to-end loss on a batch.
 
     Args:
@@ -128,18 +132,19 @@ def total_loss(model: nn.Module, x: Tensor, g_id_target: Tensor, g_exp_target: T
         g_id_target: (B, V, C) the identity meshes' features G_id.
         g_exp_target: (B, V, C) the expression meshes' features G_exp.
         weights: the term weights.
+        verts: (B, V, 3) the input faces (for a ``residual="linear"`` model).
 
     Returns:
         ``(loss, logs)`` with logs ``rec``, ``dis``, ``id``, ``exp``, ``kl_id``, ``kl_exp``.
     """
-    g_id, mu_id, lv_id = model.id_branch(x)
-    g_exp, mu_exp, lv_exp = model.exp_branch(x)
-    rec = reconstruction_loss(model.fuse(g_id, g_exp), x)
-    dis = disentangling_loss(model, g_id, g_exp, model.mean_feature.to(x.dtype))
-    l_id = l1_loss(g_id, g_id_target)
-    l_exp = l1_loss(g_exp, g_exp_target)
-    kl_id = kl_divergence(mu_id, lv_id)
-    kl_exp = kl_divergence(mu_exp, lv_exp)
+    o_id = model.branch("id", x, verts)
+    o_exp = model.branch("exp", x, verts)
+    rec = reconstruction_loss(model.fuse_outputs(o_id, o_exp), x)
+    dis = disentangling_loss(model, o_id, o_exp, model.mean_feature.to(x.dtype))
+    l_id = l1_loss(o_id[0], g_id_target)
+    l_exp = l1_loss(o_exp[0], g_exp_target)
+    kl_id = kl_divergence(o_id[1], o_id[2])
+    kl_exp = kl_divergence(o_exp[1], o_exp[2])
     loss = (weights.rec * rec + weights.dis * dis + weights.id * l_id + weights.exp * l_exp
             + weights.kl_id * kl_id + weights.kl_exp * kl_exp)
     logs = {"rec": rec, "dis": dis, "id": l_id, "exp": l_exp, "kl_id": kl_id, "kl_exp": kl_exp}
@@ -164,22 +169,22 @@ def phase_loss(phase: str, weights: LossWeights = LossWeights()) -> LossFn:
         raise ValueError(f"unknown DR-VAE training phase {phase!r}; expected one of {', '.join(PHASES)}")
 
     def loss_id(model: nn.Module, batch: Mapping[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
-        pred, mu, lv = model.id_branch(batch["x"])
+        pred, mu, lv = model.branch("id", batch["x"], batch.get("verts"))[:3]
         return branch_loss(pred, batch["id"], mu, lv, weights.kl_id)
 
     def loss_exp(model: nn.Module, batch: Mapping[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
-        pred, mu, lv = model.exp_branch(batch["x"])
+        pred, mu, lv = model.branch("exp", batch["x"], batch.get("verts"))[:3]
         return branch_loss(pred, batch["exp"], mu, lv, weights.kl_exp)
 
     def loss_fusion(model: nn.Module, batch: Mapping[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
         x = batch["x"]
         with torch.no_grad():
-            g_id = model.id_branch(x)[0]
-            g_exp = model.exp_branch(x)[0]
-        rec = reconstruction_loss(model.fuse(g_id, g_exp), x)
+            o_id = model.branch("id", x, batch.get("verts"))
+            o_exp = model.branch("exp", x, batch.get("verts"))
+        rec = reconstruction_loss(model.fuse_outputs(o_id, o_exp), x)
         return rec, {"rec": rec.detach()}
 
     def loss_joint(model: nn.Module, batch: Mapping[str, Any], info: Any) -> tuple[Tensor, dict[str, Tensor]]:
-        return total_loss(model, batch["x"], batch["id"], batch["exp"], weights)
+        return total_loss(model, batch["x"], batch["id"], batch["exp"], weights, batch.get("verts"))
 
     return {"id": loss_id, "exp": loss_exp, "fusion": loss_fusion, "joint": loss_joint}[phase]

@@ -53,7 +53,8 @@ def train_dr_vae(cls: Any, store: Any, train_indices: Any, config: DRVAEConfig, 
     model = cls.build(data.ref_verts, store.faces, config, center=data.center, scale=data.scale,
                       exp_target=data.exp_target)
     if config.residual == "linear":
-        model.set_linear_prior(fit_linear_prior(store, data, config))
+        # on every training identity, the held-out ones included (see fit_linear_prior)
+        model.set_linear_prior(fit_linear_prior(store, idx, config))
     weights = config.loss_weights()
     phase_rows = {"id": np.arange(data.num_real + data.num_augmented), "exp": np.arange(data.num_real),
                   "fusion": np.arange(data.num_real), "joint": np.arange(data.num_real)}
@@ -79,7 +80,8 @@ def train_dr_vae(cls: Any, store: Any, train_indices: Any, config: DRVAEConfig, 
     results = run_stages(model, config, run_dir, stages)
     timings = {s.name.split("-", 1)[1]: results[s.name].wall_time_s for s in stages if s.name in results}
     model = model.cpu().eval()
-    regress = config.representation == "dr" and config.centroid == "regress"
+    # (residual="linear" takes each face's centroid from its linear mesh: no map to fit)
+    regress = config.representation == "dr" and config.centroid == "regress" and config.residual != "linear"
     if regress or config.prior == "fitted":
         rows, zi, ze = model.training_codes(data, seed=config.seed)
         if config.prior == "fitted":  # first: the centroid fit reads the prior
@@ -97,36 +99,43 @@ def train_dr_vae(cls: Any, store: Any, train_indices: Any, config: DRVAEConfig, 
 
 def _validation(loss_fn: Any) -> Any:
     """A phase's validation: its loss terms and ``e_avd``, the mean vertex distance (mm) of the
-    whole model's reconstructions of the validation faces (DR inverse with each face's own
-    centroid: the centroid map is fitted after training)."""
+    whole model's reconstructions of the validation faces (``residual="none"``: DR inverse with
+    each face's own centroid, as the centroid map is fitted after training; ``"linear"``: the
+    model's own decode of its codes, whose centroid is the linear mesh's)."""
 
     def val_fn(model: Any, batch: dict[str, Any], info: Any) -> dict[str, Any]:
+        from facefactor.models.base import Codes
+
         loss, logs = loss_fn(model, batch, info)
         x, verts = batch["x"], batch["verts"]
-        g_id = model.id_branch.decode(model.id_branch.encode(x)[0])
-        g_exp = model.exp_branch.decode(model.exp_branch.encode(x)[0])
-        rec = model.vertices_from_features(model.fuse(g_id, g_exp), verts.mean(dim=1))
+        mu_id = model.branch("id", x, verts).mu
+        mu_exp = model.branch("exp", x, verts).mu
+        if model.linear_prior is not None:
+            rec = model.decode(Codes(identity=mu_id, expression=mu_exp))
+        else:
+            g_id, g_exp = model.id_branch.decode(mu_id), model.exp_branch.decode(mu_exp)
+            rec = model.vertices_from_features(model.fuse(g_id, g_exp), verts.mean(dim=1))
         return {"loss": loss, **logs, "e_avd": (rec.to(verts.dtype) - verts).norm(dim=-1).mean()}
 
     return val_fn
 
 
-def fit_linear_prior(store: Any, data: "TrainingData", config: DRVAEConfig) -> Any:
-    """The linear model of ``residual="linear"`` on the real training rows' raw features.
+def fit_linear_prior(store: Any, indices: Any, config: DRVAEConfig) -> Any:
+    """The linear model of ``residual="linear"``: facefactor's Euclidean linear identity +
+    expression model (:class:`facefactor.models.residual.LinearPrior` of the store's vertices, mm)
+    of the samples ``indices`` with the model's code sizes.
 
-    :class:`facefactor.models.residual.LinearPrior` of the features ``x * scale + center``
-    (the DR features, or coordinates for ``representation="euclidean"``) with the store's
-    identity and neutral labels and the model's code sizes.
+    The DR-VAE trainer passes every training sample, those its validation hold-out keeps for early
+    stopping included: the untrained model is then the linear model a user would fit on the same
+    split, and the held-out identities are in-sample for it, so early stopping keeps a trained
+    epoch only where it beats the linear model on faces the linear model has seen (a conservative
+    choice).
     """
     from facefactor.models.residual import LinearPrior
 
-    n = data.num_real
-    raw = np.empty((n,) + data.features.shape[1:], dtype=np.float32)  # (N, V, C)
-    for sl in batch_slices(n, _CHUNK):
-        raw[sl] = data.features[sl] * data.scale + data.center
     samples = store.samples
-    return LinearPrior.fit(raw.reshape(n, -1), np.asarray(samples.identity)[data.sample_index],
-                           np.asarray(samples.is_neutral)[data.sample_index], np.arange(n),
+    idx = np.sort(as_index_array(indices, len(store), "train_indices"))
+    return LinearPrior.fit(store.vertices, np.asarray(samples.identity), np.asarray(samples.is_neutral), idx,
                            config.latent_id, config.latent_exp, seed=config.seed)
 
 
@@ -140,6 +149,8 @@ class _FeatureDataset(torch.utils.data.Dataset):
         self.exp_feats = torch.from_numpy(data.exp_features)
         self.id_row, self.exp_row = data.id_row, data.exp_row
         self.verts = None if verts is None else torch.from_numpy(np.asarray(verts, dtype=np.float32))
+        # every row's face (residual="linear": the encoders' linear codes are of vertices)
+        self.row_verts = None if data.verts is None else torch.from_numpy(data.verts)
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -150,6 +161,8 @@ class _FeatureDataset(torch.utils.data.Dataset):
                "exp": self.exp_feats[int(self.exp_row[r])], "row": r}
         if self.verts is not None:
             out["verts"] = self.verts[item]
+        elif self.row_verts is not None:
+            out["verts"] = self.row_verts[r]
         return out
 
 
@@ -232,6 +245,8 @@ class PartSwapFeatures:
             neutral = [self._neutral(int(a), int(b)) for a, b in
                        zip(self.data.id_row[d], self.data.id_row[rows[k]])]
             batch["x"][k] = self._features(comp)
+            if "verts" in batch:
+                batch["verts"][k] = torch.from_numpy(comp).to(batch["verts"].dtype)
             batch["id"][k] = torch.stack([f for f, _ in neutral])
             if self.data.exp_target == "residual":
                 raw = np.stack([own.features(c[None])[0] if self.dr else self.data.ref_verts + c - own
@@ -266,6 +281,9 @@ class TrainingData:
         num_val: W, the validation rows after the augmented ones (:attr:`val_rows`).
         val_index: (W,) int64 the store indices of the validation rows.
         val_verts: (W, V, 3) float32 their faces, mm.
+        verts: (N + A + W, V, 3) float32 the face of every row of :attr:`features`, mm (kept for
+            ``residual="linear"``, whose encoders start from the linear model's codes of the
+            vertices; else None).
     """
 
     ref_verts: np.ndarray
@@ -284,6 +302,7 @@ class TrainingData:
     val_index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     val_verts: np.ndarray | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    verts: np.ndarray | None = None
 
     @property
     def val_rows(self) -> np.ndarray:
@@ -397,6 +416,11 @@ def prepare_training_data(store: Any, train_indices: Any, config: DRVAEConfig,
         aug = feats_of(made.vertices)
     a = len(aug)
     w = len(val.index)
+    row_verts = None
+    if config.residual == "linear":
+        row_verts = np.concatenate([verts.astype(np.float32),
+                                    made.vertices.astype(np.float32) if a else np.zeros((0, nv, 3), np.float32),
+                                    val.verts])
     features = np.concatenate([real, aug, val.features]) if a or w else real
     del real, aug
     center, scale = feature_normalization([features[:n + a], exp_raw], config.normalize, config.bound)
@@ -416,7 +440,8 @@ def prepare_training_data(store: Any, train_indices: Any, config: DRVAEConfig,
         num_real=n, num_augmented=a, center=center, scale=scale,
         centroids={"full": centroid, "id": centroid[id_row], "exp": exp_centroid},
         exp_target=exp_target, sample_index=idx, num_val=w, val_index=val.index, val_verts=val.verts,
-        info={"num_identities": int(len(neutral_pos)), "features_s": round(time.perf_counter() - t0, 3)})
+        info={"num_identities": int(len(neutral_pos)), "features_s": round(time.perf_counter() - t0, 3)},
+        verts=row_verts)
 
 
 def _own_neutral_features(verts: np.ndarray, group: np.ndarray, neutrals: np.ndarray, faces: np.ndarray,
