@@ -286,6 +286,8 @@ def table(args: argparse.Namespace, runs: Path) -> tuple[list[dict[str, Any]], l
         for method, variant, config, overrides in _plan(store, prof):
             if method not in available_models() or (args.methods and method not in args.methods):
                 continue
+            if args.variants and variant not in args.variants:
+                continue
             run = runs / regime / f"{method}-{variant.replace(' ', '_').replace('/', '')}"
             t0 = time.perf_counter()
             with _curve_hook(store):
@@ -480,12 +482,16 @@ def main() -> None:
     add_common_flags(ap, sorted(PROFILES), experiments=EXPERIMENTS)
     ap.add_argument("--regimes", default=",".join(REGIMES), help="comma-separated subset of the regimes")
     ap.add_argument("--methods", default="", help="comma-separated subset of the methods (default: all)")
+    ap.add_argument("--variants", default="",
+                    help="comma-separated subset of the variants of the table's rows, e.g. 'full,residual=linear' "
+                         "(default: all)")
     ap.add_argument("--refine", type=int, default=None, metavar="K",
                     help="steps of the '+refine=K' rows of the neural runs (default: the profile's; 0: none)")
     args = ap.parse_args()
     args.t0 = time.perf_counter()
     args.regimes = [r for r in args.regimes.split(",") if r]
     args.methods = [m for m in args.methods.split(",") if m]
+    args.variants = [v for v in args.variants.split(",") if v]
     apply_threads(args.threads)
     runs = args.runs or CACHE / f"leaderboard-{args.profile}"
     wanted = selected(args.experiments, EXPERIMENTS)

@@ -53,7 +53,7 @@ def test_untrained_linear_residual_is_the_euclidean_linear_model(store, tmp_path
         # the DR round trip of a linear face is not exact at this weight of Gao's regulariser
         # (what zero residual would lose without the bypass of the inverse): measured 0.09 mm
         face = model.linear_mesh("face", codes.identity, codes.expression)
-        trip = model.vertices_from_features(model._linear_features(face).double(), face.mean(dim=1))
+        trip = model.vertices_from_features(model._mesh_features(face).double(), face.mean(dim=1))
         assert float((trip - face).norm(dim=-1).mean()) > 1e-2
         # a fit on the fitting identities alone would differ on the held-out ones
         part = _euclidean_linear(store, fit, len(np.unique(store.samples.identity[fit])) - 1, 3)

@@ -558,6 +558,8 @@ class DRVAE(FaceModel):
                 raise ValueError("dr-vae checkpoint: residual=linear with a linear model of DR features (from before "
                                  "the linear model moved to vertex space) is no longer supported; retrain it")
             self.linear_prior = LinearPrior(v * 3, li, le)
+            self.register_buffer("linear_jac_id", torch.zeros(li, v, c))
+            self.register_buffer("linear_jac_exp", torch.zeros(le, v, c))
             # bound methods, not closures: a deep copy of the model rebinds them to the copy
             self.id_branch.set_linear(self._linear_id_features)
             self.exp_branch.set_linear(self._linear_exp_features)
@@ -580,8 +582,9 @@ class DRVAE(FaceModel):
                              f"({prior.dim}, {prior.latent_id}, {prior.latent_exp})")
         self.linear_prior.load_state_dict(prior.state_dict())
         mean = self.linear_prior.mean.double().view(1, self.num_vertices, 3)
-        with torch.no_grad():
-            self.mean_feature.copy_(self._linear_features(mean)[0])
+        self.mean_feature.copy_(self._mesh_features(mean)[0])
+        if self.is_dr:
+            self._fit_linear_jacobians()
 
     def linear_codes(self, verts: Tensor) -> tuple[Tensor, Tensor] | None:
         """The linear model's standardised least-squares codes ``(z_id (B, L_id), z_exp (B, L_exp))``
@@ -604,20 +607,51 @@ class DRVAE(FaceModel):
             flat = prior(z_id.double(), z_exp.double())
         return flat.view(flat.shape[0], self.num_vertices, 3)
 
-    def _linear_features(self, mesh: Tensor) -> Tensor:
-        """Normalised features (B, V, C) of meshes (B, V, 3) float64, in the parameters' dtype
-        (DR features in float64, differentiable; a constant of the parameters, but not of the codes)."""
-        if self.is_dr:
-            from facefactor.geometry.dr import dr_features_torch
+    def _mesh_features(self, mesh: Tensor) -> Tensor:
+        """Normalised features (B, V, C) of meshes (B, V, 3) float64, in the parameters' dtype, with
+        no gradient (DR: the compiled kernel of :meth:`~facefactor.geometry.dr.DRSolver.features`)."""
+        with torch.no_grad():
+            raw = mesh
+            if self.is_dr:
+                raw = torch.from_numpy(self.solver.features(mesh.detach().cpu().numpy())).to(mesh.device)
+            return self.normalize(raw.to(torch.float64)).to(self.feat_scale.dtype)
 
-            mesh = dr_features_torch(self.solver, mesh)
-        return self.normalize(mesh).to(self.feat_scale.dtype)
+    def _linear_features(self, kind: str, z_id: Tensor | None = None, z_exp: Tensor | None = None) -> Tensor:
+        """Normalised features (B, V, C) of :meth:`linear_mesh` ``kind``, in the parameters' dtype.
+
+        The value is exact; the gradient with respect to the codes (what the encoders' offsets
+        learn from) is the features' Jacobian at the linear model's mean face
+        (``linear_jac_id``, ``linear_jac_exp``): a straight-through first-order estimate, ~20x
+        cheaper than differentiating the DR (polar decompositions) of every mesh. For
+        ``representation="euclidean"`` the features are linear in the codes and the gradient exact.
+        """
+        mesh = self.linear_mesh(kind, z_id, z_exp)
+        if not self.is_dr:
+            return self.normalize(mesh).to(self.feat_scale.dtype)
+        out = self._mesh_features(mesh)
+        if torch.is_grad_enabled():
+            for z, jac, used in ((z_id, self.linear_jac_id, kind != "exp"), (z_exp, self.linear_jac_exp, kind != "id")):
+                if used and z.requires_grad:  # (z - z) is zero: the value stays exact
+                    out = out + torch.einsum("bl,lvc->bvc", (z - z.detach()).to(out.dtype), jac.to(out.dtype))
+        return out
+
+    def _fit_linear_jacobians(self, step: float = 1e-2) -> None:
+        """``linear_jac_id`` (L_id, V, C), ``linear_jac_exp`` (L_exp, V, C): central differences
+        (``step`` code units) of the normalised features of the linear mesh at the mean face."""
+        prior = self.linear_prior
+        mean = prior.mean.double().view(self.num_vertices, 3)
+        for basis, sd, buf in ((prior.basis_id, prior.sd_id, self.linear_jac_id),
+                               (prior.basis_exp, prior.sd_exp, self.linear_jac_exp)):
+            cols = (basis.double() * sd.double()).T.reshape(-1, self.num_vertices, 3)  # (L, V, 3)
+            feats = self._mesh_features(torch.cat([mean + step * cols, mean - step * cols])).double()
+            n = cols.shape[0]
+            buf.copy_(((feats[:n] - feats[n:]) / (2.0 * step)).to(buf.dtype))
 
     def _linear_id_features(self, z: Tensor) -> Tensor:
-        return self._linear_features(self.linear_mesh("id", z_id=z))
+        return self._linear_features("id", z_id=z)
 
     def _linear_exp_features(self, z: Tensor) -> Tensor:
-        return self._linear_features(self.linear_mesh("exp", z_exp=z))
+        return self._linear_features("exp", z_exp=z)
 
     def _residual_vertices(self, lin_mesh: Tensor, x: Tensor, lin_x: Tensor) -> Tensor:
         """``lin_mesh + DR^-1(x) - DR^-1(lin_x)`` (B, V, 3) float64: the linear mesh plus what the
@@ -652,7 +686,7 @@ class DRVAE(FaceModel):
         """The face's features (B, V, C) from the two branches' passes (see :meth:`fuse`)."""
         if self.linear_prior is None:
             return self.fuse(o_id.g, o_exp.g)
-        face = self._linear_features(self.linear_mesh("face", o_id.z, o_exp.z))
+        face = self._linear_features("face", o_id.z, o_exp.z)
         return self.fuse(o_id.g, o_exp.g, (face, o_id.lin, o_exp.lin))
 
     # -- construction --------------------------------------------------------------------------
@@ -829,11 +863,10 @@ class DRVAE(FaceModel):
         zi, ze = c["identity"], c["expression"]
         dtype = self.feat_scale.dtype
         if self.linear_prior is not None:
-            meshes = [self.linear_mesh(k, zi, ze) for k in ("face", "id", "exp")]
-            face, lin_id, lin_exp = self._linear_features(torch.cat(meshes)).split(zi.shape[0])
+            face, lin_id, lin_exp = (self._linear_features(k, zi, ze) for k in ("face", "id", "exp"))
             x = self.fuse(self.id_branch.decode(zi.to(dtype), lin_id), self.exp_branch.decode(ze.to(dtype), lin_exp),
                           (face, lin_id, lin_exp))
-            return self._residual_vertices(meshes[0], x, face).to(zi.dtype)
+            return self._residual_vertices(self.linear_mesh("face", zi, ze), x, face).to(zi.dtype)
         x = self.fuse(self.id_branch.decode(zi.to(dtype)), self.exp_branch.decode(ze.to(dtype)))
         centroid = self._affine(self.centroid_full, torch.cat([zi, ze], dim=1))
         return self.vertices_from_features(x, centroid).to(zi.dtype)
@@ -842,8 +875,8 @@ class DRVAE(FaceModel):
         net = self.id_branch if name == "id" else self.exp_branch
         dtype = self.feat_scale.dtype
         if self.linear_prior is not None:
-            lin = self.linear_mesh(name, z_id=z if name == "id" else None, z_exp=None if name == "id" else z)
-            lin_x = self._linear_features(lin)
+            codes = {"z_id": z} if name == "id" else {"z_exp": z}
+            lin, lin_x = self.linear_mesh(name, **codes), self._linear_features(name, **codes)
             return self._residual_vertices(lin, net.decode(z.to(dtype), lin_x), lin_x).to(z.dtype)
         x = net.decode(z.to(dtype))
         weights = self.centroid_id if name == "id" else self.centroid_exp
