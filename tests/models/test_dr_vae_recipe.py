@@ -71,11 +71,40 @@ def test_untrained_linear_residual_is_the_euclidean_linear_model(store, tmp_path
         assert torch.equal(loaded.reconstruct(x), model.reconstruct(x))
     with pytest.raises(ValueError, match="config residual: expected one of \\['none', 'linear'\\]"):
         _tiny(residual="pca")
+    # the same for the "w/o DR" ablation (features are coordinates: no DR inverse to bypass)
+    euc = DRVAE.train_model(store, train, _tiny(**over, **_UNTRAINED, representation="euclidean"), tmp_path / "e")
+    assert_starts_as_linear(euc.eval(), lin, store, [val, test], atol=1e-4)
     # a checkpoint of the former DR-space prior is refused by name
     old = dict(loaded.config)
     old.pop("residual_space")
     with pytest.raises(ValueError, match="residual=linear with a linear model of DR features"):
         DRVAE(old)
+
+
+def test_linear_features_are_exact_with_the_mean_face_jacobian_as_gradient(store, tmp_path) -> None:  # noqa: F811
+    from facefactor.geometry.dr import dr_features_torch
+
+    train = np.asarray(store.split("default").train)
+    model = DRVAE.train_model(store, train, _tiny(residual="linear", **_UNTRAINED), tmp_path / "run").eval()
+    x = torch.from_numpy(np.asarray(store.vertices[train[:6]], dtype=np.float64))
+    zi, ze = (c.double() for c in model.linear_codes(x))
+
+    def exact(kind, a, b):  # the differentiable DR of the linear mesh, normalised
+        return model.normalize(dr_features_torch(model.solver, model.linear_mesh(kind, a, b)))
+
+    for kind in ("face", "id", "exp"):  # the values: the compiled kernel's, to float32 rounding
+        torch.testing.assert_close(model._linear_features(kind, zi, ze).double(), exact(kind, zi, ze),
+                                   rtol=0, atol=1e-5)
+    # the gradient at the mean face (zero codes) is the true one (central differences: O(step^2))
+    z0 = torch.zeros(1, model.latent_id, dtype=torch.float64, requires_grad=True)
+    e0 = torch.zeros(1, model.latent_exp, dtype=torch.float64)
+    w = torch.randn(1, model.num_vertices, 9, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    got = torch.autograd.grad((model._linear_features("face", z0, e0).double() * w).sum(), z0)[0]
+    want = torch.autograd.grad((exact("face", z0, e0) * w).sum(), z0)[0]
+    torch.testing.assert_close(got, want, rtol=1e-3, atol=1e-4 * float(want.abs().max()))
+    assert float(want.abs().max()) > 1e-2  # a real gradient
+    # mean_feature: the linear model's mean face's features (eq. 5's target for this model)
+    torch.testing.assert_close(model.mean_feature.double(), exact("id", z0.detach(), None)[0], rtol=0, atol=1e-5)
 
 
 def test_identity_early_stopping_keeps_the_untrained_model_as_a_candidate(store, tmp_path) -> None:  # noqa: F811
@@ -93,6 +122,13 @@ def test_identity_early_stopping_keeps_the_untrained_model_as_a_candidate(store,
 
     e0, e1 = held_out_error(untrained), held_out_error(trained)
     assert e1 <= e0 + 1e-6, (e1, e0)
+    # a trained residual model's checkpoint reproduces its decode (and its other meshes)
+    trained.save(tmp_path / "saved")
+    loaded = load_model(tmp_path / "saved")
+    with torch.no_grad():
+        codes = trained.encode(x)
+        for part in ("decode", "identity_mesh", "expression_mesh"):
+            assert torch.equal(getattr(loaded, part)(codes), getattr(trained, part)(codes))
     info = json.loads((tmp_path / "t" / "dr_vae_data.json").read_text())
     assert info["num_val"] == len(val) and set(info["best_epoch"]) == {"id", "exp", "fusion", "joint"}
     # each phase validated its starting model as epoch 0 and kept its best; the next phase started
@@ -199,7 +235,7 @@ def test_part_swap_builds_composites_on_vertices_before_the_dr_features(store, p
     with pytest.raises(ValueError, match="config part_swap: expected a probability"):
         _tiny(part_swap=1.5)
     proc, train = proc
-    cfg = _tiny(augment=2, part_swap=1.0)
+    cfg = _tiny(augment=2, part_swap=1.0, residual="linear")  # residual=linear: the rows keep their faces
     data = prepare_training_data(proc, train, cfg)
     solver = DRSolver(data.ref_verts, proc.faces)
     collate = PartSwapFeatures(proc, data, solver, cfg)
@@ -224,8 +260,9 @@ def test_part_swap_builds_composites_on_vertices_before_the_dr_features(store, p
             want = (solver.features(mesh[None])[0] - data.center) / data.scale
             np.testing.assert_allclose(batch[key][k].numpy(), want, atol=1e-5)
         assert float((batch["x"][k] - ds[rows[k]]["x"]).abs().max()) > 1e-2  # it did change
+        np.testing.assert_allclose(batch["verts"][k].numpy(), comp, atol=1e-4)  # the composite's vertices
         torch.testing.assert_close(batch["exp"][k], ds[rows[k]]["exp"])  # same label: same mean target
-    for key in ("x", "id", "exp"):  # the augmented neutral passes unchanged
+    for key in ("x", "id", "exp", "verts"):  # the augmented neutral passes unchanged
         torch.testing.assert_close(batch[key][2], ds[rows[2]][key])
 
 
