@@ -18,7 +18,7 @@ tensorboard: false
 log_every: 0
 device: cpu
 # The recipe switches (configs/dr-vae.yaml explains each; the leaderboard sets them per row):
-residual: none              # or linear: the DR-space linear model under zero-initialised networks
+residual: none              # or linear: the Euclidean linear model under zero-initialised DR residuals
 val_fraction: 0.0           # held-out share; every phase keeps its best model on it
 val_by: sample              # or identity: hold out whole identities
 part_swap: 0.0              # probability of a part-swapped composite per real training face

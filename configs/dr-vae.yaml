@@ -23,9 +23,12 @@ normalize: minmax          # [-0.95, 0.95] per feature from the training min/max
 kl_id: 1.0e-5
 kl_exp: 1.0e-5
 # Not in the paper (the defaults keep the published model):
-# residual: none, or linear (the linear identity + expression model in DR space under both
-# branches and the fusion network, each network a zero-initialised residual: the untrained model
-# is that linear model; every phase then validates its starting model too)
+# residual: none, or linear (facefactor's Euclidean linear identity + expression model, fitted on
+# the vertices of every training identity, under both branches and the fusion network: the codes
+# are its codes plus encoder offsets, the branches add DR-feature residuals to the DR of its
+# meshes, each network a zero-initialised residual, and the face is its mesh plus the change the
+# residual makes in the DR inverse: the untrained model is that linear model to ~1e-5 mm; every
+# phase then validates its starting model too)
 residual: none
 # val_fraction: share of the training samples held out for validation; every phase keeps its
 # best model on it (with residual=linear: by the validation faces' E_avd in mm)

@@ -42,7 +42,8 @@ Reading of the paper where it is not explicit, with the reasons:
   centroid. With ``centroid="regress"`` (default) it is an affine function of the codes fitted by
   least squares on the training set after training (the whole face from ``(z_id, z_exp)``, the
   identity mesh from ``z_id``, the expression mesh from ``z_exp``), so a face is a function of its
-  codes alone; ``"reference"`` keeps the reference's centroid.
+  codes alone; ``"reference"`` keeps the reference's centroid (``residual="linear"``: neither, the
+  linear face's centroid).
 - The DR inverse (supplement C: a least-squares solve) is :class:`~facefactor.geometry.dr.DRSolver`'s
   ``"consistent"`` solve with ``dr_gao_weight`` times Gao et al.'s edge energy as a regulariser
   for predicted features; its round trip costs ~0.007 mm on the full ICT face (the paper: 31 um on
@@ -69,20 +70,51 @@ branch on the training samples and the DR-augmented neutrals (:mod:`facefactor.m
 
 Not in the paper, switches of the training recipe (``"none"`` / 0 keep the published model):
 
-- ``residual="linear"`` builds the model on the linear identity + expression model in the same
-  feature space (:class:`facefactor.models.residual.LinearPrior` fitted on the raw DR features
-  of the training samples: identity PCA of the neutrals' features, expression PCA of each
-  sample's offset from its own neutral's; ``G_lin = mean + B_id (sd_id z_id) + B_exp (sd_exp z_exp)``).
-  In normalised units, the identity branch is ``mu_id = c_id(x) + fc_mu(h)`` with ``c_id`` the
-  prior's standardised least-squares code, and ``D_id(z) = N(mean + B_id (sd_id z)) + net(z)``;
-  the expression branch likewise with ``D_exp(z) = N(G_bar + B_exp (sd_exp z)) + net(z)`` (the
-  expression on the mean face); the fusion network's output is already a residual on
-  ``G_id + G_exp - G_bar``, whose linear parts add up to ``N(G_lin)`` (the normalisation ``N`` is
-  affine and the weights sum to one). Every network's last layer starts at zero (the
-  log-variance heads at log 1e-4), so the untrained model reconstructs a face exactly as the
-  linear model fitted on DR features does, DR inverse and centroid map included; with
-  ``val_fraction`` every phase validates its starting model too and keeps its best
-  (``val_start``, per-phase early stopping; ``val_by="identity"`` holds out whole identities).
+- ``residual="linear"`` builds the model on facefactor's Euclidean linear identity + expression
+  model (:class:`facefactor.models.residual.LinearPrior` of the vertices, mm: identity PCA of the
+  neutrals, expression PCA of each sample's offset from its own neutral, the model's code sizes),
+  so the untrained model *is* that linear model in vertex space, the baseline a user would
+  otherwise fit, and the networks add only what it misses:
+
+  - codes: ``mu_id = c_id(M) + fc_mu(h)``, ``mu_exp = c_exp(M) + fc_mu(h)``, with ``c`` the
+    linear model's standardised least-squares codes of the face's vertices (the encoders'
+    ChebConv stacks still read the DR features; ``fc_mu`` starts at zero);
+  - branches: ``D_id(z) = N(DR(L_id(z))) + net(z)``, ``D_exp(z) = N(DR(L_exp(z))) + net(z)``, the DR
+    features of the linear identity mesh ``L_id = mean + B_id (sd_id z)`` and of the linear
+    expression on the mean face ``L_exp = mean + B_exp (sd_exp z)``, plus a zero-started residual
+    in DR feature space (``N`` the feature normalisation);
+  - fusion: ``G = N(DR(L(z_id, z_exp))) + (g_id - N(DR(L_id))) + (g_exp - N(DR(L_exp))) + F_net``:
+    the DR features of the linear *face* plus both branches' residuals and the fusion network's
+    zero-started correction. (The additive composition ``g_id + g_exp - G_bar`` of the paper is
+    not the linear face in DR space: DR is not linear in the vertices.)
+  - mesh: ``M = L(z_id, z_exp) + DR^-1(G) - DR^-1(N(DR(L)))``, both inverses with the same
+    centroid: the linear face plus the change the feature residual makes in the DR inverse. The
+    inverse does not round-trip the linear face exactly: with the Gao regulariser that predicted
+    features need (``dr_gao_weight``), measured on the cpu leaderboard's 600-vertex ``fw`` stores
+    ~0.07 mm mean (5.5 mm worst vertex) at 0.1 and ~0.26 mm (17 mm) at 1.0, 0 at 0. Decoding
+    through the inverse alone would put that error (and the inverse's rigid freedom) on top of the
+    linear model; the difference of two inverses makes zero residual give the linear face exactly
+    (measured: untrained model vs the linear model, 3e-5 mm worst vertex, float32 rounding), at the
+    cost of a second inverse per decode. The face's centroid is the linear face's (the
+    difference has zero mean), so the centroid maps are not fitted; ``identity_mesh`` and
+    ``expression_mesh`` are ``L_id`` and ``L_exp`` plus their branches' changes the same way.
+  - the DR of the linear meshes is computed by the compiled kernel (exact values), and the
+    gradient of those features with respect to the codes (what the encoders' offsets learn from)
+    is their Jacobian at the linear model's mean face, by central differences
+    (``linear_jac_id`` / ``linear_jac_exp``): a straight-through first-order estimate, since
+    differentiating the polar decompositions of every mesh in torch made each step 2-3x slower.
+  - ``mean_feature`` (eq. 5's target) is the linear model's mean face's features, which each branch
+    returns for the other's output when the residuals are zero.
+
+  The linear model is fitted on *every* training sample (``train_indices``), the identities that
+  ``val_fraction`` / ``val_by="identity"`` hold out for early stopping included; every phase
+  validates its starting model too (``val_start``) and keeps its best by the held-out faces'
+  E_avd in mm (per-phase early stopping). The held-out identities are then in-sample for the
+  linear model, so early stopping keeps a trained epoch only where it beats the linear model on
+  faces that model has seen: a conservative choice, which makes the returned model no worse than
+  the linear one on them. (The DR reference, the normalisation and the branch targets stay those
+  of the fitting identities.) Every network's last layer starts at zero and the log-variance heads
+  at log 1e-4.
 - ``part_swap``: part-swapped composites as new identities (Gu 2024 §4.1.4), drawn batch by batch
   on vertices before the DR features are computed (:mod:`facefactor.models.dr_vae_train`).
 
@@ -179,10 +211,11 @@ class DRVAEConfig(RecipeConfig):
             inverse of predicted (not mesh-derived) features; 0 makes the round trip exact, the
             geometry's default 1.0 costs ~0.007 mm on the full ICT face but ~0.3 mm at 400 vertices.
         residual: ``"none"`` (the paper's model) or ``"linear"``: the branches and the fusion
-            network built on the linear identity + expression model of the training samples'
-            features (DR, or coordinates with ``representation="euclidean"``), each network a
-            zero-initialised residual, so the untrained model is that linear model; every phase
-            then validates its starting model too (``val_start``). See the module docstring.
+            network built on the Euclidean linear identity + expression model of every training
+            sample's vertices, each network a zero-initialised residual in feature space and the
+            DR inverse bypassed at zero residual, so the untrained model is that linear model;
+            every phase then validates its starting model too (``val_start``). See the module
+            docstring.
         val_fraction: share of the training samples held out for validation (chosen by
             ``seed``); with validation every phase returns its best model on it (``keep_best``).
         val_by: what ``val_fraction`` holds out: ``"sample"`` (random faces) or ``"identity"``
@@ -502,9 +535,12 @@ class DRVAE(FaceModel):
     latent_exp, K, channels, id_conv_out, exp_conv_out, hidden, fusion_channels, fusion_blocks,
     fusion_tail, negative_slope, normalize, bound, exp_target (as resolved on the data),
     centroid, prior, dr_weights, dr_inverse, dr_gao_weight, laplacian_nnz, backbone, spiral_length,
-    residual ("none" when absent). With ``residual="linear"`` also the buffers of ``linear_prior``
-    (:class:`facefactor.models.residual.LinearPrior` on the V C raw features: ``mean``,
-    ``basis_id``, ``basis_exp``, ``pinv``, ``sd_id``, ``sd_exp``).
+    residual ("none" when absent), residual_space ("vertices" with ``residual="linear"``; a
+    checkpoint of the former DR-space linear model is refused). With ``residual="linear"`` also the
+    buffers of ``linear_prior`` (:class:`facefactor.models.residual.LinearPrior` of the 3V vertex
+    coordinates: ``mean``, ``basis_id``, ``basis_exp``, ``pinv``, ``sd_id``, ``sd_exp``) and
+    ``linear_jac_id`` (L_id, V, C), ``linear_jac_exp`` (L_exp, V, C), the normalised features'
+    Jacobian at the linear mean face.
     """
 
     capabilities = frozenset({"reconstruct", "disentangle", "sample"})

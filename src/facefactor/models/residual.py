@@ -7,8 +7,8 @@ leaderboard); so instead of relearning it, a method with ``residual="linear"``:
 
 - fits :class:`LinearPrior`, the linear model of :mod:`facefactor.models.linear` (identity PCA of
   the training neutrals, expression PCA of the offsets from each sample's own neutral), on the
-  same training split and in the method's own feature space (vertices for CoMA, VAE-GAN and
-  SAE-cGAN; DR features for DR-VAE);
+  same training split, on vertices (DR-VAE adds its residuals in DR feature space to the DR
+  features of the prior's meshes: :mod:`facefactor.models.dr_vae`);
 - adds its encoders' outputs to the prior's standardised least-squares codes
   (``z = c_lin / sd + enc(x)``), and its decoders' outputs to the prior's mesh of the codes
   (``x = mean + B_id (sd_id z_id) + B_exp (sd_exp z_exp) + dec(z)``);
