@@ -42,7 +42,8 @@ Reading of the paper where it is not explicit, with the reasons:
   centroid. With ``centroid="regress"`` (default) it is an affine function of the codes fitted by
   least squares on the training set after training (the whole face from ``(z_id, z_exp)``, the
   identity mesh from ``z_id``, the expression mesh from ``z_exp``), so a face is a function of its
-  codes alone; ``"reference"`` keeps the reference's centroid.
+  codes alone; ``"reference"`` keeps the reference's centroid (``residual="linear"``: neither, the
+  linear face's centroid).
 - The DR inverse (supplement C: a least-squares solve) is :class:`~facefactor.geometry.dr.DRSolver`'s
   ``"consistent"`` solve with ``dr_gao_weight`` times Gao et al.'s edge energy as a regulariser
   for predicted features; its round trip costs ~0.007 mm on the full ICT face (the paper: 31 um on
@@ -69,20 +70,51 @@ branch on the training samples and the DR-augmented neutrals (:mod:`facefactor.m
 
 Not in the paper, switches of the training recipe (``"none"`` / 0 keep the published model):
 
-- ``residual="linear"`` builds the model on the linear identity + expression model in the same
-  feature space (:class:`facefactor.models.residual.LinearPrior` fitted on the raw DR features
-  of the training samples: identity PCA of the neutrals' features, expression PCA of each
-  sample's offset from its own neutral's; ``G_lin = mean + B_id (sd_id z_id) + B_exp (sd_exp z_exp)``).
-  In normalised units, the identity branch is ``mu_id = c_id(x) + fc_mu(h)`` with ``c_id`` the
-  prior's standardised least-squares code, and ``D_id(z) = N(mean + B_id (sd_id z)) + net(z)``;
-  the expression branch likewise with ``D_exp(z) = N(G_bar + B_exp (sd_exp z)) + net(z)`` (the
-  expression on the mean face); the fusion network's output is already a residual on
-  ``G_id + G_exp - G_bar``, whose linear parts add up to ``N(G_lin)`` (the normalisation ``N`` is
-  affine and the weights sum to one). Every network's last layer starts at zero (the
-  log-variance heads at log 1e-4), so the untrained model reconstructs a face exactly as the
-  linear model fitted on DR features does, DR inverse and centroid map included; with
-  ``val_fraction`` every phase validates its starting model too and keeps its best
-  (``val_start``, per-phase early stopping; ``val_by="identity"`` holds out whole identities).
+- ``residual="linear"`` builds the model on facefactor's Euclidean linear identity + expression
+  model (:class:`facefactor.models.residual.LinearPrior` of the vertices, mm: identity PCA of the
+  neutrals, expression PCA of each sample's offset from its own neutral, the model's code sizes),
+  so the untrained model *is* that linear model in vertex space, the baseline a user would
+  otherwise fit, and the networks add only what it misses:
+
+  - codes: ``mu_id = c_id(M) + fc_mu(h)``, ``mu_exp = c_exp(M) + fc_mu(h)``, with ``c`` the
+    linear model's standardised least-squares codes of the face's vertices (the encoders'
+    ChebConv stacks still read the DR features; ``fc_mu`` starts at zero);
+  - branches: ``D_id(z) = N(DR(L_id(z))) + net(z)``, ``D_exp(z) = N(DR(L_exp(z))) + net(z)``, the DR
+    features of the linear identity mesh ``L_id = mean + B_id (sd_id z)`` and of the linear
+    expression on the mean face ``L_exp = mean + B_exp (sd_exp z)``, plus a zero-started residual
+    in DR feature space (``N`` the feature normalisation);
+  - fusion: ``G = N(DR(L(z_id, z_exp))) + (g_id - N(DR(L_id))) + (g_exp - N(DR(L_exp))) + F_net``:
+    the DR features of the linear *face* plus both branches' residuals and the fusion network's
+    zero-started correction. (The additive composition ``g_id + g_exp - G_bar`` of the paper is
+    not the linear face in DR space: DR is not linear in the vertices.)
+  - mesh: ``M = L(z_id, z_exp) + DR^-1(G) - DR^-1(N(DR(L)))``, both inverses with the same
+    centroid: the linear face plus the change the feature residual makes in the DR inverse. The
+    inverse does not round-trip the linear face exactly: with the Gao regulariser that predicted
+    features need (``dr_gao_weight``), measured on the cpu leaderboard's 600-vertex ``fw`` stores
+    ~0.07 mm mean (5.5 mm worst vertex) at 0.1 and ~0.26 mm (17 mm) at 1.0, 0 at 0. Decoding
+    through the inverse alone would put that error (and the inverse's rigid freedom) on top of the
+    linear model; the difference of two inverses makes zero residual give the linear face exactly
+    (measured: untrained model vs the linear model, 3e-5 mm worst vertex, float32 rounding), at the
+    cost of a second inverse per decode. The face's centroid is the linear face's (the
+    difference has zero mean), so the centroid maps are not fitted; ``identity_mesh`` and
+    ``expression_mesh`` are ``L_id`` and ``L_exp`` plus their branches' changes the same way.
+  - the DR of the linear meshes is computed by the compiled kernel (exact values), and the
+    gradient of those features with respect to the codes (what the encoders' offsets learn from)
+    is their Jacobian at the linear model's mean face, by central differences
+    (``linear_jac_id`` / ``linear_jac_exp``): a straight-through first-order estimate, since
+    differentiating the polar decompositions of every mesh in torch made each step 2-3x slower.
+  - ``mean_feature`` (eq. 5's target) is the linear model's mean face's features, which each branch
+    returns for the other's output when the residuals are zero.
+
+  The linear model is fitted on *every* training sample (``train_indices``), the identities that
+  ``val_fraction`` / ``val_by="identity"`` hold out for early stopping included; every phase
+  validates its starting model too (``val_start``) and keeps its best by the held-out faces'
+  E_avd in mm (per-phase early stopping). The held-out identities are then in-sample for the
+  linear model, so early stopping keeps a trained epoch only where it beats the linear model on
+  faces that model has seen: a conservative choice, which makes the returned model no worse than
+  the linear one on them. (The DR reference, the normalisation and the branch targets stay those
+  of the fitting identities.) Every network's last layer starts at zero and the log-variance heads
+  at log 1e-4.
 - ``part_swap``: part-swapped composites as new identities (Gu 2024 §4.1.4), drawn batch by batch
   on vertices before the DR features are computed (:mod:`facefactor.models.dr_vae_train`).
 
@@ -96,7 +128,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -116,6 +148,7 @@ if TYPE_CHECKING:
 __all__ = [
     "DRVAEConfig",
     "DRVAE",
+    "BranchOutput",
     "BranchVAE",
     "FusionNet",
 ]
@@ -178,10 +211,11 @@ class DRVAEConfig(RecipeConfig):
             inverse of predicted (not mesh-derived) features; 0 makes the round trip exact, the
             geometry's default 1.0 costs ~0.007 mm on the full ICT face but ~0.3 mm at 400 vertices.
         residual: ``"none"`` (the paper's model) or ``"linear"``: the branches and the fusion
-            network built on the linear identity + expression model of the training samples'
-            features (DR, or coordinates with ``representation="euclidean"``), each network a
-            zero-initialised residual, so the untrained model is that linear model; every phase
-            then validates its starting model too (``val_start``). See the module docstring.
+            network built on the Euclidean linear identity + expression model of every training
+            sample's vertices, each network a zero-initialised residual in feature space and the
+            DR inverse bypassed at zero residual, so the untrained model is that linear model;
+            every phase then validates its starting model too (``val_start``). See the module
+            docstring.
         val_fraction: share of the training samples held out for validation (chosen by
             ``seed``); with validation every phase returns its best model on it (``keep_best``).
         val_by: what ``val_fraction`` holds out: ``"sample"`` (random faces) or ``"identity"``
@@ -318,10 +352,11 @@ class BranchVAE(nn.Module):
             :class:`facefactor.nn.MeshConvFactory` for SpiralConv); None for ChebConv with
             ``laplacian``, ``nnz`` and ``K``.
 
-    ``residual="linear"`` (:meth:`set_linear`): the branch adds the networks to a linear code and
-    decoder, ``mu = codes(x) + fc_mu(h)`` and ``decode(z) = features(z) + net(z)`` (tanh on the
-    network's part only); :meth:`set_linear` zeroes ``fc_mu`` and the decoder's last layer and
-    starts the log-variance head at a small constant, so the untrained branch is the linear one.
+    ``residual="linear"`` (:meth:`set_linear`): the branch adds its networks to a linear code and
+    decoder, ``mu = base + fc_mu(h)`` with ``base`` the linear model's code of the input face
+    (given by the owner, who has the face's vertices) and ``decode(z) = linear(z) + net(z)`` (tanh
+    on the network's part only); :meth:`set_linear` zeroes ``fc_mu`` and the decoder's last layer
+    and starts the log-variance head at a small constant, so the untrained branch is the linear one.
     """
 
     def __init__(self, num_vertices: int, in_channels: int, latent: int, laplacian: Any = None, *,
@@ -340,40 +375,59 @@ class BranchVAE(nn.Module):
         self.dec_fc1 = nn.Linear(latent, hidden)
         self.dec_fc2 = nn.Linear(hidden, num_vertices * in_channels)
         self.tanh_output = tanh_output
-        self.linear: tuple[Callable[[Tensor], Tensor], Callable[[Tensor], Tensor]] | None = None
+        self.linear: Callable[[Tensor], Tensor] | None = None
 
-    def set_linear(self, codes: Callable[[Tensor], Tensor], features: Callable[[Tensor], Tensor],
-                   logvar: float = _RESIDUAL_LOGVAR) -> None:
-        """Make the networks residuals of a linear branch: ``codes(x (B, V, C)) -> (B, L)`` and
-        ``features(z (B, L)) -> (B, V, C)``, both in normalised units (functions of the owner's
-        buffers; not part of the state dict)."""
-        self.linear = (codes, features)
+    def set_linear(self, features: Callable[[Tensor], Tensor], logvar: float = _RESIDUAL_LOGVAR) -> None:
+        """Make the networks residuals of a linear branch: ``features(z (B, L)) -> (B, V, C)``, the
+        linear model's mesh of the codes as normalised features (a function of the owner's
+        buffers; not part of the state dict); :meth:`encode` then needs the linear codes ``base``."""
+        self.linear = features
         for layer in (self.fc_mu, self.dec_fc2):
             zero_last_layer(layer)
         nn.init.zeros_(self.fc_logvar.weight)
         nn.init.constant_(self.fc_logvar.bias, logvar)
 
-    def encode(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """``(mu, logvar)``, each (B, L), of features x (B, V, C)."""
+    def encode(self, x: Tensor, base: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(mu, logvar)``, each (B, L), of features x (B, V, C); ``base`` (B, L): the linear
+        model's codes of the same faces (required with :meth:`set_linear`, else unused)."""
+        if self.linear is not None and base is None:
+            raise ValueError("dr-vae: a residual=linear branch encodes from the linear model's codes of the faces "
+                             "(base); none were given")
         h = x
         for conv in self.convs:
             h = self.act(conv(h))
         h = self.act(self.enc_fc(h.reshape(h.shape[0], -1)))
         mu = self.fc_mu(h)
         if self.linear is not None:
-            mu = mu + self.linear[0](x)
+            mu = mu + base.to(mu.dtype)
         return mu, self.fc_logvar(h)
 
-    def decode(self, z: Tensor) -> Tensor:
-        """Features (B, V, C) of codes z (B, L)."""
+    def decode(self, z: Tensor, linear: Tensor | None = None) -> Tensor:
+        """Features (B, V, C) of codes z (B, L); ``linear``: the linear part ``features(z)`` when
+        the caller has it already (residual branches only)."""
         out = self.dec_fc2(self.act(self.dec_fc1(z))).view(z.shape[0], self.num_vertices, self.in_channels)
         out = torch.tanh(out) if self.tanh_output else out
-        return out if self.linear is None else out + self.linear[1](z)
+        if self.linear is None:
+            return out
+        return out + (self.linear(z) if linear is None else linear)
 
-    def forward(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        mu, logvar = self.encode(x)
+    def forward(self, x: Tensor, base: Tensor | None = None) -> "BranchOutput":
+        mu, logvar = self.encode(x, base)
         z = mu + torch.randn_like(mu) * (0.5 * logvar).exp() if self.training else mu
-        return self.decode(z), mu, logvar
+        lin = None if self.linear is None else self.linear(z)
+        return BranchOutput(self.decode(z, lin), mu, logvar, z, lin)
+
+
+class BranchOutput(NamedTuple):
+    """A branch's pass over a batch: ``g`` (B, V, C) the decoded features, ``mu`` and ``logvar``
+    (B, L) the posterior, ``z`` (B, L) the decoded code (a sample in training mode, ``mu`` in eval
+    mode) and ``lin`` (B, V, C) the linear part of ``g`` (``residual="linear"``; else None)."""
+
+    g: Tensor
+    mu: Tensor
+    logvar: Tensor
+    z: Tensor
+    lin: Tensor | None = None
 
 
 class FusionNet(nn.Module):
@@ -416,6 +470,10 @@ class FusionNet(nn.Module):
         self.act = nn.LeakyReLU(negative_slope)
 
     def forward(self, g_id: Tensor, g_exp: Tensor, mean_feature: Tensor) -> Tensor:
+        return g_id + g_exp - mean_feature + self.correction(g_id, g_exp)
+
+    def correction(self, g_id: Tensor, g_exp: Tensor) -> Tensor:
+        """The network's part (B, V, C) of the fused features (what it adds to a composition)."""
         h = torch.cat([g_id, g_exp], dim=-1)
         for layer in self.head:
             h = self.act(layer(h))
@@ -423,7 +481,7 @@ class FusionNet(nn.Module):
             h = h + self.act(layer(h))
         for layer in self.tail:
             h = self.act(layer(h))
-        return g_id + g_exp - mean_feature + self.out(h)
+        return self.out(h)
 
 
 def _prior_supported_affine_fit(z: Tensor, target: Tensor, prior_mean: Tensor, prior_factor: Tensor,
@@ -477,9 +535,12 @@ class DRVAE(FaceModel):
     latent_exp, K, channels, id_conv_out, exp_conv_out, hidden, fusion_channels, fusion_blocks,
     fusion_tail, negative_slope, normalize, bound, exp_target (as resolved on the data),
     centroid, prior, dr_weights, dr_inverse, dr_gao_weight, laplacian_nnz, backbone, spiral_length,
-    residual ("none" when absent). With ``residual="linear"`` also the buffers of ``linear_prior``
-    (:class:`facefactor.models.residual.LinearPrior` on the V C raw features: ``mean``,
-    ``basis_id``, ``basis_exp``, ``pinv``, ``sd_id``, ``sd_exp``).
+    residual ("none" when absent), residual_space ("vertices" with ``residual="linear"``; a
+    checkpoint of the former DR-space linear model is refused). With ``residual="linear"`` also the
+    buffers of ``linear_prior`` (:class:`facefactor.models.residual.LinearPrior` of the 3V vertex
+    coordinates: ``mean``, ``basis_id``, ``basis_exp``, ``pinv``, ``sd_id``, ``sd_exp``) and
+    ``linear_jac_id`` (L_id, V, C), ``linear_jac_exp`` (L_exp, V, C), the normalised features'
+    Jacobian at the linear mean face.
     """
 
     capabilities = frozenset({"reconstruct", "disentangle", "sample"})
@@ -529,15 +590,26 @@ class DRVAE(FaceModel):
             raise ValueError(f"dr-vae config: residual expected one of {list(RESIDUALS)}, got {self.residual!r}")
         self.linear_prior: LinearPrior | None = None
         if self.residual == "linear":
-            self.linear_prior = LinearPrior(v * c, li, le)
-            self.id_branch.set_linear(self._linear_id_codes, self._linear_id_features)
-            self.exp_branch.set_linear(self._linear_exp_codes, self._linear_exp_features)
+            if cfg.get("residual_space") != "vertices":
+                raise ValueError("dr-vae checkpoint: residual=linear with a linear model of DR features (from before "
+                                 "the linear model moved to vertex space) is no longer supported; retrain it")
+            self.linear_prior = LinearPrior(v * 3, li, le)
+            self.register_buffer("linear_jac_id", torch.zeros(li, v, c))
+            self.register_buffer("linear_jac_exp", torch.zeros(le, v, c))
+            # bound methods, not closures: a deep copy of the model rebinds them to the copy
+            self.id_branch.set_linear(self._linear_id_features)
+            self.exp_branch.set_linear(self._linear_exp_features)
             if self.fusion_net is not None:
                 zero_last_layer(self.fusion_net.out)
 
-    # -- residual="linear": the linear model in normalised feature units -----------------------
+    # -- residual="linear": the Euclidean linear model under the networks ----------------------
     def set_linear_prior(self, prior: LinearPrior) -> None:
-        """The linear model of ``residual="linear"``, fitted on raw (not normalised) features."""
+        """The linear model of ``residual="linear"``: a :class:`LinearPrior` of vertices (3V, mm).
+
+        Also sets ``mean_feature`` to the linear model's mean neutral face's features (the
+        target of eq. 5 for this model: what each branch returns for the other branch's output
+        when the residuals are zero).
+        """
         if self.linear_prior is None:
             raise ValueError("dr-vae: set_linear_prior needs residual='linear'")
         want = (self.linear_prior.dim, self.latent_id, self.latent_exp)
@@ -545,28 +617,113 @@ class DRVAE(FaceModel):
             raise ValueError(f"dr-vae: expected a prior of (dim, latent_id, latent_exp) = {want}, got "
                              f"({prior.dim}, {prior.latent_id}, {prior.latent_exp})")
         self.linear_prior.load_state_dict(prior.state_dict())
+        mean = self.linear_prior.mean.double().view(1, self.num_vertices, 3)
+        self.mean_feature.copy_(self._mesh_features(mean)[0])
+        if self.is_dr:
+            self._fit_linear_jacobians()
 
-    def _linear_codes(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        raw = x * self.feat_scale.to(x.dtype) + self.feat_center.to(x.dtype)
-        return self.linear_prior.codes(raw.reshape(x.shape[0], -1))
+    def linear_codes(self, verts: Tensor) -> tuple[Tensor, Tensor] | None:
+        """The linear model's standardised least-squares codes ``(z_id (B, L_id), z_exp (B, L_exp))``
+        of faces (B, V, 3) in the parameters' dtype (the encoders' base); None for ``residual="none"``."""
+        if self.linear_prior is None:
+            return None
+        zi, ze = self.linear_prior.codes(verts.to(self.feat_scale.dtype))
+        return zi, ze
 
-    def _linear_id_codes(self, x: Tensor) -> Tensor:
-        return self._linear_codes(x)[0]
+    def linear_mesh(self, kind: str, z_id: Tensor | None = None, z_exp: Tensor | None = None) -> Tensor:
+        """The linear model's mesh (B, V, 3) float64 of codes: ``kind="face"``
+        ``mean + B_id (sd_id z_id) + B_exp (sd_exp z_exp)``, ``"id"`` the neutral ``mean + B_id (sd_id
+        z_id)``, ``"exp"`` the expression on the mean face ``mean + B_exp (sd_exp z_exp)``."""
+        prior = self.linear_prior
+        if kind == "id":
+            flat = prior.identity(z_id.double())
+        elif kind == "exp":
+            flat = prior.mean.double() + prior.expression(z_exp.double())
+        else:
+            flat = prior(z_id.double(), z_exp.double())
+        return flat.view(flat.shape[0], self.num_vertices, 3)
 
-    def _linear_exp_codes(self, x: Tensor) -> Tensor:
-        return self._linear_codes(x)[1]
+    def _mesh_features(self, mesh: Tensor) -> Tensor:
+        """Normalised features (B, V, C) of meshes (B, V, 3) float64, in the parameters' dtype, with
+        no gradient (DR: the compiled kernel of :meth:`~facefactor.geometry.dr.DRSolver.features`)."""
+        with torch.no_grad():
+            raw = mesh
+            if self.is_dr:
+                raw = torch.from_numpy(self.solver.features(mesh.detach().cpu().numpy())).to(mesh.device)
+            return self.normalize(raw.to(torch.float64)).to(self.feat_scale.dtype)
+
+    def _linear_features(self, kind: str, z_id: Tensor | None = None, z_exp: Tensor | None = None) -> Tensor:
+        """Normalised features (B, V, C) of :meth:`linear_mesh` ``kind``, in the parameters' dtype.
+
+        The value is exact; the gradient with respect to the codes (what the encoders' offsets
+        learn from) is the features' Jacobian at the linear model's mean face
+        (``linear_jac_id``, ``linear_jac_exp``): a straight-through first-order estimate, ~20x
+        cheaper than differentiating the DR (polar decompositions) of every mesh. For
+        ``representation="euclidean"`` the features are linear in the codes and the gradient exact.
+        """
+        mesh = self.linear_mesh(kind, z_id, z_exp)
+        if not self.is_dr:
+            return self.normalize(mesh).to(self.feat_scale.dtype)
+        out = self._mesh_features(mesh)
+        if torch.is_grad_enabled():
+            for z, jac, used in ((z_id, self.linear_jac_id, kind != "exp"), (z_exp, self.linear_jac_exp, kind != "id")):
+                if used and z.requires_grad:  # (z - z) is zero: the value stays exact
+                    out = out + torch.einsum("bl,lvc->bvc", (z - z.detach()).to(out.dtype), jac.to(out.dtype))
+        return out
+
+    def _fit_linear_jacobians(self, step: float = 1e-2) -> None:
+        """``linear_jac_id`` (L_id, V, C), ``linear_jac_exp`` (L_exp, V, C): central differences
+        (``step`` code units) of the normalised features of the linear mesh at the mean face."""
+        prior = self.linear_prior
+        mean = prior.mean.double().view(self.num_vertices, 3)
+        for basis, sd, buf in ((prior.basis_id, prior.sd_id, self.linear_jac_id),
+                               (prior.basis_exp, prior.sd_exp, self.linear_jac_exp)):
+            cols = (basis.double() * sd.double()).T.reshape(-1, self.num_vertices, 3)  # (L, V, 3)
+            feats = self._mesh_features(torch.cat([mean + step * cols, mean - step * cols])).double()
+            n = cols.shape[0]
+            buf.copy_(((feats[:n] - feats[n:]) / (2.0 * step)).to(buf.dtype))
 
     def _linear_id_features(self, z: Tensor) -> Tensor:
-        """The identity mesh of the linear model, ``mean + B_id (sd_id z)``, normalised."""
-        raw = self.linear_prior.identity(z).view(z.shape[0], self.num_vertices, self.channels_per_vertex)
-        return (raw - self.feat_center.to(z.dtype)) / self.feat_scale.to(z.dtype)
+        return self._linear_features("id", z_id=z)
 
     def _linear_exp_features(self, z: Tensor) -> Tensor:
-        """The expression mesh of the linear model, ``G_bar + B_exp (sd_exp z)`` (the expression
-        on the mean face), normalised; so the additive fusion of the two linear meshes,
-        ``G_id + G_exp - G_bar``, is the linear model's face."""
-        off = self.linear_prior.expression(z).view(z.shape[0], self.num_vertices, self.channels_per_vertex)
-        return self.mean_feature.to(z.dtype) + off / self.feat_scale.to(z.dtype)
+        return self._linear_features("exp", z_exp=z)
+
+    def _residual_vertices(self, lin_mesh: Tensor, x: Tensor, lin_x: Tensor) -> Tensor:
+        """``lin_mesh + DR^-1(x) - DR^-1(lin_x)`` (B, V, 3) float64: the linear mesh plus what the
+        features' residual ``x - lin_x`` changes in the DR inverse. Both inverses in one batch with
+        the same centroid, so the change has zero vertex mean and zero residual gives ``lin_mesh``
+        exactly, however far the inverse's round trip is from exact."""
+        b = x.shape[0]
+        both = self.vertices_from_features(torch.cat([x, lin_x]).to(torch.float64))
+        return lin_mesh + (both[:b] - both[b:])
+
+    # -- the model's parts as the losses use them -----------------------------------------------
+    def branch(self, name: str, x: Tensor, verts: Tensor | None = None) -> BranchOutput:
+        """One branch's pass (``"id"`` or ``"exp"``) over features x (B, V, C) of faces ``verts``
+        (B, V, 3), which ``residual="linear"`` needs (the linear codes are the encoder's base)."""
+        net = self.id_branch if name == "id" else self.exp_branch
+        if self.linear_prior is None:
+            return net(x)
+        if verts is None:
+            raise ValueError(f"dr-vae: the residual=linear {name} branch needs the faces' vertices")
+        return net(x, self.linear_codes(verts)[0 if name == "id" else 1])
+
+    def branch_vertices(self, name: str, out: BranchOutput) -> Tensor | None:
+        """The mesh (B, V, 3) of a branch's output (its identity or expression mesh) for
+        ``residual="linear"`` (float64; what the other branch encodes in eq. 5); None otherwise."""
+        if self.linear_prior is None:
+            return None
+        z = out.z
+        lin = self.linear_mesh(name, z_id=z if name == "id" else None, z_exp=None if name == "id" else z)
+        return self._residual_vertices(lin, out.g, out.lin)
+
+    def fuse_outputs(self, o_id: BranchOutput, o_exp: BranchOutput) -> Tensor:
+        """The face's features (B, V, C) from the two branches' passes (see :meth:`fuse`)."""
+        if self.linear_prior is None:
+            return self.fuse(o_id.g, o_exp.g)
+        face = self._linear_features("face", o_id.z, o_exp.z)
+        return self.fuse(o_id.g, o_exp.g, (face, o_id.lin, o_exp.lin))
 
     # -- construction --------------------------------------------------------------------------
     @classmethod
@@ -615,6 +772,7 @@ class DRVAE(FaceModel):
             "dr_gao_weight": float(config.dr_gao_weight), "laplacian_nnz": int(lap.nnz) if lap is not None else 0,
             "backbone": config.backbone, "spiral_length": int(config.spiral_length),
             "residual": config.residual,
+            **({"residual_space": "vertices"} if config.residual == "linear" else {}),
         }
         model = cls(model_config, laplacian=lap, spirals=spirals)
         c = model.channels_per_vertex
@@ -689,12 +847,25 @@ class DRVAE(FaceModel):
         c = None if centroid is None else centroid.to(torch.float64)
         return dr_to_vertices_torch(self.solver, raw, c).to(x.dtype)
 
-    def fuse(self, g_id: Tensor, g_exp: Tensor) -> Tensor:
-        """The face's features (B, V, C) from the branch outputs (fusion network or additive)."""
-        mean = self.mean_feature.to(g_id.dtype)
+    def fuse(self, g_id: Tensor, g_exp: Tensor, linear: tuple[Tensor, Tensor, Tensor] | None = None) -> Tensor:
+        """The face's features (B, V, C) from the branch outputs (fusion network or additive).
+
+        ``residual="none"``: ``g_id + g_exp - G_bar`` (+ the fusion network's correction).
+        ``residual="linear"``: ``linear = (G_lin, G_lin_id, G_lin_exp)``, the features of the
+        linear model's face, identity mesh and expression mesh of the same codes; the result is
+        ``G_lin + (g_id - G_lin_id) + (g_exp - G_lin_exp)`` (+ the correction): the linear face's
+        features plus both branches' residuals.
+        """
+        if self.linear_prior is None:
+            base = g_id + g_exp - self.mean_feature.to(g_id.dtype)
+        else:
+            if linear is None:
+                raise ValueError("dr-vae: a residual=linear fusion needs the linear model's features (linear)")
+            face, lin_id, lin_exp = linear
+            base = face + (g_id - lin_id) + (g_exp - lin_exp)
         if self.fusion_net is None:
-            return g_id + g_exp - mean
-        return self.fusion_net(g_id, g_exp, mean)
+            return base
+        return base + self.fusion_net.correction(g_id, g_exp)
 
     @staticmethod
     def _affine(weights: Tensor, z: Tensor) -> Tensor:
@@ -705,8 +876,9 @@ class DRVAE(FaceModel):
         """Codes of faces: the posterior means. verts: (B, V, 3) float, mm ->
         Codes(identity (B, L_id), expression (B, L_exp))."""
         x = self.features(verts)
-        mu_id, _ = self.id_branch.encode(x)
-        mu_exp, _ = self.exp_branch.encode(x)
+        base = self.linear_codes(verts) or (None, None)
+        mu_id, _ = self.id_branch.encode(x, base[0])
+        mu_exp, _ = self.exp_branch.encode(x, base[1])
         return Codes(identity=mu_id.to(verts.dtype), expression=mu_exp.to(verts.dtype))
 
     def _codes(self, codes: Codes, who: str, need: Sequence[str]) -> dict[str, Tensor]:
@@ -721,25 +893,40 @@ class DRVAE(FaceModel):
         return out
 
     def decode(self, codes: Codes) -> Tensor:
-        """Faces (B, V, 3) in mm: ``DR^-1(F(D_id(z_id), D_exp(z_exp)))``."""
+        """Faces (B, V, 3) in mm: ``DR^-1(F(D_id(z_id), D_exp(z_exp)))``; ``residual="linear"``:
+        the linear model's face plus the change the residual features make in the DR inverse."""
         c = self._codes(codes, "dr-vae.decode", ("identity", "expression"))
         zi, ze = c["identity"], c["expression"]
         dtype = self.feat_scale.dtype
+        if self.linear_prior is not None:
+            face, lin_id, lin_exp = (self._linear_features(k, zi, ze) for k in ("face", "id", "exp"))
+            x = self.fuse(self.id_branch.decode(zi.to(dtype), lin_id), self.exp_branch.decode(ze.to(dtype), lin_exp),
+                          (face, lin_id, lin_exp))
+            return self._residual_vertices(self.linear_mesh("face", zi, ze), x, face).to(zi.dtype)
         x = self.fuse(self.id_branch.decode(zi.to(dtype)), self.exp_branch.decode(ze.to(dtype)))
         centroid = self._affine(self.centroid_full, torch.cat([zi, ze], dim=1))
         return self.vertices_from_features(x, centroid).to(zi.dtype)
 
+    def _branch_mesh(self, name: str, z: Tensor) -> Tensor:
+        net = self.id_branch if name == "id" else self.exp_branch
+        dtype = self.feat_scale.dtype
+        if self.linear_prior is not None:
+            codes = {"z_id": z} if name == "id" else {"z_exp": z}
+            lin, lin_x = self.linear_mesh(name, **codes), self._linear_features(name, **codes)
+            return self._residual_vertices(lin, net.decode(z.to(dtype), lin_x), lin_x).to(z.dtype)
+        x = net.decode(z.to(dtype))
+        weights = self.centroid_id if name == "id" else self.centroid_exp
+        return self.vertices_from_features(x, self._affine(weights, z)).to(z.dtype)
+
     def identity_mesh(self, codes: Codes) -> Tensor:
-        """The subject's neutral face (B, V, 3): ``DR^-1(D_id(z_id))``."""
-        zi = self._codes(codes, "dr-vae.identity_mesh", ("identity",))["identity"]
-        x = self.id_branch.decode(zi.to(self.feat_scale.dtype))
-        return self.vertices_from_features(x, self._affine(self.centroid_id, zi)).to(zi.dtype)
+        """The subject's neutral face (B, V, 3): ``DR^-1(D_id(z_id))`` (``residual="linear"``: the
+        linear neutral plus the residual's change)."""
+        return self._branch_mesh("id", self._codes(codes, "dr-vae.identity_mesh", ("identity",))["identity"])
 
     def expression_mesh(self, codes: Codes) -> Tensor:
-        """The expression on the mean face (B, V, 3): ``DR^-1(D_exp(z_exp))``."""
-        ze = self._codes(codes, "dr-vae.expression_mesh", ("expression",))["expression"]
-        x = self.exp_branch.decode(ze.to(self.feat_scale.dtype))
-        return self.vertices_from_features(x, self._affine(self.centroid_exp, ze)).to(ze.dtype)
+        """The expression on the mean face (B, V, 3): ``DR^-1(D_exp(z_exp))`` (``residual="linear"``:
+        the linear expression on the mean face plus the residual's change)."""
+        return self._branch_mesh("exp", self._codes(codes, "dr-vae.expression_mesh", ("expression",))["expression"])
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Codes:
         """``n`` codes from the prior (N(0, I), or the fitted Gaussians; identity and expression
@@ -772,8 +959,11 @@ class DRVAE(FaceModel):
         with torch.no_grad():
             for block in batches(rows, 64):
                 x = torch.from_numpy(data.features[block]).to(device)
-                mus_id.append(self.id_branch.encode(x)[0].double().cpu())
-                mus_exp.append(self.exp_branch.encode(x)[0].double().cpu())
+                base = (None, None)
+                if self.linear_prior is not None:
+                    base = self.linear_codes(torch.from_numpy(data.verts[block]).to(device))
+                mus_id.append(self.id_branch.encode(x, base[0])[0].double().cpu())
+                mus_exp.append(self.exp_branch.encode(x, base[1])[0].double().cpu())
         self.train(was_training)
         return rows, torch.cat(mus_id), torch.cat(mus_exp)
 
