@@ -99,7 +99,8 @@ def build_data(work: Path, ids: int, decimate: int, pairs: int, counts: dict[str
         sp = work / f"swap-{blend}"
         if not (sp / "meta.json").is_file():
             _log(f"swap store ({blend}): {len(chosen)} pairs, sequential targets")
-            write_swap_store(store, sp, chosen, blend=blend, sequential=True, overwrite=True)
+            write_swap_store(store, sp, chosen, blend=blend, sequential=True, template_indices=train,
+                             overwrite=True)
         sd = work / f"swap-{blend}.sdf"
         if not (sd / "meta.json").is_file():
             _log(f"sdf samples of the {blend} swap store")

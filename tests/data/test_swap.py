@@ -266,3 +266,21 @@ def test_random_pairs_keep_to_the_training_identities(store, tmp_path):
     assert main(["data", "swap", str(store.path), str(out), "--pairs", "3"]) == 0
     used = Store.open(out).meta["provenance"]["swap"]["pairs"]
     assert set(np.asarray(store.samples.identity)[np.ravel(used)]) <= train_ids
+
+
+def test_sequential_template_is_the_mean_neutral_of_the_given_samples(store, tmp_path):
+    # the template of the sequential targets: the training part's mean neutral, no test identity
+    neutral = np.flatnonzero(np.asarray(store.samples.is_neutral))
+    train = np.flatnonzero(np.isin(store.identity_ids, store.identity_ids[neutral[:2]]))  # two identities
+    out = write_swap_store(store, tmp_path / "seq", [[neutral[0], neutral[1]]], sequential=True,
+                           template_indices=train)
+    s = Store.open(out)
+    sw = PartSwapper(store.faces, store.regions, store.region_names)
+    a, b = (np.asarray(store.vertices[i], dtype=np.float64) for i in neutral[:2])
+    ours = store.mean_face(neutral[:2])
+    np.testing.assert_allclose(np.asarray(s.vertices[1:]), sw.sequential_targets(a, b, ours)[1:], atol=1e-4)
+    every = sw.sequential_targets(a, b, store.mean_face(neutral))  # all identities' template: other targets
+    assert np.abs(np.asarray(s.vertices[3]) - every[3]).max() > 1e-3
+    with pytest.raises(ValueError, match="no neutral face among them"):
+        write_swap_store(store, tmp_path / "none", [[neutral[0], neutral[1]]], sequential=True,
+                         template_indices=np.flatnonzero(~np.asarray(store.samples.is_neutral))[:1])

@@ -45,6 +45,7 @@ def _swap(args: argparse.Namespace) -> int:
         write_mesh(out, mesh, store.faces)
         print(f"wrote {out}: parts {args.parts} of sample {args.a} on sample {args.b} ({args.blend})")
         return 0
+    indices = None
     if args.a is not None:
         pairs = np.array([[args.a, args.b]])
     else:  # by default the training identities only: composites for training never carry test parts
@@ -52,7 +53,7 @@ def _swap(args: argparse.Namespace) -> int:
         indices = store.resolve(args.split, args.part)[1] if use else None
         pairs = random_pairs(store, args.pairs, seed=args.seed, indices=indices)
     write_swap_store(store, out, pairs, parts=args.parts, blend=args.blend, fit=args.fit,
-                     sequential=args.sequential, overwrite=args.overwrite)
+                     sequential=args.sequential, template_indices=indices, overwrite=args.overwrite)
     new = Store.open(out)
     print(f"wrote {out}: {len(new)} meshes from {len(pairs)} pairs ({args.blend} blend)")
     return 0

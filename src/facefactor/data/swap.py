@@ -495,13 +495,15 @@ def random_pairs(store: Any, n: int, *, seed: int = 0, indices: Any = None) -> n
 
 def write_swap_store(store: Any, out: Any, pairs: Any, *, parts: Any = SWAP_PARTS,
                      blend: str = "laplacian", fit: str = "affine", sequential: bool = False,
-                     overwrite: bool = False) -> Any:
+                     template_indices: Any = None, overwrite: bool = False) -> Any:
     """Write a store of composites (parts of ``a`` on ``b``) for each (a, b) of ``pairs``.
 
     Identity ``"<identity of a>+<identity of b>"``; expression ``"swap"`` (the composite, marked
     neutral) and with ``sequential`` also ``"seq_nose"``, ``"seq_eyes"``, ``"seq_mouth"`` (the
-    template's parts put on one after the other; the template is the store's mean neutral face).
-    Regions and landmarks are copied. Returns the new store's path.
+    template's parts put on one after the other; the template is the mean neutral face of the
+    samples ``template_indices``, e.g. a split's training part, so that training targets carry no
+    test identity; all the store's neutrals when None). Regions and landmarks are copied. Returns
+    the new store's path.
     """
     from facefactor.data import StoreWriter
 
@@ -516,6 +518,10 @@ def write_swap_store(store: Any, out: Any, pairs: Any, *, parts: Any = SWAP_PART
     template = None
     if sequential:
         neutral = np.flatnonzero(np.asarray(store.samples.is_neutral))
+        if template_indices is not None:
+            neutral = np.intersect1d(neutral, np.asarray(template_indices, dtype=np.int64))
+            if not neutral.size:
+                raise ValueError("template_indices: no neutral face among them to make the template")
         template = store.mean_face(neutral if neutral.size else None)
     names = ["swap"] + [f"seq_{q}" for q in SWAP_PARTS if q in sw.masks] if sequential else ["swap"]
     with StoreWriter(out, name=f"{store.name}-swap", faces=store.faces,
