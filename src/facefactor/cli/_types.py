@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["positive_int", "nonneg_int", "finite_float", "positive_float", "nonneg_float"]
+__all__ = ["positive_int", "nonneg_int", "grid_resolution", "finite_float", "positive_float", "nonneg_float"]
 
 
 def _integer(text: str, low: int, what: str) -> int:
@@ -24,6 +24,11 @@ def positive_int(text: str) -> int:
 
 def nonneg_int(text: str) -> int:
     return _integer(text, 0, "a non-negative integer")
+
+
+def grid_resolution(text: str) -> int:
+    """Grid cells per axis of a marching-cubes extraction: an integer >= 2."""
+    return _integer(text, 2, "an integer >= 2")
 
 
 def finite_float(text: str) -> float:

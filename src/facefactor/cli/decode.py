@@ -11,22 +11,16 @@ import argparse
 from pathlib import Path
 
 from facefactor.cli._command import add_command
+from facefactor.cli._types import grid_resolution
 
 __all__ = ["register", "run"]
-
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 2:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 2, got {text}")
-    return value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(sub, "decode", run, "extract the mesh of codes of an implicit model (marching cubes)")
     p.add_argument("run", type=Path, metavar="RUN", help="run directory of an implicit model (parts-sdf)")
     p.add_argument("codes", type=Path, metavar="CODES", help="codes file (e.g. RUN/train_codes.safetensors)")
-    p.add_argument("--resolution", type=_positive, default=128, metavar="R", help="grid cells per axis (default 128)")
+    p.add_argument("--resolution", type=grid_resolution, default=128, metavar="R", help="grid cells per axis (default 128)")
     p.add_argument("--out", type=Path, required=True, metavar="MESH", help="output mesh (.obj or .ply)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--index", type=int, default=0, metavar="I", help="row of the codes file (default 0)")

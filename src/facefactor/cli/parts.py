@@ -13,33 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 from facefactor.cli._command import add_command, add_overwrite
+from facefactor.cli._types import grid_resolution, positive_float, positive_int
 
 __all__ = ["register", "run"]
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
-    return value
-
-
-def _resolution(text: str) -> int:
-    value = int(text)
-    if value < 2:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 2, got {text}")
-    return value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -57,13 +36,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the store sample of the face (default: the one named like the code row)")
     p.add_argument("--part", required=True, choices=PART_NAMES, help="the part to edit")
     p.add_argument("--axis", default="x", choices=sorted(AXES), help="axis of the scaling (default x: width)")
-    p.add_argument("--scale", type=_positive_float, default=1.2, metavar="S",
+    p.add_argument("--scale", type=positive_float, default=1.2, metavar="S",
                    help="factor of the part's extent along the axis (default 1.2)")
-    p.add_argument("--steps", type=_positive_int, default=200, metavar="N", help="Adam steps (default 200)")
-    p.add_argument("--lr", type=_positive_float, default=0.01, metavar="LR", help="learning rate (default 0.01)")
+    p.add_argument("--steps", type=positive_int, default=200, metavar="N", help="Adam steps (default 200)")
+    p.add_argument("--lr", type=positive_float, default=0.01, metavar="LR", help="learning rate (default 0.01)")
     p.add_argument("--reg", type=float, default=1e-3, metavar="W",
                    help="weight of the code's move in prior standard deviations (default 1e-3)")
-    p.add_argument("--resolution", type=_resolution, default=128, metavar="R",
+    p.add_argument("--resolution", type=grid_resolution, default=128, metavar="R",
                    help="marching-cubes grid cells per axis of the two meshes (default 128)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
                    help="folder to create: before.ply, after.ply, codes.safetensors, edit.json")

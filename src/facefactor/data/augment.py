@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from facefactor.data.swap import SampleStreams
+
 __all__ = ["IDENTITY_KINDS", "TRANSFERS", "IdentityAugment", "chain_collate"]
 
 #: How the bank's new neutrals are made.
@@ -83,7 +85,7 @@ class IdentityAugment:
         self.row_of = {int(i): r for r, i in enumerate(ids)}
         self.bank, self.bank_source, self.bank_t = self._draw_bank(int(bank))
         self.rng = np.random.default_rng([self.seed, 1])
-        self._draws: dict[int, int] = {}
+        self._streams = SampleStreams([self.seed, 2], self.rng)
         self._transfer: dict[int, Any] = {}
 
     @classmethod
@@ -119,12 +121,7 @@ class IdentityAugment:
         return bank.reshape(n, *self.neutrals.shape[1:]), source, t
 
     def _generator(self, index: Any) -> np.random.Generator:
-        if index is None:
-            return self.rng
-        i = int(index)
-        k = self._draws.get(i, 0)
-        self._draws[i] = k + 1
-        return np.random.default_rng([self.seed, 2, i, k])
+        return self._streams(index)
 
     def draw(self, n: int, indices: Any = None) -> np.ndarray:
         """The bank row of each of ``n`` faces ((n,) int64, -1 where the face is kept)."""

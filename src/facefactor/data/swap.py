@@ -293,6 +293,29 @@ def seam_metrics(verts: Any, faces: Any, mask: Any, reference: Any) -> SeamMetri
                        dihedral_abs_deg=float(dv.mean()))
 
 
+class SampleStreams:
+    """Reproducible random streams per training sample, for augmentations drawn in a collate.
+
+    Called with a sample's store index ``i``, the ``k``-th call returns
+    ``numpy.random.default_rng([*prefix, i, k])``: a run from scratch draws the same for every
+    sample whatever the batch order (with ``num_workers=0``; each DataLoader worker keeps its own
+    counts). Called with None it returns ``fallback`` (one stream in call order).
+    """
+
+    def __init__(self, prefix: Sequence[int], fallback: np.random.Generator):
+        self.prefix = [int(p) for p in prefix]
+        self.fallback = fallback
+        self._counts: dict[int, int] = {}
+
+    def __call__(self, index: Any) -> np.random.Generator:
+        if index is None:
+            return self.fallback
+        i = int(index)
+        k = self._counts.get(i, 0)
+        self._counts[i] = k + 1
+        return np.random.default_rng([*self.prefix, i, k])
+
+
 class PartSwapAugment:
     """Identity mixing by parts, as an augmentation any method's training can use.
 
@@ -349,7 +372,7 @@ class PartSwapAugment:
         self.onto_pool = bool(onto_pool)
         self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
-        self._draws: dict[int, int] = {}
+        self._streams = SampleStreams([self.seed], self.rng)
 
     @classmethod
     def from_store(cls, store: Any, indices: Any = None, *, neutral_only: bool = False,
@@ -370,12 +393,7 @@ class PartSwapAugment:
         return cls(store.faces, store.regions, store.region_names, pool, **kwargs)
 
     def _generator(self, index: Any) -> np.random.Generator:
-        if index is None:
-            return self.rng
-        i = int(index)
-        k = self._draws.get(i, 0)
-        self._draws[i] = k + 1
-        return np.random.default_rng([self.seed, i, k])
+        return self._streams(index)
 
     def draw(self, n: int, indices: Any = None, expressions: Any = None, identities: Any = None) -> np.ndarray:
         """The donors of a batch of ``n`` faces, without compositing anything.
