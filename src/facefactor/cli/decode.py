@@ -9,11 +9,28 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from facefactor.cli._command import add_command
 from facefactor.cli._types import grid_resolution
 
-__all__ = ["register", "run"]
+__all__ = ["pick_codes", "register", "run"]
+
+
+def pick_codes(path: Path, index: int, name: str | None) -> tuple[Any, list[str], int]:
+    """The codes file ``path`` (``--codes``), its face names and the row ``--index`` / ``--name``
+    picks; one clear error for a name it lacks or a row out of range."""
+    from facefactor.models.parts_sdf_train import load_codes
+
+    codes, names = load_codes(path)
+    n = codes.batch_size
+    if name is not None:
+        if name not in names:
+            raise ValueError(f"{path}: no face named {name!r} (it holds {n} faces)")
+        index = names.index(name)
+    if not 0 <= index < n:
+        raise ValueError(f"--index {index}: {path} holds {n} faces (0..{n - 1})")
+    return codes, names, index
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,22 +49,13 @@ def run(args: argparse.Namespace) -> int:
     level set (marching cubes) as a mesh (.obj or .ply, mm)."""
     from facefactor.io import write_mesh
     from facefactor.models import load_model
-    from facefactor.models.parts_sdf_train import load_codes
 
     if args.out.suffix.lower() not in (".obj", ".ply"):
         raise ValueError(f"--out {args.out}: expected a .obj or .ply file")
     model = load_model(args.run)
     if not model.supports("implicit"):
         raise ValueError(f"{args.run}: model {model.name!r} is not an implicit model (decode takes parts-sdf runs)")
-    codes, names = load_codes(args.codes)
-    n = codes.batch_size
-    index = args.index
-    if args.name is not None:
-        if args.name not in names:
-            raise ValueError(f"{args.codes}: no face named {args.name!r} (it holds {n} faces)")
-        index = names.index(args.name)
-    if not 0 <= index < n:
-        raise ValueError(f"--index {index}: {args.codes} holds {n} faces (0..{n - 1})")
+    codes, names, index = pick_codes(args.codes, args.index, args.name)
     verts, faces = model.extract_mesh(codes[index:index + 1], resolution=args.resolution)
     write_mesh(args.out, verts, faces)
     print(f"decoded face {index}{f' ({names[index]})' if index < len(names) else ''} at resolution "

@@ -60,18 +60,11 @@ def run(args: argparse.Namespace) -> int:
     from facefactor.data import Store
     from facefactor.io import write_mesh
     from facefactor.models import load_model
-    from facefactor.models.parts_sdf_train import load_codes, save_codes
+    from facefactor.cli.decode import pick_codes
+    from facefactor.models.parts_sdf_train import save_codes
 
     model = load_model(args.run)
-    codes, names = load_codes(args.codes)
-    n = codes.batch_size
-    index = args.index
-    if args.name is not None:
-        if args.name not in names:
-            raise ValueError(f"{args.codes}: no face named {args.name!r} (it holds {n} faces)")
-        index = names.index(args.name)
-    if not 0 <= index < n:
-        raise ValueError(f"--index {index}: {args.codes} holds {n} faces (0..{n - 1})")
+    codes, names, index = pick_codes(args.codes, args.index, args.name)
     store = Store.open(args.store)
     if store.regions is None or not {"nose", "eyes", "mouth"} <= set(store.region_names or []):
         raise ValueError(f"--store {args.store}: it has no part regions nose / eyes / mouth")
