@@ -64,6 +64,16 @@ def main() -> None:
             overrides = _same_steps(base, 140 if args.profile == "cpu" else 22, n)
             pick = np.sort(np.random.default_rng(0).choice(store.split(split).train, size=min(
                 LB[args.profile]["train_sample"], len(store.split(split).train)), replace=False))
+            # the closed form the residual starts from, on the same N identities
+            run = runs / regime / f"n{n}-pca-75"
+            cached_run("pca", store_path, run, overrides=["latent=75"], split=split, retrain=args.retrain,
+                       log=lambda m: print(m, flush=True))
+            model = load_model(run)
+            doc = evaluate(model, store, split=split, generation=False)
+            rows.append({"regime": regime, "n_train_ids": n, "augment": "PCA-75 (the prior)",
+                         "E_avd": _stat(doc["reconstruction"], "e_avd"), "E_avd_train": _error(model, store, pick),
+                         "train_s": float(json.loads((run / "train_summary.json").read_text())["train_time_s"]),
+                         "epochs": None})
             for augment, extra in (("none", []),
                                    ("new_ids linear", [f"new_ids={prof['prob']}", "new_ids_kind=linear"]),
                                    ("new_ids interpolate", [f"new_ids={prof['prob']}", "new_ids_kind=interpolate"])):
