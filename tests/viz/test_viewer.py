@@ -293,6 +293,20 @@ def _get(server, path, headers=None):
     return r.status, r.getheader("Content-Type"), body
 
 
+def _announce_gigabyte(server, path: str) -> tuple[int, str]:
+    """POST headers announcing a 1 GB body (never sent): the status and error of the answer."""
+    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=20)
+    try:
+        conn.putrequest("POST", path)
+        conn.putheader("X-Facefactor-Token", server.token)
+        conn.putheader("Content-Length", str(10**9))
+        conn.endheaders()
+        r = conn.getresponse()
+        return r.status, json.loads(r.read())["error"]
+    finally:
+        conn.close()
+
+
 def _post(server, path, body: bytes, content_type="application/json", headers=None, token=True):
     h = {"Content-Type": content_type, **({"X-Facefactor-Token": server.token} if token else {}), **(headers or {})}
     req = urllib.request.Request(server.url.rstrip("/") + path, data=body, headers=h)
@@ -359,14 +373,8 @@ def test_server_upload_errors_are_messages(server, runs, tmp_path):
     status, _, body = _post(server, "/api/upload?run=0&name=o.obj", data, "application/octet-stream")
     assert status == 400 and f"{other.num_vertices} vertices, but model 'linear' has" in json.loads(body)["error"]
     # a body over the cap is refused from its Content-Length, before it is sent
-    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=20)
-    conn.putrequest("POST", "/api/upload?run=0&name=big.obj")
-    conn.putheader("X-Facefactor-Token", server.token)
-    conn.putheader("Content-Length", str(10**9))
-    conn.endheaders()
-    r = conn.getresponse()
-    assert r.status == 413 and "over the cap of 200000 bytes" in json.loads(r.read())["error"]
-    conn.close()
+    status, error = _announce_gigabyte(server, "/api/upload?run=0&name=big.obj")
+    assert status == 413 and "over the cap of 200000 bytes" in error
     conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=20)
     conn.putrequest("POST", "/api/upload?run=0&name=x.obj")
     conn.putheader("X-Facefactor-Token", server.token)
@@ -855,14 +863,8 @@ def test_server_scan_upload_fit_and_errors(server, held_out_scan, monkeypatch):
     status, _, body = _post(server, "/api/upload?run=0&name=big.npy&scan=1", b"\0" * 200_001,
                             "application/octet-stream")
     assert status == 413 and "over the cap of 200000 bytes" in json.loads(body)["error"]
-    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=20)
-    conn.putrequest("POST", "/api/upload?run=0&name=big.npy&scan=1")
-    conn.putheader("X-Facefactor-Token", server.token)
-    conn.putheader("Content-Length", str(10**9))
-    conn.endheaders()
-    r = conn.getresponse()
-    assert r.status == 413 and "over the cap of 200000 bytes" in json.loads(r.read())["error"]
-    conn.close()
+    status, error = _announce_gigabyte(server, "/api/upload?run=0&name=big.npy&scan=1")
+    assert status == 413 and "over the cap of 200000 bytes" in error
     status, _, body = _get(server, "/api/fit?token=nope")
     assert status == 400 and "unknown scan" in json.loads(body)["error"]
 
