@@ -287,9 +287,9 @@ def test_switches_train(store_path, tmp_path, overrides) -> None:
             model.discriminate(model.mean_face[None], model.mean_face[None])
 
 
-def test_step_updates_each_network_with_its_optimizer(store_path) -> None:
-    from facefactor.train.trainer import StepContext, StepInfo
-
+def _untrained_with_a_batch(store_path, n: int):
+    """The tiny config without neutral ground truth, a seeded untrained model and a batch of ``n``
+    same-identity pairs of the training faces: (store, cfg, model, batch)."""
     store = Store.open(store_path)
     train = store.split("default").train
     cfg = resolve_config(VaeGanConfig, TINY, ["neutral_gt=false"])
@@ -297,7 +297,13 @@ def test_step_updates_each_network_with_its_optimizer(store_path) -> None:
     model = VaeGan.build(store.mean_face(train), store.faces, cfg)
     ds = PairDataset(store.path, train, np.asarray(store.samples.identity),
                      _expression_targets(store, train, cfg), same=True, other=False)
-    batch = torch.utils.data.default_collate([ds[k] for k in range(4)])
+    return store, cfg, model, torch.utils.data.default_collate([ds[k] for k in range(n)])
+
+
+def test_step_updates_each_network_with_its_optimizer(store_path) -> None:
+    from facefactor.train.trainer import StepContext, StepInfo
+
+    store, cfg, model, batch = _untrained_with_a_batch(store_path, 4)
     opts = {"gen": torch.optim.SGD(model.generator_parameters(), lr=0.0),
             "dis": torch.optim.SGD(model.discriminator.parameters(), lr=1e-2)}
     info = StepInfo(epoch=0, epochs=1, batch_index=0, num_batches=1, step=0, batch_size=4, global_batch_size=4)
@@ -535,14 +541,7 @@ def test_adversarial_term_without_discriminator_weights_gives_the_same_update(st
     import facefactor.models.vae_gan_train as vgt
     from facefactor.train.trainer import StepContext, StepInfo
 
-    store = Store.open(store_path)
-    train = store.split("default").train
-    cfg = resolve_config(VaeGanConfig, TINY, ["neutral_gt=false"])
-    torch.manual_seed(0)
-    model = VaeGan.build(store.mean_face(train), store.faces, cfg)
-    ds = PairDataset(store.path, train, np.asarray(store.samples.identity),
-                     _expression_targets(store, train, cfg), same=True, other=False)
-    batch = torch.utils.data.default_collate([ds[k] for k in range(6)])
+    store, cfg, model, batch = _untrained_with_a_batch(store_path, 6)
     info = StepInfo(epoch=0, epochs=1, batch_index=0, num_batches=1, step=0, batch_size=6, global_batch_size=6)
     step = VaeGanStep(cfg.loss_weights(), FixedSparseMatrix(smoothness_laplacian(store.faces, 64)), id_dis=True)
 
