@@ -135,10 +135,12 @@ PROFILES: dict[str, dict[str, Any]] = {
             "configs": {"vae-gan": "configs/vae-gan-cpu.yaml"},
             "only_regimes": {"vae-gan -ne-gt -id-dis": ["corrective"], "vae-gan +ne-gt +id-dis": []},
             "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600, "decimate": 600},
-            # the data-size curve at the cpu profile: the closed forms and the neural method of
-            # the table that beats them (CoMA on PCA-75), trained for the table's number of
-            # optimiser steps at every size (``sizes_steps``: epochs x 140 / N, at least 1)
-            "sizes_methods": ["linear", "bilinear", "coma:residual=linear"], "sizes_steps": 140},
+            # the data-size curve at the cpu profile: the closed forms and the two neural rows of
+            # the table that beat them on corrective expressions (CoMA's MLP head on PCA-75,
+            # SAE-cGAN's heads on linear 100+30), trained for the table's number of optimiser
+            # steps at every size (``sizes_steps``: epochs x 140 / N, at least 1)
+            "sizes_methods": ["pca:75", "pca:130", "linear", "bilinear", "coma:residual=linear mlp",
+                              "sae-cgan:residual=linear heads"], "sizes_steps": 140},
     # the papers' sizes: the full narrow ICT face, default epochs of every method.
     "paper": {"store": {"ids": 150}, "tiny": False, "train_sample": 1000, "refine": 100,
               "epochs": {"coma": [], "dr-vae": [], "vae-gan": [], "sae-cgan": []},
@@ -164,9 +166,9 @@ def _n_train_ids(store: Any, split: str = "default") -> int:
     return len(np.unique(store.samples.identity[store.split(split).train]))
 
 
-def _sample(store: Any, part: str, n: int, seed: int = 0) -> np.ndarray:
-    """A fixed seeded sample of ``n`` faces of the default split's ``part``."""
-    idx = np.asarray(getattr(store.split("default"), part))
+def _sample(store: Any, part: str, n: int, seed: int = 0, split: str = "default") -> np.ndarray:
+    """A fixed seeded sample of ``n`` faces of ``split``'s ``part``."""
+    idx = np.asarray(getattr(store.split(split), part))
     return np.sort(np.random.default_rng(seed).choice(idx, size=min(n, len(idx)), replace=False))
 
 
@@ -192,9 +194,9 @@ def _error(model: Any, store: Any, pick: np.ndarray, refine: int = 0) -> float:
     return float(np.concatenate(errs).mean())
 
 
-def _train_error(model: Any, store: Any, n: int, seed: int = 0, refine: int = 0) -> float:
-    """Mean E_avd on a fixed seeded sample of ``n`` training faces of the default split."""
-    return _error(model, store, _sample(store, "train", n, seed), refine=refine)
+def _train_error(model: Any, store: Any, n: int, seed: int = 0, refine: int = 0, split: str = "default") -> float:
+    """Mean E_avd on a fixed seeded sample of ``n`` training faces of ``split``."""
+    return _error(model, store, _sample(store, "train", n, seed, split), refine=refine)
 
 
 def _curve_hook(store: Any, n: int = 100) -> Any:
@@ -289,8 +291,8 @@ def _refined_row(plain: dict[str, Any], run: Path, store: Any, n_train: int, ste
     return row
 
 
-def _plan(store: Any, prof: dict[str, Any]) -> list[tuple[str, str, str | None, list[str]]]:
-    n_ids = _n_train_ids(store)
+def _plan(n_ids: int, prof: dict[str, Any]) -> list[tuple[str, str, str | None, list[str]]]:
+    """The rows of a profile for a store with ``n_ids`` training identities."""
     rows = _methods(prof["epochs"], str(min(50, n_ids - 1)), prof["tiny"], prof.get("configs"))
     if not prof["tiny"]:
         # the closed forms at the code size of SAE-cGAN's (100 + 30) and VAE-GAN's (64 + 64) models,
@@ -310,7 +312,7 @@ def table(args: argparse.Namespace, runs: Path) -> tuple[list[dict[str, Any]], l
     for regime in args.regimes:
         store_path = _store(regime, args.profile, args.workers)
         store = Store.open(store_path)
-        for method, variant, config, overrides in _plan(store, prof):
+        for method, variant, config, overrides in _plan(_n_train_ids(store), prof):
             if method not in available_models() or (args.methods and method not in args.methods):
                 continue
             if args.variants and variant not in args.variants:
@@ -375,10 +377,17 @@ def _same_steps(overrides: list[str], n_ref: int, n: int) -> list[str]:
     (every identity has the same expressions), so the curve compares data, not compute."""
     out = []
     for o in overrides:
-        if o.startswith("epochs="):
-            o = f"epochs={max(1, round(int(o.split('=', 1)[1]) * n_ref / n))}"
+        key, _, value = o.partition("=")
+        if key in ("epochs", "gan_epochs"):
+            o = f"{key}={max(1, round(int(value) * n_ref / n))}"
         out.append(o)
     return out
+
+
+#: rows of the table left out of a data-size curve whose profile names no ``sizes_methods``
+_SIZES_SKIP = (("dr-vae", "w/o DR"), ("vae-gan", "-ne-gt -id-dis"), ("vae-gan", "+ne-gt +id-dis"),
+               ("vae-gan", "residual=linear"), ("sae-cgan", "residual=linear"), ("coma", "residual=linear mlp"),
+               ("sae-cgan", "residual=linear heads"))
 
 
 def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
@@ -393,19 +402,13 @@ def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
         names = _size_splits(store_path, prof["sizes"])
         store = Store.open(store_path)
         for n, split in zip(prof["sizes"], names):
-            latent_id = str(min(50, n - 1))
-            for method, variant, config, overrides in _methods(prof["epochs"], latent_id, prof["tiny"],
-                                                               prof.get("configs")):
-                if method == "pca" or (method, variant) in (("dr-vae", "w/o DR"), ("vae-gan", "-ne-gt -id-dis"),
-                                                            ("vae-gan", "+ne-gt +id-dis"),
-                                                            ("vae-gan", "residual=linear"),
-                                                            ("sae-cgan", "residual=linear"),
-                                                            ("coma", "residual=linear mlp"),
-                                                            ("sae-cgan", "residual=linear heads")):
-                    continue
+            for method, variant, config, overrides in _plan(n, prof):
                 if args.methods and method not in args.methods:
                     continue
-                if "sizes_methods" in prof and not {method, f"{method}:{variant}"} & set(prof["sizes_methods"]):
+                if "sizes_methods" in prof:   # the profile names its rows ("method" or "method:variant")
+                    if not {method, f"{method}:{variant}"} & set(prof["sizes_methods"]):
+                        continue
+                elif method == "pca" or (method, variant) in _SIZES_SKIP:
                     continue
                 if "sizes_steps" in prof:
                     overrides = _same_steps(overrides, prof["sizes_steps"], n)
@@ -418,7 +421,7 @@ def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
                 summary = json.loads((run / "train_summary.json").read_text())
                 rows.append({"regime": regime, "method": method, "variant": variant, "n_train_ids": n,
                              "E_avd": _stat(doc["reconstruction"], "e_avd"),
-                             "E_avd_train": _train_error(load_model(run), store, prof["train_sample"]),
+                             "E_avd_train": _train_error(load_model(run), store, prof["train_sample"], split=split),
                              "train_s": float(summary["train_time_s"])})
                 _say(f"sizes {regime} {method} n={n}: E_avd {rows[-1]['E_avd']:.3f}")
                 _write(args, "leaderboard_sizes", rows, name="sizes")
