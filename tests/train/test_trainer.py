@@ -399,7 +399,7 @@ def test_stages_name_themselves_in_the_progress_lines(tmp_path: Path, capsys) ->
     assert done[0].startswith("stage 1/2 pretrain: epoch 1/1: 4/4 batches in ")
     assert done[2].startswith("stage 2/2 joint: epoch 2/2: 4/4 batches in ")
     assert all(line.startswith("stage ") for line in lines)  # every line names its stage
-def _diverging_run(run_dir: Path, *, val_start: bool, epochs: int = 3, resume: bool = False):
+def _diverging_run(run_dir: Path, *, val_start: bool, epochs: int = 3, resume: bool = False, patience: int = 0):
     """Training on the toy function while validating on its negation: every epoch makes the
     validation loss worse than the starting model's."""
     from facefactor.train import Stage, run_stages
@@ -408,7 +408,7 @@ def _diverging_run(run_dir: Path, *, val_start: bool, epochs: int = 3, resume: b
     val = DictDataset(16, seed=0)
     val.y = -val.y
     cfg = TrainConfig(epochs=epochs, batch_size=8, seed=3, progress=False, tensorboard=False, device="cpu",
-                      val_start=val_start, resume=resume)
+                      val_start=val_start, resume=resume, patience=patience)
     stage = Stage("", DictDataset(32), (model.parameters, OptimizerConfig(lr=3e-2)), loss_fn=mse_loss,
                   trainer_kwargs={"val_data": val}, restore_best=True)
     return model, val, run_stages(model, cfg, run_dir, [stage])[""]
@@ -457,3 +457,37 @@ def test_a_training_collate_does_not_touch_the_validation_batches(tmp_path: Path
                           val_data=val, collate_fn=collate)
         losses[name] = trainer.validate()["loss"]
     assert losses["augmented"] == pytest.approx(losses["plain"], rel=1e-12)
+
+
+def test_patience_stops_a_run_that_only_worsens(tmp_path: Path) -> None:
+    """patience=2 with the starting model best (epoch 0): the run ends after epoch 2 with the
+    starting weights restored; the epochs it ran are those of the full run; resuming it with more
+    epochs runs nothing."""
+    start = make_model(dropout=0.3).state_dict()
+    model, _, result = _diverging_run(tmp_path / "a", val_start=True, epochs=10, patience=2)
+    assert result.stopped_early and result.epochs == 2 and len(result.history) == 2 and result.best_epoch == 0
+    assert all(torch.equal(v, start[k]) for k, v in model.state_dict().items())
+    _, _, full = _diverging_run(tmp_path / "b", val_start=True, epochs=10)
+    assert not full.stopped_early and full.epochs == 10
+    assert [r["train/loss"] for r in result.history] == [r["train/loss"] for r in full.history[:2]]
+    _, _, again = _diverging_run(tmp_path / "a", val_start=True, epochs=12, patience=2, resume=True)
+    assert again.history == result.history and again.stopped_early
+
+
+def test_patience_needs_a_validation_metric(tmp_path: Path) -> None:
+    """Without validation data the best metric is the training loss: patience never stops a run,
+    and a negative patience is refused."""
+    data = DictDataset(32)
+    model = make_model()
+
+    def worse(m, batch, info):  # the training loss grows every epoch: its best epoch is the first
+        loss, logs = mse_loss(m, batch, info)
+        return loss * (1 + info.epoch), logs
+
+    cfg = TrainConfig(epochs=4, batch_size=8, progress=False, tensorboard=False, patience=1)
+    result = Trainer(model, data, cfg, tmp_path / "r", loss_fn=worse,
+                     optimizers=torch.optim.SGD(model.parameters(), lr=0.0)).fit()
+    assert result.best_metric == "train/loss" and result.best_epoch == 1
+    assert result.epochs == 4 and not result.stopped_early
+    with pytest.raises(ValueError, match="patience: expected >= 0"):
+        TrainConfig(patience=-1).validate()

@@ -118,6 +118,11 @@ class TrainConfig:
             starts as a closed-form fit, e.g. ``residual="linear"``, is then never returned worse
             than it started on the validation data). The random generators are restored after
             it, so the training itself is unchanged; ignored on resume.
+        patience: early stopping: end the run once the best metric has not improved for this
+            many epochs after its best epoch (counted in epochs, so with ``val_every`` > 1 a
+            run gets ``patience`` epochs, not validations); 0: always run every epoch. The
+            schedule is the one of ``epochs`` (a cosine schedule is cut, not compressed);
+            ``checkpoints/best`` keeps the best epoch as always.
     """
 
     epochs: int = 10
@@ -136,12 +141,13 @@ class TrainConfig:
     device: str = "auto"
     keep_best: bool = True
     val_start: bool = False
+    patience: int = 0
 
     def validate(self) -> None:
         for name in ("epochs", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"config {name}: expected >= 1, got {getattr(self, name)}")
-        for name in ("val_every", "num_workers", "log_every"):
+        for name in ("val_every", "num_workers", "log_every", "patience"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config {name}: expected >= 0, got {getattr(self, name)}")
         if self.grad_clip < 0:
@@ -324,6 +330,7 @@ class TrainResult:
         resumed_from: the epoch a resumed run started after, else None.
         wall_time_s: seconds this call took.
         start: the validation logs (``val/*``) of the starting model with ``val_start``, else None.
+        stopped_early: ``patience`` ended the run before ``epochs``.
     """
 
     epochs: int
@@ -335,6 +342,7 @@ class TrainResult:
     resumed_from: int | None
     wall_time_s: float
     start: dict[str, float] | None = None
+    stopped_early: bool = False
 
 
 def _scalar(value: Any, key: str) -> float:
@@ -624,7 +632,7 @@ class Trainer:
                              f"drop_last {cfg.drop_last}")
         loader = self._loader(self.train_data, sampler, self.collate_fn)
         try:
-            while self.epoch < cfg.epochs:
+            while self.epoch < cfg.epochs and not self.patience_spent():
                 row, improved = self._train_epoch(sampler, loader, steps_log)
                 if epochs_log is not None:
                     epochs_log.append(row)
@@ -639,7 +647,15 @@ class Trainer:
         return TrainResult(epochs=self.epoch, steps=self.step, history=list(self.history),
                            best_metric=self.best_metric, best_value=self.best_value, best_epoch=self.best_epoch,
                            resumed_from=resumed_from, wall_time_s=time.perf_counter() - start_time,
-                           start=self.start)
+                           start=self.start, stopped_early=self.epoch < cfg.epochs)
+
+    def patience_spent(self) -> bool:
+        """Whether ``patience`` ends the run now: the best metric is measured on validation data
+        and has not improved for ``patience`` epochs after its best epoch (0 for the starting model)."""
+        cfg = self.config
+        if not cfg.patience or self.best_epoch is None or not self.best_metric.startswith("val/"):
+            return False
+        return self.epoch - self.best_epoch >= cfg.patience
 
     def _train_epoch(self, sampler: dist_utils.ShardedBatchSampler, loader: Any,
                      steps_log: CsvLog | None) -> tuple[dict[str, Any], bool]:
