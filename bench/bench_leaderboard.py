@@ -140,7 +140,10 @@ PROFILES: dict[str, dict[str, Any]] = {
             # SAE-cGAN's heads on linear 100+30), trained for the table's number of optimiser
             # steps at every size (``sizes_steps``: epochs x 140 / N, at least 1)
             "sizes_methods": ["pca:75", "pca:130", "linear", "bilinear", "coma:residual=linear mlp",
-                              "sae-cgan:residual=linear heads"], "sizes_steps": 140},
+                              "sae-cgan:residual=linear heads"], "sizes_steps": 140,
+            # early stopping ends a neural run 6 epochs (at 140 identities; scaled like the
+            # epochs) after its best held-out epoch: the memorising runs stop, not only restore
+            "sizes_overrides": ["patience=6"]},
     # the papers' sizes: the full narrow ICT face, default epochs of every method.
     "paper": {"store": {"ids": 150}, "tiny": False, "train_sample": 1000, "refine": 100,
               "epochs": {"coma": [], "dr-vae": [], "vae-gan": [], "sae-cgan": []},
@@ -221,6 +224,18 @@ def _stat(section: dict[str, Any], key: str, stat: str = "mean") -> float | None
 def _epochs_of(run: Path) -> int | None:
     cfg = json.loads((run / "config.json").read_text()).get("config", {})
     return int(cfg["epochs"]) if "epochs" in cfg else None
+
+
+def _first_stage(run: Path) -> tuple[int | None, int | None]:
+    """(epochs run, best epoch) of the first training stage of ``run`` (CoMA's only stage,
+    SAE-cGAN's ``sae``), from its checkpoints; best epoch 0 is the starting model."""
+    logs = sorted(run.rglob("log.csv"), key=lambda p: (p.stat().st_mtime_ns, str(p)))
+    if not logs:
+        return None, None
+    ckpt = logs[0].parent / "checkpoints"
+    epoch = lambda name: (json.loads((ckpt / f"{name}.json").read_text())["state"]["epoch"]  # noqa: E731
+                          if (ckpt / f"{name}.json").is_file() else None)
+    return epoch("last"), epoch("best")
 
 
 def _curves(run: Path) -> list[dict[str, Any]]:
@@ -372,13 +387,14 @@ def _size_splits(store_path: Path, sizes: list[int]) -> list[str]:
 
 
 def _same_steps(overrides: list[str], n_ref: int, n: int) -> list[str]:
-    """``overrides`` with ``epochs=E`` scaled to ``E * n_ref / n`` (at least 1): with N training
-    identities the run takes about as many optimiser steps as the table's run on ``n_ref``
-    (every identity has the same expressions), so the curve compares data, not compute."""
+    """``overrides`` with ``epochs=E`` (and ``gan_epochs``, ``patience``) scaled to ``E * n_ref / n``
+    (at least 1): with N training identities the run takes about as many optimiser steps as the
+    table's run on ``n_ref`` (every identity has the same expressions), so the curve compares data,
+    not compute."""
     out = []
     for o in overrides:
         key, _, value = o.partition("=")
-        if key in ("epochs", "gan_epochs"):
+        if key in ("epochs", "gan_epochs", "patience"):
             o = f"{key}={max(1, round(int(value) * n_ref / n))}"
         out.append(o)
     return out
@@ -410,6 +426,8 @@ def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
                         continue
                 elif method == "pca" or (method, variant) in _SIZES_SKIP:
                     continue
+                if method in NEURAL:
+                    overrides = overrides + prof.get("sizes_overrides", [])
                 if "sizes_steps" in prof:
                     overrides = _same_steps(overrides, prof["sizes_steps"], n)
                 # one folder per (method, variant): the variants of a method must not share a run
@@ -420,6 +438,7 @@ def sizes(args: argparse.Namespace, runs: Path) -> list[dict[str, Any]]:
                 doc = evaluate(load_model(run), store, split=split, generation=False)
                 summary = json.loads((run / "train_summary.json").read_text())
                 rows.append({"regime": regime, "method": method, "variant": variant, "n_train_ids": n,
+                             "epochs": _epochs_of(run), **dict(zip(("epochs_run", "best_epoch"), _first_stage(run))),
                              "E_avd": _stat(doc["reconstruction"], "e_avd"),
                              "E_avd_train": _train_error(load_model(run), store, prof["train_sample"], split=split),
                              "train_s": float(summary["train_time_s"])})
