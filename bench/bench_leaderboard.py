@@ -75,6 +75,8 @@ def _methods(epochs: dict[str, list[str]], latent_id: str, tiny: bool, configs: 
         ("coma", "ae", cfg("coma"), epochs["coma"]),
         ("coma", "spiral", cfg("coma"), epochs["coma"] + ["backbone=spiral"]),
         ("coma", "ae latent=8", cfg("coma"), epochs["coma"] + ["latent=8"]),
+        # the same at a longer budget with a cosine schedule (the paper trained 300 epochs)
+        ("coma", "ae latent=8 long", cfg("coma"), epochs.get("coma-long", epochs["coma"]) + ["latent=8"]),
         ("coma", "residual=linear", cfg("coma"),
          # adamw: Adam's coupled L2 decays the zero-started residual to nothing (models/residual.py)
          # its own budget where the profile gives one: the residual learns slowly (docs/benchmarks.md)
@@ -114,7 +116,8 @@ PROFILES: dict[str, dict[str, Any]] = {
               "epochs": {"coma": ["epochs=3"], "dr-vae": ["epochs=1", "augment=0"],
                          "vae-gan": ["epochs=2", "dis_pretrain_epochs=1"],
                          "sae-cgan": ["epochs=10", "gan_epochs=20"]},
-              "sizes": [5, 11, 22], "sizes_store": {"ids": 24, "decimate": 300}},
+              "sizes": [5, 11, 22], "sizes_store": {"ids": 24, "decimate": 300},
+              "only_regimes": {"coma ae latent=8 long": []}},
     # 600 vertices (bench_dr_vae's cpu store size), fw's 150 identities (140 training, 10 test:
     # 6,580 / 470 faces), the methods' own networks (configs/*.yaml; DR-VAE configs/dr-vae-cpu.yaml),
     # 1 torch thread. Sized from the measured costs of bench_dr_vae's cpu profile (DR-VAE at ~600
@@ -129,11 +132,13 @@ PROFILES: dict[str, dict[str, Any]] = {
     # mean-face expression targets are wrong by construction, and "+ne-gt +id-dis" not at all.
     "cpu": {"store": {"ids": 150, "decimate": 600}, "tiny": False, "train_sample": 500, "refine": 100,
             "epochs": {"coma": ["epochs=8"] + _ADAM, "coma-residual": ["epochs=24"] + _ADAM,
+                       "coma-long": ["epochs=40"] + _ADAM + ["optimizer.schedule=cosine"],
                        "coma-residual-mlp": ["epochs=24"] + _ADAM + ["optimizer.schedule=cosine", "loss=v2v"],
                        "dr-vae": ["epochs=1", "augment=0"],
                        "vae-gan": [], "sae-cgan": ["epochs=20", "gan_epochs=40"]},
             "configs": {"vae-gan": "configs/vae-gan-cpu.yaml"},
-            "only_regimes": {"vae-gan -ne-gt -id-dis": ["corrective"], "vae-gan +ne-gt +id-dis": []},
+            "only_regimes": {"vae-gan -ne-gt -id-dis": ["corrective"], "vae-gan +ne-gt +id-dis": [],
+                             "coma ae latent=8 long": ["corrective"]},
             "sizes": [35, 70, 140, 560], "sizes_store": {"ids": 600, "decimate": 600},
             # the data-size curve at the cpu profile: the closed forms and the two neural rows of
             # the table that beat them on corrective expressions (CoMA's MLP head on PCA-75,
