@@ -32,6 +32,25 @@ def test_matches_naive_reference_with_padding(length: int) -> None:
     torch.testing.assert_close(conv(x), _naive(conv, table, x), rtol=1e-12, atol=1e-12)
 
 
+def test_strided_input_and_its_gradient_match_the_naive_reference() -> None:
+    # the layer reads pooled features, which FixedSparseMatrix returns as a transposed view
+    table = spiral_sequences(OCTAHEDRON, 7)  # 7 > 1 + 4 neighbours + ...: padded rows included
+    assert (table < 0).any()
+    torch.manual_seed(1)
+    conv = SpiralConv(3, 4, table).double()
+    base = torch.randn(6, 2, 3, dtype=torch.float64, requires_grad=True)
+    x = base.transpose(0, 1)  # (2, 6, 3), not contiguous
+    assert not x.is_contiguous()
+    out = conv(x)
+    ref = _naive(conv, table, x.detach().clone().requires_grad_(True))
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    weights = torch.randn_like(out)
+    (grad,) = torch.autograd.grad((out * weights).sum(), base)
+    x_ref = x.detach().clone().requires_grad_(True)
+    (grad_ref,) = torch.autograd.grad((_naive(conv, table, x_ref) * weights).sum(), x_ref)
+    torch.testing.assert_close(grad.transpose(0, 1), grad_ref, rtol=1e-12, atol=1e-12)
+
+
 def test_length_one_is_a_per_vertex_linear_map_and_unbatched_input_works() -> None:
     conv = SpiralConv(4, 2, spiral_sequences(OCTAHEDRON, 1), bias=False).double()
     x = torch.randn(3, 6, 4, dtype=torch.float64)

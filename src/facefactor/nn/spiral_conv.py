@@ -103,6 +103,8 @@ class SpiralConv(nn.Module):
         x, unbatched = batched_features(x, self.num_vertices, self.in_channels)
         b, v, c = x.shape
         padded = torch.cat([x, x.new_zeros(b, 1, c)], dim=1)  # (B, V + 1, C_in): row V is padding
-        gathered = padded[:, self.indices.reshape(-1)]  # (B, V * S, C_in)
+        # index_select, not advanced indexing: on CPU its forward and backward (index_add_) take
+        # about a third of the time of ``padded[:, idx]`` and its index_put_ backward
+        gathered = torch.index_select(padded, 1, self.indices.reshape(-1))  # (B, V * S, C_in)
         out = self.linear(gathered.reshape(b, v, self.length * c))
         return out[0] if unbatched else out
