@@ -26,11 +26,12 @@ decay, L1 loss of the coordinates normalised per vertex by the training mean and
   facefactor's first row, so that both see the same machine load.
 
 Both sides log after every epoch the E_avd (mm, ``facefactor.metrics.reconstruction
-.per_vertex_error``) of the leaderboard's fixed 100 training and 100 test faces (its learning-curve
-samples). The table: epochs, training seconds (the epochs' summed training time, evaluations
-excluded), held-out E_avd (every test face) and E_avd on the leaderboard's sample of training faces
-at the end, and held-out E_avd at the budget (the last epoch whose summed training time is within
-it) from the curves. ``bench/results/spiral_peer_<profile>.json`` and ``..._curves.json``.
+.per_vertex_error``) of every test face and of the leaderboard's sample of training faces (500 at
+``cpu``). The table gives, at the budget (the last epoch whose summed training time, evaluations
+excluded, is within it), the epochs, training seconds, held-out and training E_avd, and the whole
+run's epochs and last held-out E_avd (facefactor's: the protocol's, ``facefactor.metrics.protocol``).
+facefactor's rows train a few epochs past the budget, so that the peer runs beside them throughout.
+``bench/results/spiral_peer_<profile>.json`` and ``..._curves.json`` (the per-epoch rows).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from common import CACHE, ROOT, add_common_flags, apply_threads, cached_run
-from bench_leaderboard import PROFILES as LB, _curve_hook, _curves, _error, _sample, _stat, _store
+from bench_leaderboard import PROFILES as LB, _curves, _error, _sample, _stat, _store
 
 #: SpiralNet++'s reconstruction recipe on CoMA data, as facefactor overrides of configs/coma.yaml.
 RECIPE = ["channels=[32,32,32,64]", "latent=75", "batch_size=32", "factors=[4,4,4,4]", "activation=elu",
@@ -58,10 +59,11 @@ METHODS = {"facefactor spiral": ["backbone=spiral"], "facefactor cheb": ["backbo
 PEER = "SpiralNet++ (peer)"
 PROFILES: dict[str, dict[str, Any]] = {
     "quick": {"regime": "linear", "epochs": 2, "budget_s": 4.0, "channels": "[8,8,16]", "factors": "[4,4,4]"},
-    # epochs: what facefactor's spiral row trains in about budget_s on the project CPU machine (shared)
-    "cpu": {"regime": "linear", "epochs": 15, "budget_s": 900.0},
+    # epochs: a little more than facefactor's rows train in budget_s on the project CPU machine
+    # (shared), so that the peer, which stops at the budget, runs beside them for all of it
+    "cpu": {"regime": "linear", "epochs": 26, "budget_s": 900.0},
 }
-COLUMNS = ["method", "epochs", "train_s", "E_avd", "E_avd_train", "epochs_at_budget", "E_avd_at_budget"]
+COLUMNS = ["method", "epochs", "train_s", "E_avd", "E_avd_train", "epochs_run", "E_avd_end"]
 
 
 def _recipe(prof: dict[str, Any]) -> list[str]:
@@ -75,15 +77,25 @@ def _listed(prof: dict[str, Any], key: str) -> list[int]:
     return [int(c) for c in text.strip("[]").split(",")]
 
 
-def _at_budget(curve: list[dict[str, Any]], budget: float) -> tuple[int | None, float | None]:
-    """(epoch, held-out E_avd) of the last epoch whose summed training time is within ``budget``."""
-    spent, best = 0.0, (None, None)
+def _at_budget(curve: list[dict[str, Any]], budget: float) -> dict[str, Any]:
+    """Epoch, summed training seconds, held-out and training E_avd of the last epoch whose summed
+    training time is within ``budget`` (the first epoch if none is)."""
+    spent, best = 0.0, None
     for row in curve:
         spent += float(row["time/epoch_s"])
-        if spent > budget:
+        if spent > budget and best is not None:
             break
-        best = (int(row["epoch"]), float(row["eval/test_e_avd"]))
-    return best
+        best = {"epochs": int(row["epoch"]), "train_s": spent, "E_avd": float(row["eval/test_e_avd"]),
+                "E_avd_train": float(row["eval/train_e_avd"])}
+    return best or {}
+
+
+def _hook(store: Any, test: np.ndarray, pick: np.ndarray) -> Any:
+    """After every epoch: E_avd of every test face and of the training sample (the table's)."""
+    from facefactor.train import epoch_evaluation
+
+    return epoch_evaluation(lambda model: {"train_e_avd": _error(model, store, pick),
+                                           "test_e_avd": _error(model, store, test)})
 
 
 # -- the peer ------------------------------------------------------------------------------------
@@ -92,7 +104,8 @@ def _peer_key(peer: Path, store_path: Path, prof: dict[str, Any]) -> dict[str, A
     for rel in ("conv/spiralconv.py", "reconstruction/network.py", "reconstruction/train_eval.py"):
         digest.update((peer / rel).read_bytes())
     return {"peer_sha256": digest.hexdigest(), "store": str(store_path.resolve()), "budget_s": prof["budget_s"],
-            "channels": _listed(prof, "channels"), "factors": _listed(prof, "factors"), "latent": 75, "max_epochs": 300}
+            "channels": _listed(prof, "channels"), "factors": _listed(prof, "factors"), "latent": 75, "max_epochs": 300,
+            "evaluation": "every test face and the training sample, per epoch"}
 
 
 def _peer_inputs(store: Any, train: np.ndarray, factors: list[int], spiral_length: int = 9):
@@ -168,7 +181,7 @@ def _peer_run(peer: Path, shim: Path, store_path: Path, prof: dict[str, Any], ou
                 errs.append(per_vertex_error(pred.double().numpy(), gt.astype(np.float64)).mean(axis=1))
         return float(np.concatenate(errs).mean())
 
-    curve_train, curve_test = _sample(store, "train", 100, seed=1), _sample(store, "test", 100, seed=1)
+    test, pick = np.sort(np.asarray(split.test)), _sample(store, "train", train_sample, seed=0)
     curve, spent, t_all = [], 0.0, time.perf_counter()
     for epoch in range(1, 301):
         t0 = time.perf_counter()
@@ -177,14 +190,13 @@ def _peer_run(peer: Path, shim: Path, store_path: Path, prof: dict[str, Any], ou
         scheduler.step()
         spent += seconds
         curve.append({"epoch": epoch, "train/loss": loss, "time/epoch_s": seconds,
-                      "eval/train_e_avd": error(curve_train), "eval/test_e_avd": error(curve_test)})
+                      "eval/train_e_avd": error(pick), "eval/test_e_avd": error(test)})
         print(f"[{time.strftime('%H:%M:%S')}] peer epoch {epoch}: loss {loss:.4f} {seconds:.0f} s  "
               f"E_avd train {curve[-1]['eval/train_e_avd']:.3f} test {curve[-1]['eval/test_e_avd']:.3f}", flush=True)
         if spent + spent / epoch > prof["budget_s"]:  # the next epoch would overrun the budget
             break
-    test = np.sort(np.asarray(split.test))
     doc = {"epochs": len(curve), "train_s": spent, "wall_s": time.perf_counter() - t_all,
-           "E_avd": error(test), "E_avd_train": error(_sample(store, "train", train_sample, seed=0)),
+           "E_avd": curve[-1]["eval/test_e_avd"], "E_avd_train": curve[-1]["eval/train_e_avd"],
            "params": int(sum(p.numel() for p in model.parameters())), "level_vertices": [int(s) for s in sizes],
            "spiral_rows_knn": knn_rows, "curve": curve, "key": key}
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -237,23 +249,22 @@ def main() -> None:
                   flush=True)
     store = Store.open(store_path)
     pick = _sample(store, "train", LB[args.profile]["train_sample"], seed=0)
+    test = np.sort(np.asarray(store.split("default").test))
     rows, curves = [], []
     if "facefactor" in sides:
         for method in [m.strip() for m in args.methods.split(",") if m.strip()]:
             if method not in METHODS:
                 raise SystemExit(f"--methods: unknown {method!r}; expected a subset of {','.join(METHODS)}")
             run = runs / method.split()[-1]
-            with _curve_hook(store):
+            with _hook(store, test, pick):
                 cached_run("coma", store_path, run, config_yaml=ROOT / "configs" / "coma.yaml",
                            overrides=_recipe(prof) + METHODS[method], retrain=args.retrain,
                            log=lambda m: print(m, flush=True))
             model = load_model(run)
             doc = evaluate(model, store, generation=False)
             curve = [c for c in _curves(run) if "eval/test_e_avd" in c]
-            at = _at_budget(curve, prof["budget_s"])
-            rows.append({"method": method, "epochs": len(curve), "train_s": sum(c["time/epoch_s"] for c in curve),
-                         "E_avd": _stat(doc["reconstruction"], "e_avd"), "E_avd_train": _error(model, store, pick),
-                         "epochs_at_budget": at[0], "E_avd_at_budget": at[1],
+            rows.append({"method": method, **_at_budget(curve, prof["budget_s"]), "epochs_run": len(curve),
+                         "E_avd_end": _stat(doc["reconstruction"], "e_avd"),
                          "params": int(sum(p.numel() for p in model.parameters()))})
             curves += [{"method": method, **{k: c[k] for k in ("epoch", "time/epoch_s", "eval/train_e_avd",
                                                                 "eval/test_e_avd")}} for c in curve]
@@ -263,23 +274,22 @@ def main() -> None:
             raise SystemExit(f"bench_spiral_peer: the peer's process failed (see {runs / 'peer' / 'log.txt'})")
         peer_doc = json.loads(peer_out.read_text())
     if peer_doc is not None:
-        at = _at_budget(peer_doc["curve"], prof["budget_s"])
-        rows.insert(0, {"method": PEER, "epochs": peer_doc["epochs"], "train_s": peer_doc["train_s"],
-                        "E_avd": peer_doc["E_avd"], "E_avd_train": peer_doc["E_avd_train"],
-                        "epochs_at_budget": at[0], "E_avd_at_budget": at[1], "params": peer_doc["params"]})
+        rows.insert(0, {"method": PEER, **_at_budget(peer_doc["curve"], prof["budget_s"]),
+                        "epochs_run": peer_doc["epochs"], "E_avd_end": peer_doc["E_avd"], "params": peer_doc["params"]})
         curves = [{"method": PEER, **{k: c[k] for k in ("epoch", "time/epoch_s", "eval/train_e_avd",
                                                         "eval/test_e_avd")}} for c in peer_doc["curve"]] + curves
     print(format_table(rows, COLUMNS + ["params"]))
     params = {"profile": args.profile, **prof, "recipe": _recipe(prof), "store": str(store_path),
               "threads": args.threads, "peer": str(args.peer) if args.peer else None,
               "peer_spiral_rows_knn": peer_doc.get("spiral_rows_knn") if peer_doc else None}
-    notes = ("E_avd in mm on every test face of the default split (the protocol's for facefactor, the same "
-             "per_vertex_error for the peer); E_avd_train on the leaderboard's sample of training faces; train_s the "
-             "summed epoch training times (evaluations excluded); *_at_budget: the last epoch within budget_s")
+    notes = ("at the budget (the last epoch whose summed training time, evaluations excluded, is within budget_s): "
+             "epochs, train_s, E_avd (mm, every test face of the default split, per_vertex_error) and E_avd_train "
+             "(the leaderboard's sample of training faces); epochs_run / E_avd_end: the whole run (facefactor: "
+             "the protocol's E_avd of its last model)")
     write_result(f"spiral_peer_{args.profile}", rows, params=params, wall_time_s=time.perf_counter() - t0,
                  columns=COLUMNS + ["params"], notes=notes, out_dir=ROOT / "bench" / "results")
     write_result(f"spiral_peer_{args.profile}_curves", curves, params=params, wall_time_s=time.perf_counter() - t0,
-                 notes="per epoch: E_avd (mm) of the leaderboard's 100 training and 100 test curve faces",
+                 notes="per epoch: E_avd (mm) of every test face and of the leaderboard's sample of training faces",
                  out_dir=ROOT / "bench" / "results")
 
 
