@@ -179,6 +179,27 @@ def test_spiral_backbone_trains_saves_and_reloads_identically(store: Path, tmp_p
         _tiny(backbone="graph")
 
 
+def test_spiral_recipe_config_is_spiralnet_plus_plus_layer_for_layer() -> None:
+    # configs/coma-spiral.yaml: SpiralNet++'s reconstruction network and recipe (Gong et al. 2019)
+    cfg = resolve_config(ComaConfig, REPO / "configs" / "coma-spiral.yaml", [])
+    assert (cfg.backbone, cfg.channels, cfg.spiral_length, cfg.spiral_dilation, cfg.latent) == (
+        "spiral", [32, 32, 32, 64], 9, 1, 75)
+    assert (cfg.batch_size, cfg.loss, cfg.residual) == (32, "l1", "none")
+    opt = cfg.optimizer
+    assert (opt.name, opt.lr, opt.weight_decay, opt.schedule, opt.gamma) == ("adam", 1e-3, 0.0, "exponential", 0.99)
+    verts, faces = _sphere()
+    model = Coma.build(verts, faces, cfg)
+    v4 = model.config["level_vertices"][4]
+
+    def conv(c_in: int, c_out: int) -> int:  # one linear layer over 9 gathered vertices, with bias
+        return (9 * c_in + 1) * c_out
+
+    # their encoder 3-32-32-32-64, decoder 64-64-32-32-32, output 32-3, and the two dense layers
+    expected = (conv(3, 32) + 2 * conv(32, 32) + conv(32, 64) + conv(64, 64) + conv(64, 32) + 2 * conv(32, 32)
+                + conv(32, 3) + (v4 * 64 + 1) * 75 + (75 + 1) * v4 * 64)
+    assert sum(p.numel() for p in model.parameters()) == expected
+
+
 def test_linear_residual_starts_as_pca_and_learns_what_it_misses(store: Path, tmp_path: Path) -> None:
     from facefactor.data import Store
     from facefactor.models.pca import PCAConfig, PCAModel
