@@ -220,6 +220,10 @@ def main() -> None:
     ap.add_argument("--shim", type=Path, default=None, help="directory with the torch_scatter stand-in (docs)")
     ap.add_argument("--sides", default="facefactor,peer", help="comma-separated subset of facefactor,peer")
     ap.add_argument("--methods", default=",".join(METHODS), help=f"facefactor rows, subset of {','.join(METHODS)}")
+    ap.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
+                    help="one more override of facefactor's rows (repeatable; e.g. deterministic=false); "
+                         "use its own --runs directory and --tag")
+    ap.add_argument("--tag", default="", help="suffix of the results' names (spiral_peer_<profile>_<tag>.json)")
     args = ap.parse_args()
     t0 = time.perf_counter()
     apply_threads(args.threads)
@@ -258,15 +262,16 @@ def main() -> None:
             run = runs / method.split()[-1]
             with _hook(store, test, pick):
                 cached_run("coma", store_path, run, config_yaml=ROOT / "configs" / "coma.yaml",
-                           overrides=_recipe(prof) + METHODS[method], retrain=args.retrain,
+                           overrides=_recipe(prof) + METHODS[method] + args.extra, retrain=args.retrain,
                            log=lambda m: print(m, flush=True))
             model = load_model(run)
             doc = evaluate(model, store, generation=False)
             curve = [c for c in _curves(run) if "eval/test_e_avd" in c]
-            rows.append({"method": method, **_at_budget(curve, prof["budget_s"]), "epochs_run": len(curve),
+            label = " ".join([method] + args.extra)
+            rows.append({"method": label, **_at_budget(curve, prof["budget_s"]), "epochs_run": len(curve),
                          "E_avd_end": _stat(doc["reconstruction"], "e_avd"),
                          "params": int(sum(p.numel() for p in model.parameters()))})
-            curves += [{"method": method, **{k: c[k] for k in ("epoch", "time/epoch_s", "eval/train_e_avd",
+            curves += [{"method": label, **{k: c[k] for k in ("epoch", "time/epoch_s", "eval/train_e_avd",
                                                                 "eval/test_e_avd")}} for c in curve]
             print(f"[{time.strftime('%H:%M:%S')}] {method}: {rows[-1]}", flush=True)
     if peer_proc is not None:
@@ -279,16 +284,17 @@ def main() -> None:
         curves = [{"method": PEER, **{k: c[k] for k in ("epoch", "time/epoch_s", "eval/train_e_avd",
                                                         "eval/test_e_avd")}} for c in peer_doc["curve"]] + curves
     print(format_table(rows, COLUMNS + ["params"]))
-    params = {"profile": args.profile, **prof, "recipe": _recipe(prof), "store": str(store_path),
+    params = {"profile": args.profile, **prof, "recipe": _recipe(prof) + args.extra, "store": str(store_path),
               "threads": args.threads, "peer": str(args.peer) if args.peer else None,
               "peer_spiral_rows_knn": peer_doc.get("spiral_rows_knn") if peer_doc else None}
     notes = ("at the budget (the last epoch whose summed training time, evaluations excluded, is within budget_s): "
              "epochs, train_s, E_avd (mm, every test face of the default split, per_vertex_error) and E_avd_train "
              "(the leaderboard's sample of training faces); epochs_run / E_avd_end: the whole run (facefactor: "
              "the protocol's E_avd of its last model)")
-    write_result(f"spiral_peer_{args.profile}", rows, params=params, wall_time_s=time.perf_counter() - t0,
+    name = f"spiral_peer_{args.profile}" + (f"_{args.tag}" if args.tag else "")
+    write_result(name, rows, params=params, wall_time_s=time.perf_counter() - t0,
                  columns=COLUMNS + ["params"], notes=notes, out_dir=ROOT / "bench" / "results")
-    write_result(f"spiral_peer_{args.profile}_curves", curves, params=params, wall_time_s=time.perf_counter() - t0,
+    write_result(f"{name}_curves", curves, params=params, wall_time_s=time.perf_counter() - t0,
                  notes="per epoch: E_avd (mm) of every test face and of the leaderboard's sample of training faces",
                  out_dir=ROOT / "bench" / "results")
 
