@@ -1,8 +1,13 @@
 """facefactor's CoMA (``backbone=spiral`` and ``cheb``) beside SpiralNet++'s published autoencoder.
 
-    python bench/bench_spiral_peer.py --profile cpu --peer PEER --shim SHIM   # ~15 min a model, 2 processes
+    python bench/bench_spiral_peer.py --profile cpu --peer PEER --shim SHIM   # ~50 min at load 4, 2 processes
     python bench/bench_spiral_peer.py --profile cpu                           # facefactor's side only
-    python bench/bench_spiral_peer.py --profile quick --peer PEER --shim SHIM # 300 vertices, ~2 min
+    python bench/bench_spiral_peer.py --profile quick --peer PEER --shim SHIM # 300 vertices, ~1 min
+
+(``PEER``, an external checkout of SpiralNet++, and ``SHIM``, its ``torch_scatter`` stand-in:
+how to make both is in docs/benchmarks.md, "CoMA with backbone=spiral beside SpiralNet++'s
+published code".) At ``cpu`` the peer trains for 900 s beside facefactor's spiral row (26
+epochs), then the cheb row runs; ``quick`` is a smoke check (three levels, widths 8-8-16).
 
 The leaderboard's ``linear`` store of the profile (``bench/bench_leaderboard.py``, same cache: the
 ``fw`` preset decimated to 600 vertices, 140 training / 10 test identities at ``cpu``), and one
