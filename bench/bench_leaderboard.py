@@ -231,22 +231,30 @@ def _epochs_of(run: Path) -> int | None:
     return int(cfg["epochs"]) if "epochs" in cfg else None
 
 
+def _stage_logs(run: Path) -> list[Path]:
+    """``RUN/log.csv`` and the stage logs below it, in the order the stages ran."""
+    return sorted(run.rglob("log.csv"), key=lambda p: (p.stat().st_mtime_ns, str(p)))
+
+
 def _first_stage(run: Path) -> tuple[int | None, int | None]:
     """(epochs run, best epoch) of the first training stage of ``run`` (CoMA's only stage,
     SAE-cGAN's ``sae``), from its checkpoints; best epoch 0 is the starting model."""
-    logs = sorted(run.rglob("log.csv"), key=lambda p: (p.stat().st_mtime_ns, str(p)))
+    logs = _stage_logs(run)
     if not logs:
         return None, None
     ckpt = logs[0].parent / "checkpoints"
-    epoch = lambda name: (json.loads((ckpt / f"{name}.json").read_text())["state"]["epoch"]  # noqa: E731
-                          if (ckpt / f"{name}.json").is_file() else None)
+
+    def epoch(name: str) -> int | None:
+        path = ckpt / f"{name}.json"
+        return json.loads(path.read_text())["state"]["epoch"] if path.is_file() else None
+
     return epoch("last"), epoch("best")
 
 
 def _curves(run: Path) -> list[dict[str, Any]]:
     """Every per-epoch row of ``RUN/log.csv`` (and of the stage logs below it)."""
     out = []
-    for log in sorted(run.rglob("log.csv"), key=lambda p: (p.stat().st_mtime_ns, str(p))):
+    for log in _stage_logs(run):
         with log.open(newline="") as fh:
             for row in csv.DictReader(fh):
                 vals = {k: float(v) for k, v in row.items() if v not in ("", None) and _is_number(v)}

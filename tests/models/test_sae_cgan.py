@@ -490,28 +490,22 @@ def test_class_grad_heads_trains_the_heads_and_leaves_the_codes_to_the_reconstru
     assert acc[-1] > acc[0], acc
 
 
-def test_part_swap_composites_are_left_out_of_the_identity_term(store_path, tmp_path):
+# every face a composite (another identity's nose, eyes and mouth), or carried onto a new identity
+# by deformation transfer: no training class, so no identity term
+@pytest.mark.parametrize("override", ["part_swap=1.0", "new_ids=1.0"])
+def test_faces_of_no_training_identity_are_left_out_of_the_identity_term(store_path, tmp_path, override):
     from facefactor.workflow import train_run
 
-    # every face a composite (another identity's nose, eyes and mouth): a new identity, no class
-    run = train_run("sae-cgan", store_path, tmp_path / "swap", config_yaml=TINY,
-                    overrides=["epochs=2", "gan_epochs=1", "part_swap=1.0"])
+    run = train_run("sae-cgan", store_path, tmp_path / "run", config_yaml=TINY,
+                    overrides=["epochs=2", "gan_epochs=1", override])
     rows = _log(run / "sae" / "log.csv")
     assert all(float(r["train/id_ce"]) == 0.0 and float(r["train/id_acc"]) == 0.0 for r in rows)
     assert all(math.isfinite(float(r["train/l1"])) and float(r["train/exp"]) > 0 for r in rows)
+
+
+def test_part_swap_must_be_a_probability():
     with pytest.raises(ValueError, match="config part_swap: expected a probability"):
         SaeCganConfig(part_swap=2.0).validate()
-
-
-def test_new_identities_are_left_out_of_the_identity_term(store_path, tmp_path):
-    from facefactor.workflow import train_run
-
-    # every face carried onto a new identity (deformation transfer): no training class
-    run = train_run("sae-cgan", store_path, tmp_path / "new", config_yaml=TINY,
-                    overrides=["epochs=2", "gan_epochs=1", "new_ids=1.0"])
-    rows = _log(run / "sae" / "log.csv")
-    assert all(float(r["train/id_ce"]) == 0.0 and float(r["train/id_acc"]) == 0.0 for r in rows)
-    assert all(math.isfinite(float(r["train/l1"])) and float(r["train/exp"]) > 0 for r in rows)
 
 
 def test_initial_weights_are_a_function_of_the_seed_alone(store_path, tmp_path):
